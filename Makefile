@@ -1,0 +1,53 @@
+# Two commands for a newcomer: `make run` (train) and `make test` (the test suite).
+# Both create or update the local virtual environment by themselves.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+ARGS   ?=
+
+.PHONY: run test venv demo bench targets frames view status reproduce compose-tool clean
+
+$(STAMP): requirements.txt requirements.lock
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -c requirements.lock
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m launcher $(ARGS)
+
+# docker-compose (Debian's 1.29) only validates docker-compose.yml; it needs no daemon.
+compose-tool:
+	@command -v docker-compose >/dev/null 2>&1 || \
+	  (command -v apt-get >/dev/null 2>&1 && { apt-get install -y -qq docker-compose >/dev/null 2>&1 || \
+	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq docker-compose >/dev/null 2>&1; }; }) || \
+	  echo "note: docker-compose could not be installed; the compose validation test will be skipped"
+
+test: $(STAMP) compose-tool
+	$(PY) -m pytest -q tests $(ARGS)
+
+demo: $(STAMP)
+	$(PY) -m tools.demo $(ARGS)
+
+targets: $(STAMP)
+	$(PY) -m tools.draw_targets --out docs/targets.png
+
+frames: $(STAMP)
+	$(PY) -m tools.builder_frames --out docs/builder.png
+
+bench: $(STAMP)
+	$(PY) -m bench.env_speed $(ARGS)
+
+status: $(STAMP)
+	$(PY) -m launcher.status $(ARGS)
+
+view: $(STAMP)
+	$(PY) -m tools.view $(RUN) $(if $(EPISODE),--episode $(EPISODE)) $(ARGS)
+
+reproduce: $(STAMP)
+	$(PY) -m reproduce --profile $(or $(PROFILE),quick) $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,286 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import common.envs  # noqa: F401  (registers the ids)
+from common.envs import shaping
+from common.envs.builder import build, builder_action
+from common.envs.physics import PhysicsWorld
+from common.envs.stacking import DOWN, LEFT, RIGHT
+from common.envs.targets import (
+    PAPER_TARGETS,
+    Block,
+    Target,
+    get_target_set,
+    is_held_out,
+    random_targets,
+)
+
+
+def make(**kwargs):
+    return gym.make("TargetStacking-v0", **kwargs).unwrapped
+
+
+def test_check_env_both():
+    for env in (make(reward="distance"), gym.make("GoalGridWorld-v0", size=5).unwrapped):
+        check_env(env)
+        env.close()
+        env.close()  # closing twice is allowed
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_builder_builds_every_paper_target(n):
+    env = make(target_set=f"paper-{n}", reward="sparse")
+    for i, target in enumerate(PAPER_TARGETS[n]):
+        info, frames, total = build(env, seed=i, target=i)
+        assert info["reason"] == "success", (target.name, info)
+        assert info["success"] and info["OR"] == 1.0
+        assert total == 1.0
+        assert info["blocks_placed"] == n
+    env.close()
+
+
+def _single_block_env(*blocks):
+    """An env whose one target is the given blocks (to steer placements by hand)."""
+    return make(targets=[Target("hand", tuple(blocks))])
+
+
+def _drive(env, x):
+    """Move the moving block to column x at the top."""
+    while env._moving.x != x:
+        env.step(RIGHT if env._moving.x < x else LEFT)
+
+
+def test_side_hit_ends_episode_but_landing_places():
+    env = _single_block_env(Block("standing", 7, 0), Block("lying", 0, 0))
+    env.reset(seed=0)
+    _drive(env, 7)
+    while True:  # the standing block falls to the ground and is placed
+        obs, _, terminated, _, info = env.step(DOWN)
+        if len(env._placed) == 1:
+            break
+    assert not terminated
+    assert env._moving.orientation == "lying"
+    _drive(env, 8)  # the lying block now sits right of the pillar
+    while env._moving.z > 0:
+        env.step(DOWN)
+    obs, _, terminated, _, info = env.step(LEFT)
+    assert terminated and info["reason"] == "collision"
+    # landing: down onto the pillar releases the block instead of ending the episode
+    env.reset(seed=0)
+    _drive(env, 7)
+    while len(env._placed) == 0:
+        env.step(DOWN)
+    _drive(env, 5)
+    steps = 0
+    while len(env._placed) == 1 and steps < 30:
+        _, _, terminated, _, info = env.step(DOWN)
+        steps += 1
+    assert env._placed[1] == Block("lying", 5, 5)
+    assert terminated and info["reason"] == "mismatch"  # placed, but not the target's pose
+
+
+def test_boundary_is_a_collision():
+    env = make()
+    env.reset(seed=3)
+    while env._moving.x > 0:
+        env.step(LEFT)
+    _, _, terminated, _, info = env.step(LEFT)
+    assert terminated and info["reason"] == "collision"
+
+
+def test_centred_block_on_standing_block_stays_off_centre_collapses():
+    world = PhysicsWorld()
+    assert world.place(Block("standing", 7, 0))[0]
+    stable, moved, _ = world.place(Block("lying", 5, 5))  # centre 7.5 over the pillar
+    assert stable and moved < 0.002
+    world.clear()
+    assert world.place(Block("standing", 7, 0))[0]
+    stable, moved, _ = world.place(Block("lying", 6, 5))  # one unit off centre
+    assert not stable and moved > 0.05
+    world.close()
+
+
+def test_collapse_ends_episode_with_or_of_last_stable_structure():
+    env = _single_block_env(Block("standing", 7, 0), Block("lying", 5, 5))
+    env.reset(seed=0)
+    _drive(env, 7)
+    while len(env._placed) == 0:
+        env.step(DOWN)
+    _drive(env, 6)
+    while True:
+        _, reward, terminated, _, info = env.step(DOWN)
+        if terminated:
+            break
+    assert info["reason"] == "collapse" and not info["success"]
+    assert info["OR"] == pytest.approx(5 / 10)  # only the pillar counts
+
+
+def test_overlap_ratio_and_distance_transform_on_hand_made_masks():
+    goal = np.zeros((8, 8), np.uint8)
+    goal[6:8, 2:6] = 255  # 8 pixels
+    scene = np.zeros((8, 8), np.uint8)
+    scene[7, 0:4] = 255  # overlaps 2 goal pixels
+    assert shaping.overlap_ratio(scene, goal) == pytest.approx(2 / 8)
+    field = shaping.distance_field(goal)
+    assert field[7, 2] == 0 and field[7, 1] == 1 and field[7, 0] == 2
+    assert field[4, 2] == 2  # two rows above the goal
+    assert shaping.goal_distance(scene, field) == pytest.approx(2 + 1)
+    # a move towards the goal: +1 in both modes; away: -1; no change: 0
+    before = np.zeros((8, 8), np.uint8)
+    before[2, 2:6] = shaping.MOVING
+    closer = np.zeros((8, 8), np.uint8)
+    closer[5, 2:6] = shaping.MOVING
+    sideways = np.zeros((8, 8), np.uint8)
+    sideways[2, 1:5] = shaping.MOVING
+    assert shaping.shaped_reward("distance", before, closer, goal) == 1
+    assert shaping.shaped_reward("distance", closer, before, goal) == -1
+    overlapping = np.zeros((8, 8), np.uint8)
+    overlapping[6, 2:6] = shaping.MOVING
+    assert shaping.shaped_reward("overlap", closer, overlapping, goal) == 1
+    assert shaping.shaped_reward("overlap", overlapping, closer, goal) == -1
+    assert shaping.shaped_reward("overlap", before, sideways, goal) == 0
+    assert shaping.shaped_reward("sparse", before, closer, goal) == 0
+    # completion pays +1 in every mode; vectorised over a batch
+    done = goal.copy()
+    batch = shaping.shaped_reward("overlap", np.stack([before, done]), np.stack([closer, done]), np.stack([goal, goal]))
+    assert batch.tolist() == [0.0, 1.0]
+
+
+def test_success_only_on_exact_reproduction():
+    env = make(target_set="paper-2")
+    info, _, total = build(env, seed=0, target="2-tower")
+    assert info["success"] and total == 1.0
+    # the same blocks one column off: everything placed, OR < 1, no success, no reward
+    env.reset(seed=0, options={"target": "2-tower"})
+    goal_x = [b.x + 1 for b in env.target.blocks]
+    total = 0.0
+    while True:
+        x = goal_x[len(env._placed)]
+        a = RIGHT if env._moving.x < x else LEFT if env._moving.x > x else DOWN
+        _, r, terminated, truncated, info = env.step(a)
+        total += r
+        if terminated or truncated:
+            break
+    assert info["reason"] == "mismatch" and not info["success"]
+    assert 0 < info["OR"] < 1 and total == 0.0
+
+
+@pytest.mark.parametrize("reward", ["sparse", "overlap", "distance"])
+def test_compute_reward_matches_step_rewards(reward):
+    env = make(target_set="paper-3", reward=reward)
+    obs, _ = env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    achieved, desired, infos, rewards = [], [], [], []
+    for _ in range(200):
+        a = builder_action(env) if rng.random() < 0.8 else int(rng.integers(3))
+        obs, r, terminated, truncated, info = env.step(a)
+        achieved.append(obs["achieved_goal"])
+        desired.append(obs["desired_goal"])
+        infos.append(info)
+        rewards.append(r)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    recomputed = env.compute_reward(np.stack(achieved), np.stack(desired), infos)
+    assert recomputed.tolist() == rewards
+    assert any(r != 0 for r in rewards)
+
+
+def test_determinism_under_seed():
+    def rollout(seed):
+        env = make(target_set="paper-4", reward="overlap")
+        obs, _ = env.reset(seed=seed)
+        actions = np.random.default_rng(1).integers(0, 3, 300)
+        trace = [obs["observation"].tobytes()]
+        for a in actions:
+            obs, r, terminated, truncated, info = env.step(int(a))
+            trace.append((obs["observation"].tobytes(), r))
+            if terminated or truncated:
+                obs, _ = env.reset()
+                trace.append(obs["observation"].tobytes())
+        return trace
+
+    assert rollout(11) == rollout(11)
+    assert rollout(11) != rollout(12)
+
+
+def test_tinyrenderer_matches_observation_mask():
+    for size in (64, 128):
+        env = make(target_set="paper-3", image_size=size, render_mode="rgb_array", render_size=size)
+        env.reset(seed=1, options={"target": "3-arch"})
+        for _ in range(25):
+            obs, *_ = env.step(builder_action(env))
+        rgb = env.render()
+        foreground = np.abs(rgb.astype(int) - rgb[0, 0].astype(int)).sum(-1) > 30
+        assert np.array_equal(foreground, obs["observation"] > 0)
+        env.close()
+
+
+def test_bad_input_names_the_value():
+    with pytest.raises(ValueError, match="paper-9"):
+        make(target_set="paper-9")
+    with pytest.raises(ValueError, match="shiny"):
+        make(reward="shiny")
+    with pytest.raises(ValueError, match="image_size"):
+        make(image_size=3)
+    with pytest.raises(ValueError, match="cannot be placed"):
+        make(targets=[Target("floating", (Block("lying", 0, 3),))])
+    with pytest.raises(ValueError, match="upright"):
+        Block("upright", 0, 0).width
+    env = make()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="invalid action 7"):
+        env.step(7)
+    with pytest.raises(ValueError, match="grid size"):
+        gym.make("GoalGridWorld-v0", size=1)
+    grid = gym.make("GoalGridWorld-v0", size=5).unwrapped
+    grid.reset(seed=0)
+    with pytest.raises(ValueError, match="invalid action -1"):
+        grid.step(-1)
+
+
+def test_random_targets_are_seeded_stable_and_split():
+    a = random_targets(3, attempts=60, seed=7)
+    b = random_targets(3, attempts=60, seed=7)
+    assert [t.blocks for t in a] == [t.blocks for t in b] and len(a) >= 5
+    world = PhysicsWorld()
+    assert all(world.builds_stably(t.blocks) for t in a)
+    world.close()
+    train, held = get_target_set("random-3"), get_target_set("random-3-heldout")
+    assert train and held
+    assert not any(is_held_out(t) for t in train) and all(is_held_out(t) for t in held)
+    env = make(target_set="random-3-heldout")
+    for i in range(min(4, len(held))):
+        assert build(env, seed=i, target=i)[0]["success"]
+
+
+def test_gridworld_rules():
+    env = gym.make("GoalGridWorld-v0", size=5).unwrapped
+    obs, info = env.reset(seed=0)
+    assert (obs["observation"] == 255).sum() == 1 and (obs["desired_goal"] == 255).sum() == 1
+    assert not np.array_equal(obs["observation"], obs["desired_goal"])
+    env._agent = (0, 0)
+    obs, r, terminated, _, _ = env.step(0)  # left, off the grid: stay
+    assert env._agent == (0, 0) and r == 0 and not terminated
+    # walk the shortest path to the goal
+    env.reset(seed=3)
+    while True:
+        (ar, ac), (gr, gc) = env._agent, env._goal
+        a = 0 if ac > gc else 1 if ac < gc else 2 if ar > gr else 3
+        obs, r, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    assert terminated and r == 1.0 and info["shortest"] and info["success"]
+    # a detour reaches the goal but is not a success
+    env.reset(seed=3)
+    env._shortest -= 1  # pretend the goal was one step nearer
+    while True:
+        (ar, ac), (gr, gc) = env._agent, env._goal
+        a = 0 if ac > gc else 1 if ac < gc else 2 if ar > gr else 3
+        obs, r, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    assert info["reached"] and not info["shortest"]
+    batch = env.compute_reward(np.stack([obs["achieved_goal"]] * 2), np.stack([obs["desired_goal"], obs["observation"]]), None)
+    assert batch.tolist() == [1.0, 1.0]
