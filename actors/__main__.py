@@ -1,0 +1,36 @@
+"""python -m actors: one actor process (see actors/service.py).
+
+Run several with distinct --index values; on another machine, point --connect at the hub:
+    python -m actors --connect tcp/HUB:7447 --run RUN --index 3 [same run flags as the learner]
+"""
+import argparse
+
+import torch
+
+from actors.service import ActorService
+from common.service import base_parser, open_bus, setup, stop_on_signals, watch_control
+
+
+def main(argv=None) -> None:
+    parser = base_parser(__doc__)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--index", type=int, default=0, help="actor index (seed and Ape-X epsilon follow it)")
+    parser.add_argument("--id", default=None, help="actor id on the bus (default actor-INDEX)")
+    parser.add_argument("--no-episode-logs", action="store_true", help="do not publish episodes for the MCAP/Rerun logs")
+    args = parser.parse_args(argv)
+    config, run, run_dir = setup(args, "actor")
+    if args.index < 0:
+        raise SystemExit(f"error: --index must be >= 0, got {args.index}")
+    torch.set_num_threads(1)
+    stop = stop_on_signals()
+    bus = open_bus(args, run)
+    ident = args.id or f"actor-{args.index}"
+    try:
+        bus.declare_alive("actor", ident)
+        ActorService(config, bus, args.index, ident, not args.no_episode_logs).run(stop, watch_control(bus, stop))
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()

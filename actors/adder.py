@@ -1,0 +1,81 @@
+"""The adder: an actor's steps -> n-step transitions -> chunks for the wire (Acme's term).
+
+For step t of an episode (frame t observed, action a_t, reward r_t, frame t+1 observed) the
+n-step transition is (frame t, a_t, R_t, γ_t, frame t+k) with k = min(n, T - t),
+R_t = Σ_{i<k} γ^i r_{t+i}, and γ_t = γ^k, or 0 when the episode terminated at T = t + k.
+A truncated episode keeps γ^k: its last state is not terminal, the learner bootstraps.
+
+Frames are numbered within the episode; each is sent once. ``chunk()`` returns the wire
+fields of everything not yet sent: the new frames, the transitions that became complete, and
+the goal in the episode's first chunk.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class NStepAdder:
+    def __init__(self, n: int, gamma: float):
+        if n < 1:
+            raise ValueError(f"n-step length must be >= 1, got {n}")
+        self.n, self.gamma = n, gamma
+        self.episode = -1
+
+    def reset(self, first_obs: np.ndarray, goal: np.ndarray) -> None:
+        self.episode += 1
+        self.goal = goal
+        self.frames = [first_obs]
+        self.actions: list[int] = []
+        self.rewards: list[float] = []
+        self.emitted = 0  # transitions complete so far (they are for steps 0..emitted-1)
+        self.ready: list[tuple[int, int, int, float, float]] = []
+        self.frames_sent = 0
+        self.chunks_sent = 0
+        self.done = False
+
+    def _emit(self, t: int, terminal: bool) -> None:
+        end = min(t + self.n, len(self.rewards))
+        k = end - t
+        ret = sum(self.gamma**i * self.rewards[t + i] for i in range(k))
+        discount = 0.0 if terminal and end == len(self.rewards) else self.gamma**k
+        self.ready.append((t, end, self.actions[t], ret, discount))
+
+    def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+        self.actions.append(action)
+        self.rewards.append(float(reward))
+        self.frames.append(next_obs)
+        if terminated or truncated:
+            for t in range(self.emitted, len(self.rewards)):
+                self._emit(t, terminated)
+            self.emitted = len(self.rewards)
+            self.done = True
+        elif len(self.rewards) - self.emitted >= self.n:
+            self._emit(self.emitted, False)
+            self.emitted += 1
+
+    @property
+    def pending(self) -> int:
+        """Complete transitions not yet in a chunk."""
+        return len(self.ready)
+
+    def chunk(self, actor: str) -> dict:
+        """Wire fields of a ``transitions`` message with everything not yet sent."""
+        ready, self.ready = self.ready, []
+        new_frames = self.frames[self.frames_sent :]
+        fields = {
+            "actor": actor,
+            "episode": self.episode,
+            "chunk": self.chunks_sent,
+            "frame_start": self.frames_sent,
+            "frames": np.stack(new_frames) if new_frames else np.zeros((0,) + self.goal.shape, np.uint8),
+            "goal": self.goal if self.chunks_sent == 0 else None,
+            "obs_index": np.array([r[0] for r in ready], np.int32),
+            "next_index": np.array([r[1] for r in ready], np.int32),
+            "actions": np.array([r[2] for r in ready], np.uint8),
+            "rewards": np.array([r[3] for r in ready], np.float32),
+            "discounts": np.array([r[4] for r in ready], np.float32),
+            "last": self.done,
+        }
+        self.frames_sent = len(self.frames)
+        self.chunks_sent += 1
+        return fields

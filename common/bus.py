@@ -1,0 +1,203 @@
+"""The Zenoh bus: sessions, key expressions, and the safe way to send and receive.
+
+Keys of a run live under ``tgs/<run>/``. Each process opens one session in peer mode that
+connects to a hub (a router: the launcher's embedded one, or the official ``eclipse/zenoh``
+router in Docker). Multicast scouting is off: peers find each other through the hub only.
+
+Traps handled here (see shared/facts.md): every ``put`` uses congestion control BLOCK and
+reliable delivery (the default DROP lost 39% of messages at full speed); receiving uses pull
+handlers drained by the service's own loop (callbacks that block or publish can deadlock
+Zenoh); sessions are closed explicitly from the main thread.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import time
+from typing import Iterator
+
+import zenoh
+
+from common import wire
+
+log = logging.getLogger(__name__)
+
+ENDPOINT_ENV = "TGS_CONNECT"  # comma-separated endpoints, used when --connect is not given
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class Keys:
+    """Key expressions of one run."""
+
+    def __init__(self, run: str):
+        if not run or any(c in run for c in "/*$?#"):
+            raise ValueError(f"run name {run!r} must be non-empty and free of / * $ ? #")
+        p = f"tgs/{run}"
+        self.transitions = f"{p}/transitions"
+        self.sample = f"{p}/replay/sample"
+        self.flow = f"{p}/replay/flow"
+        self.weights = f"{p}/weights"
+        self.weights_latest = f"{p}/weights/latest"
+        self.episodes = f"{p}/episodes"
+        self.episode_logs = f"{p}/episode_logs"
+        self.evaluation = f"{p}/evaluation"
+        self.control = f"{p}/control"
+        self.stats = f"{p}/stats"
+        self.alive = f"{p}/alive"
+
+    def stats_of(self, role: str, ident: str) -> str:
+        return f"{self.stats}/{role}/{ident}"
+
+    def alive_of(self, role: str, ident: str) -> str:
+        return f"{self.alive}/{role}/{ident}"
+
+
+def endpoints(text: str | None) -> list[str]:
+    """Endpoints from a flag, else from $TGS_CONNECT, else the local default."""
+    text = text or os.environ.get(ENDPOINT_ENV) or DEFAULT_ENDPOINT
+    items = [e.strip() for e in text.split(",") if e.strip()]
+    for item in items:
+        if "/" not in item:
+            raise ValueError(f"endpoint {item!r} must look like tcp/HOST:PORT")
+    return items
+
+
+def make_config(mode: str, connect: list[str] = (), listen: list[str] = (), lease_ms: int = 3000) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", f'"{mode}"')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "true")
+    # A smaller lease notices a frozen peer in ~lease instead of ~9 s.
+    config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    if connect:
+        config.insert_json5("connect/endpoints", str(list(connect)).replace("'", '"'))
+    if listen:
+        config.insert_json5("listen/endpoints", str(list(listen)).replace("'", '"'))
+    return config
+
+
+class Bus:
+    """A Zenoh session with this project's conventions; one per process."""
+
+    def __init__(self, run: str, connect: list[str] = (), listen: list[str] = (), mode: str = "peer"):
+        self.keys = Keys(run)
+        self.session = zenoh.open(make_config(mode, connect, listen))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared = []
+        self.dropped: collections.Counter = collections.Counter()
+        self._closed = False
+
+    # -- sending -------------------------------------------------------------------------------
+    def put(self, key: str, payload: bytes) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._publishers[key] = publisher
+        publisher.put(payload)
+
+    def send(self, key: str, kind: str, **fields) -> None:
+        self.put(key, wire.encode(kind, **fields))
+
+    # -- receiving -----------------------------------------------------------------------------
+    def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256) -> "Inbox":
+        """A pull inbox of decoded messages. ``latest_only`` keeps just the newest one."""
+        handler = zenoh.handlers.RingChannel(1) if latest_only else zenoh.handlers.FifoChannel(capacity)
+        subscriber = self.session.declare_subscriber(key, handler)
+        self._declared.append(subscriber)
+        return Inbox(subscriber, kind, self.dropped)
+
+    def queryable(self, key: str, capacity: int = 64):
+        queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
+        self._declared.append(queryable)
+        return queryable
+
+    def request(self, key: str, payload: bytes, timeout: float = 2.0):
+        """Start a query; returns the pending reply handler (iterate or ``try_recv``)."""
+        return self.session.get(key, payload=payload, timeout=timeout)
+
+    def ask(self, key: str, kind, payload: bytes = b"", timeout: float = 2.0) -> dict | None:
+        """Query and wait: the first valid decoded reply, or None (nobody answered)."""
+        for reply in self.request(key, payload, timeout):
+            if reply.ok is None:
+                continue
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), kind)
+            except wire.WireError as error:
+                self.dropped[error.reason] += 1
+        return None
+
+    def declare_alive(self, role: str, ident: str):
+        token = self.session.liveliness().declare_token(self.keys.alive_of(role, ident))
+        self._declared.append(token)
+        return token
+
+    def alive(self, timeout: float = 1.0) -> list[str]:
+        """Who holds a liveliness token now, as ``role/id`` strings."""
+        prefix = self.keys.alive + "/"
+        found = []
+        for reply in self.session.liveliness().get(self.keys.alive + "/**", timeout=timeout):
+            if reply.ok is not None:
+                found.append(str(reply.ok.key_expr)[len(prefix):])
+        return sorted(found)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with its session: nothing left to release
+                pass
+        for publisher in self._publishers.values():
+            try:
+                publisher.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+
+class Inbox:
+    """Decoded messages from a pull subscriber; malformed ones are dropped and counted."""
+
+    def __init__(self, subscriber, kind, dropped: collections.Counter):
+        self.subscriber, self.kind, self.dropped = subscriber, kind, dropped
+
+    def _decode(self, sample) -> dict | None:
+        try:
+            return wire.decode(sample.payload.to_bytes(), self.kind)
+        except wire.WireError as error:
+            self.dropped[error.reason] += 1
+            log.debug("dropped a message on %s: %s", sample.key_expr, error)
+            return None
+
+    def poll(self, limit: int = 1 << 30) -> Iterator[tuple[str, dict]]:
+        """Yield up to ``limit`` (key, message) pairs that are waiting; never blocks."""
+        for _ in range(limit):
+            sample = self.subscriber.try_recv()
+            if sample is None:
+                return
+            message = self._decode(sample)
+            if message is not None:
+                yield str(sample.key_expr), message
+
+    def latest(self) -> dict | None:
+        """The newest waiting message, or None."""
+        newest = None
+        for _, message in self.poll():
+            newest = message
+        return newest
+
+    def wait(self, timeout: float, stop=None) -> dict | None:
+        """Block (polling) up to ``timeout`` s for the next valid message."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+            for _, message in self.poll(1):
+                return message
+            time.sleep(0.002)
+        return None

@@ -1,0 +1,311 @@
+"""One configuration for a training run, shared by every service.
+
+Every service (actors, replay, learner, evaluator, launcher) takes the same flags, generated
+from ``TrainConfig``'s fields, so a run is described once. ``TrainConfig.resolve()`` fills the
+fields left at ``None`` from the task and the preset, following the paper where it says
+something and the calibration in ``shared/facts.md`` where it does not.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+from typing import Any
+
+from common.envs.shaping import REWARD_MODES
+
+PRESETS = ("fast", "paper")
+AGENTS = ("gdqn", "dqn")
+NETWORKS = ("mlp", "cnn")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Hyperparameters and budget of one run.
+
+    task: ``stacking-N`` (the paper's N-block targets, N in 2..4), ``stacking:SET`` for any
+        named target set (e.g. ``stacking:random-4``), or ``grid-N`` (the N x N grid world).
+    reward: stacking reward: ``sparse`` (+1 on exact reproduction), ``overlap`` or
+        ``distance`` (the paper's shaping, plus the completion reward). Grid world: sparse.
+    agent: ``gdqn`` (Q(s, g, a), the goal image is a second input) or ``dqn`` (Q(s, a)).
+    preset: ``fast`` (3-step returns and double DQN: what learned fastest on these CPUs) or
+        ``paper`` (1-step DQN targets, the paper's protocol).
+    network: ``mlp`` (the paper's 2 hidden layers of 64 ReLU units) or ``cnn`` (Nature DQN).
+    hidden: hidden layer sizes of the MLP.
+    pool: the MLP averages the image over ``pool`` x ``pool`` pixel squares first (4 brings a
+        64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
+        1 for the grid world.
+    image_size: side of the stacking observation in pixels.
+    gamma: discount factor.
+    n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
+    double_dqn: pick the bootstrap action with the online network, value it with the target.
+    lr: Adam learning rate.
+    batch_size: transitions per learner update.
+    target_update_every: learner updates between target-network syncs.
+    grad_clip: gradient norm clip.
+    samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
+        (batch 32 at 8 per insert = one update every 4 environment steps).
+    min_replay: transitions in replay before the learner may sample.
+    replay_capacity: replay ring size; default the epsilon annealing length (the paper).
+    rate_error_buffer: slack of the rate limiter, in samples (Reverb's ``error_buffer``).
+    epsilon_start, epsilon_end: epsilon-greedy exploration, annealed linearly ...
+    epsilon_anneal_fraction: ... over this fraction of ``total_steps`` (paper: 0.2).
+    apex_epsilons: give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
+        instead of the annealed one.
+    eval_epsilon: exploration during test epochs (0.05, as DQN tested; 0 = greedy).
+    total_steps: environment steps of the run, over all actors.
+    epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
+        and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.
+    test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world).
+    actors: number of actor processes the launcher starts.
+    send_every: an actor publishes its transitions in chunks of this many.
+    publish_every: learner updates between weight broadcasts.
+    checkpoint_every: learner updates between checkpoints.
+    device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
+    seed: base seed; actor i uses seed + 1000 (i + 1), the evaluator seed + 999.
+    """
+
+    task: str = "stacking-2"
+    reward: str | None = None
+    agent: str = "gdqn"
+    preset: str = "fast"
+    network: str = "mlp"
+    hidden: tuple[int, ...] = (64, 64)
+    pool: int | None = None
+    image_size: int = 64
+    gamma: float = 0.99
+    n_step: int | None = None
+    double_dqn: bool | None = None
+    lr: float = 5e-4
+    batch_size: int = 32
+    target_update_every: int = 500
+    grad_clip: float = 10.0
+    samples_per_insert: float = 8.0
+    min_replay: int = 1000
+    replay_capacity: int | None = None
+    rate_error_buffer: float | None = None
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.1
+    epsilon_anneal_fraction: float = 0.2
+    apex_epsilons: bool = False
+    eval_epsilon: float = 0.05
+    total_steps: int | None = None
+    epoch_steps: int | None = None
+    test_steps: int | None = None
+    actors: int = 2
+    send_every: int = 32
+    publish_every: int = 50
+    checkpoint_every: int = 2000
+    device: str = "auto"
+    seed: int = 0
+
+    # -- derived views ------------------------------------------------------------------------
+    @property
+    def is_grid(self) -> bool:
+        return self.task.startswith("grid-")
+
+    @property
+    def target_set(self) -> str:
+        if self.task.startswith("stacking:"):
+            return self.task.split(":", 1)[1]
+        return f"paper-{self.task.split('-')[1]}"
+
+    @property
+    def grid_size(self) -> int:
+        return int(self.task.split("-")[1])
+
+    @property
+    def goal_conditioned(self) -> bool:
+        return self.agent == "gdqn"
+
+    def env_id_and_kwargs(self) -> tuple[str, dict[str, Any]]:
+        if self.is_grid:
+            return "GoalGridWorld-v0", {"size": self.grid_size}
+        return "TargetStacking-v0", {
+            "target_set": self.target_set,
+            "reward": self.reward,
+            "image_size": self.image_size,
+        }
+
+    def make_env(self, **extra):
+        import gymnasium as gym
+
+        import common.envs  # noqa: F401
+
+        env_id, kwargs = self.env_id_and_kwargs()
+        return gym.make(env_id, **kwargs, **extra).unwrapped
+
+    @property
+    def anneal_steps(self) -> int:
+        return int(self.total_steps * self.epsilon_anneal_fraction)
+
+    def epsilon(self, global_step: int) -> float:
+        """The paper's schedule: linear from start to end over the annealing steps."""
+        if self.anneal_steps <= 0:
+            return self.epsilon_end
+        frac = min(1.0, max(0.0, global_step / self.anneal_steps))
+        return self.epsilon_start + frac * (self.epsilon_end - self.epsilon_start)
+
+    def actor_epsilon(self, actor_index: int, global_step: int) -> float:
+        if self.apex_epsilons:
+            if self.actors <= 1:
+                return 0.4
+            return 0.4 ** (1 + 7 * actor_index / (self.actors - 1))
+        return self.epsilon(global_step)
+
+    def actor_seed(self, actor_index: int) -> int:
+        return self.seed + 1000 * (actor_index + 1)
+
+    # -- resolution and validation --------------------------------------------------------------
+    def resolve(self) -> "TrainConfig":
+        """A copy with every ``None`` filled in and every value checked."""
+        c = dataclasses.replace(self)
+        if not (
+            re.fullmatch(r"stacking-[234]", c.task)
+            or re.fullmatch(r"stacking:[\w-]+", c.task)
+            or re.fullmatch(r"grid-\d+", c.task)
+        ):
+            raise ValueError(
+                f"unknown task {c.task!r}; allowed: stacking-2, stacking-3, stacking-4, "
+                "stacking:<target set>, grid-N (N >= 2)"
+            )
+        if c.is_grid and c.grid_size < 2:
+            raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
+        if not c.is_grid:
+            from common.envs.targets import get_target_set
+
+            get_target_set(c.target_set)  # raises with the allowed names
+        _choice("agent", c.agent, AGENTS)
+        _choice("preset", c.preset, PRESETS)
+        _choice("network", c.network, NETWORKS)
+        _choice("device", c.device, ("auto", "cpu", "cuda"))
+        if c.reward is None:
+            c.reward = "sparse"
+        _choice("reward", c.reward, REWARD_MODES)
+        if c.is_grid and c.reward != "sparse":
+            raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
+        fast = c.preset == "fast"
+        if c.n_step is None:
+            c.n_step = 3 if fast else 1
+        if c.double_dqn is None:
+            c.double_dqn = fast
+        if c.pool is None:
+            c.pool = 1 if c.is_grid else 4
+        if c.epoch_steps is None:
+            c.epoch_steps = (1000 if c.grid_size <= 5 else 3000) if c.is_grid else 10_000
+        if c.test_steps is None:
+            c.test_steps = 100 if c.is_grid else 1000
+        if c.total_steps is None:
+            c.total_steps = 100 * c.epoch_steps  # the paper's 100 epochs
+        if c.replay_capacity is None:
+            c.replay_capacity = max(c.anneal_steps, 10 * c.batch_size, c.min_replay)
+        if c.rate_error_buffer is None:
+            c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
+        for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
+                     "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
+                     "send_every", "publish_every", "checkpoint_every", "pool"):
+            if getattr(c, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
+        if not c.hidden or any(h < 1 for h in c.hidden):
+            raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
+        for name in ("lr", "samples_per_insert", "grad_clip", "rate_error_buffer"):
+            if getattr(c, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
+        if not 0 <= c.gamma <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {c.gamma}")
+        for name in ("epsilon_start", "epsilon_end", "epsilon_anneal_fraction", "eval_epsilon"):
+            if not 0 <= getattr(c, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
+        if c.min_replay > c.replay_capacity:
+            raise ValueError(
+                f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
+            )
+        if not c.is_grid and c.image_size % c.pool:
+            raise ValueError(f"image_size {c.image_size} is not a multiple of pool {c.pool}")
+        return c
+
+    # -- (de)serialisation ---------------------------------------------------------------------
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        data = json.loads(text)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config fields {unknown}")
+        if "hidden" in data:
+            data["hidden"] = tuple(data["hidden"])
+        return cls(**data)
+
+
+def _choice(name: str, value: str, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
+
+
+def _field_help() -> dict[str, str]:
+    """Field descriptions, parsed from the class docstring (one source of truth)."""
+    helps, current = {}, None
+    for line in (TrainConfig.__doc__ or "").splitlines():
+        match = re.match(r"    (\w+(?:, \w+)*): (.*)", line)
+        if match:
+            current = match.group(1).split(", ")
+            for name in current:
+                helps[name] = match.group(2)
+        elif current and line.startswith("        "):
+            for name in current:
+                helps[name] += " " + line.strip()
+    return helps
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def _parse_hidden(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected sizes like 64,64, got {text!r}") from None
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one flag per ``TrainConfig`` field (``--total-steps`` for ``total_steps``)."""
+    helps = _field_help()
+    group = parser.add_argument_group("run configuration (shared by every service)")
+    group.add_argument("--config-json", help="a whole TrainConfig as JSON (flags override it)")
+    for field in dataclasses.fields(TrainConfig):
+        kind = {"bool": _parse_bool, "int": int, "float": float, "str": str}
+        type_name = str(field.type).split(" |")[0]
+        parse = _parse_hidden if field.name == "hidden" else kind.get(type_name, str)
+        default = field.default
+        group.add_argument(
+            "--" + field.name.replace("_", "-"),
+            type=parse,
+            default=None,
+            dest=field.name,
+            metavar=field.name.upper() if parse is not _parse_bool else "BOOL",
+            help=f"{helps.get(field.name, '')} (default: {default if default is not None else 'derived'})",
+        )
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The resolved config from parsed flags; a bad value exits with a message naming it."""
+    try:
+        base = TrainConfig.from_json(args.config_json) if args.config_json else TrainConfig()
+        overrides = {
+            f.name: getattr(args, f.name)
+            for f in dataclasses.fields(TrainConfig)
+            if getattr(args, f.name, None) is not None
+        }
+        return dataclasses.replace(base, **overrides).resolve()
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from None

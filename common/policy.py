@@ -1,0 +1,59 @@
+"""Acting with the learner's latest weights: what actors and the evaluator share.
+
+``Policy`` holds a local copy of the Q network, follows the ``weights`` broadcast (keeping
+only the newest message: a slow actor skips versions rather than queueing them), and acts
+epsilon-greedily. Weights that do not fit (another architecture, a bad checksum) are dropped
+and counted, and the policy keeps the weights it had.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from common.bus import Bus
+from common.networks import greedy_q, load_weights, network_for_env
+
+log = logging.getLogger(__name__)
+
+
+class Policy:
+    def __init__(self, config, env, bus: Bus):
+        self.net = network_for_env(config, env).eval()
+        self.n_actions = env.action_space.n
+        self.bus = bus
+        self.version = 0
+        self.updates = 0
+        self.load_latency: float | None = None
+        self.inbox = bus.subscribe(bus.keys.weights, "weights", latest_only=True)
+
+    def _load(self, message: dict) -> bool:
+        if message["version"] <= self.version:
+            return False
+        try:
+            load_weights(self.net, message)
+        except ValueError as error:
+            self.bus.dropped["bad_weights"] += 1
+            log.warning("ignored weights version %d: %s", message["version"], error)
+            return False
+        self.version, self.updates = message["version"], message["updates"]
+        self.load_latency = time.time() - message["sent_at"]
+        return True
+
+    def fetch_latest(self, timeout: float = 1.0) -> bool:
+        """Ask the learner for its current weights (for a late joiner)."""
+        message = self.bus.ask(self.bus.keys.weights_latest, "weights", timeout=timeout)
+        return message is not None and self._load(message)
+
+    def refresh(self) -> bool:
+        """Load the newest broadcast weights, if any arrived; True when they changed."""
+        message = self.inbox.latest()
+        return message is not None and self._load(message)
+
+    def act(self, obs: np.ndarray, goal: np.ndarray, epsilon: float, rng: np.random.Generator):
+        """(action, Q-values): random with probability epsilon, else greedy (ties: lowest)."""
+        q = greedy_q(self.net, obs, goal)
+        if rng.random() < epsilon:
+            return int(rng.integers(self.n_actions)), q
+        return int(np.argmax(q)), q

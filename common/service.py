@@ -1,0 +1,83 @@
+"""What every service process shares: flags for the bus, signals, logging, liveliness.
+
+A service is a class with ``run(stop)`` where ``stop`` is a ``threading.Event`` set by
+SIGINT/SIGTERM or by a ``control`` stop message. ``main()`` of each service parses the shared
+flags, opens the bus, declares the liveliness token, runs, and always closes the bus.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+
+from common.bus import Bus, endpoints
+from common.config import add_config_arguments, config_from_args
+
+
+def base_parser(description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=description)
+    net = parser.add_argument_group("bus")
+    net.add_argument("--connect", default=None,
+                     help="Zenoh endpoint(s) of the hub, comma-separated (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
+    net.add_argument("--listen", default=None, help="also listen on these endpoints (comma-separated)")
+    net.add_argument("--run", default=None, help="run name: the bus namespace (default: the run directory's name)")
+    net.add_argument("--run-dir", default=None, help="directory for this service's files (checkpoints, logs)")
+    add_config_arguments(parser)
+    return parser
+
+
+def setup(args, role: str):
+    """Config, run name and run dir from the flags; logging to stderr."""
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {role} %(levelname)s %(message)s")
+    config = config_from_args(args)
+    run_dir = args.run_dir or os.path.join("runs", args.run or "default")
+    run = args.run or os.path.basename(os.path.abspath(run_dir))
+    os.makedirs(run_dir, exist_ok=True)
+    return config, run, run_dir
+
+
+def open_bus(args, run: str) -> Bus:
+    try:
+        connect = endpoints(args.connect)
+        listen = [e for e in (args.listen or "").split(",") if e]
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from None
+    return Bus(run, connect=connect, listen=listen)
+
+
+PARENT_ENV = "TGS_PARENT_PID"
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT/SIGTERM, or when the launcher that started us is gone."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    parent = os.environ.get(PARENT_ENV)
+    if parent:
+        def watch_parent():
+            while not stop.wait(1.0):
+                if os.getppid() != int(parent):  # orphaned: the launcher died without stopping us
+                    stop.set()
+
+        threading.Thread(target=watch_parent, daemon=True).start()
+    return stop
+
+
+def watch_control(bus: Bus, stop: threading.Event):
+    """An inbox of control messages; call ``check()`` in the loop to honour ``stop``."""
+    inbox = bus.subscribe(bus.keys.control, "control")
+
+    def check() -> bool:
+        for _, message in inbox.poll():
+            if message["command"] == "stop":
+                stop.set()
+        return stop.is_set()
+
+    return check

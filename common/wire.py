@@ -1,0 +1,174 @@
+"""The wire protocol: every message that crosses the bus, and its codec.
+
+A message is a msgpack map ``{"v": SCHEMA_VERSION, "kind": KIND, ...fields}``. Arrays travel
+as ``{"nd": [dtype, shape, raw bytes]}``; nothing is ever pickled. ``decode`` checks the
+size, the version, the kind and every field's type (arrays: dtype, rank, byte length), and
+raises ``WireError`` with a reason on anything else. Receivers drop such a message, count the
+reason, and go on.
+
+Kinds and their fields (``A[dtype, rank]`` is an array):
+
+transitions  actor -> replay. One chunk of an episode's n-step transitions. Frames (the
+             observations) travel once: ``frames`` are the episode's frames numbered from
+             ``frame_start``; ``obs_index``/``next_index`` point at episode frame numbers.
+             The goal image travels once per episode, in chunk 0.
+             actor str, episode int, chunk int, frame_start int, frames A[u1,3],
+             goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
+             rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool
+sample_request learner -> replay (query payload). batch_size int
+batch        replay -> learner (reply). obs A[u1,3], next_obs A[u1,3], goals A[u1,3] (distinct
+             goals of the batch), goal_index A[i8,1], actions A[u1,1], rewards A[f4,1],
+             discounts A[f4,1]
+refused      replay -> learner (reply). reason str ("min_size" | "rate_limited"), size int
+flow         replay -> actors. The rate limiter's insert allowance: inserts int (total so far),
+             credit int (more inserts allowed now), actors int (actors seen recently)
+weights      learner -> actors, evaluator. version int, updates int, arch str, checksum str
+             (sha256 of the tensors' bytes in name order), sent_at float (publisher's clock,
+             for latency measurements), tensors map name -> A[f4,any]
+episode      actors, evaluator -> anyone. An episode's result: role str, actor str, episode
+             int, fields map (return, length, success, OR, reason, target, epsilon, ...)
+episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
+             fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], actions A[u1,1],
+             rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
+stats        any service -> status/launcher. role str, id str, fields map
+evaluation   evaluator -> anyone. fields map (epoch, env_steps, SR, OR, ...)
+control      launcher -> every service. command str ("stop")
+"""
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+_DTYPES = {"u1": np.uint8, "i4": np.int32, "i8": np.int64, "f4": np.float32}
+
+
+class WireError(ValueError):
+    """A message that cannot be accepted; ``reason`` is a short counter key."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class Array:
+    """Schema of an array field: dtype code and rank (None = any rank)."""
+
+    def __init__(self, dtype: str, rank: int | None, optional: bool = False):
+        self.dtype, self.rank, self.optional = dtype, rank, optional
+
+
+A = Array
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "transitions": {
+        "actor": str, "episode": int, "chunk": int, "frame_start": int,
+        "frames": A("u1", 3), "goal": A("u1", 2, optional=True),
+        "obs_index": A("i4", 1), "next_index": A("i4", 1), "actions": A("u1", 1),
+        "rewards": A("f4", 1), "discounts": A("f4", 1), "last": bool,
+    },
+    "sample_request": {"batch_size": int},
+    "batch": {
+        "obs": A("u1", 3), "next_obs": A("u1", 3), "goals": A("u1", 3), "goal_index": A("i8", 1),
+        "actions": A("u1", 1), "rewards": A("f4", 1), "discounts": A("f4", 1),
+    },
+    "refused": {"reason": str, "size": int},
+    "flow": {"inserts": int, "credit": int, "actors": int},
+    "weights": {"version": int, "updates": int, "arch": str, "checksum": str, "sent_at": float, "tensors": dict},
+    "episode": {"role": str, "actor": str, "episode": int, "fields": dict},
+    "episode_log": {
+        "role": str, "actor": str, "episode": int, "fields": dict, "frames": A("u1", 3), "goal": A("u1", 2),
+        "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
+    },
+    "stats": {"role": str, "id": str, "fields": dict},
+    "evaluation": {"fields": dict},
+    "control": {"command": str},
+}
+
+
+def _pack_array(array: np.ndarray) -> dict:
+    array = np.ascontiguousarray(array)
+    code = next((k for k, v in _DTYPES.items() if np.dtype(v) == array.dtype), None)
+    if code is None:
+        raise TypeError(f"dtype {array.dtype} cannot cross the bus; allowed: {list(_DTYPES)}")
+    return {"nd": [code, list(array.shape), memoryview(array).cast("B")]}
+
+
+def _default(value):
+    if isinstance(value, np.ndarray):
+        return _pack_array(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot encode {type(value).__name__} on the bus")
+
+
+def encode(kind: str, **fields) -> bytes:
+    """Encode a message of ``kind``; the fields are checked against its schema first."""
+    if kind not in SCHEMAS:
+        raise ValueError(f"unknown message kind {kind!r}; allowed: {sorted(SCHEMAS)}")
+    missing = set(SCHEMAS[kind]) - set(fields)
+    if missing:
+        raise ValueError(f"{kind} message lacks fields {sorted(missing)}")
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **fields}, default=_default, use_bin_type=True)
+
+
+def _unpack_array(value: Any, name: str, schema: Array | None) -> np.ndarray:
+    if not (isinstance(value, dict) and list(value) == ["nd"] and isinstance(value["nd"], list) and len(value["nd"]) == 3):
+        raise WireError("bad_field", f"{name} is not an array")
+    code, shape, data = value["nd"]
+    if code not in _DTYPES or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise WireError("bad_field", f"{name} has a bad dtype or shape")
+    if not isinstance(data, bytes):
+        raise WireError("bad_field", f"{name} data is not bytes")
+    dtype = np.dtype(_DTYPES[code])
+    if schema is not None and (code != schema.dtype or (schema.rank is not None and len(shape) != schema.rank)):
+        raise WireError("bad_field", f"{name} is {code} rank {len(shape)}, expected {schema.dtype} rank {schema.rank}")
+    if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+        raise WireError("bad_field", f"{name}: {len(data)} bytes do not fill shape {shape}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Decode and validate a message; raise ``WireError`` on anything unexpected."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise WireError("oversized", f"{len(payload)} bytes > {MAX_MESSAGE_BYTES}")
+    try:
+        message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as error:  # msgpack raises several types for garbage and truncation
+        raise WireError("garbage", type(error).__name__) from None
+    if not isinstance(message, dict):
+        raise WireError("garbage", "not a map")
+    if message.get("v") != SCHEMA_VERSION:
+        raise WireError("wrong_version", f"schema {message.get('v')!r}, expected {SCHEMA_VERSION}")
+    kind = message.get("kind")
+    if kind not in SCHEMAS:
+        raise WireError("unknown_kind", repr(kind))
+    if expect is not None and kind not in ((expect,) if isinstance(expect, str) else expect):
+        raise WireError("unexpected_kind", f"{kind}, expected {expect}")
+    for name, schema in SCHEMAS[kind].items():
+        if name not in message:
+            raise WireError("missing_field", name)
+        value = message[name]
+        if isinstance(schema, Array):
+            if value is None and schema.optional:
+                continue
+            message[name] = _unpack_array(value, name, schema)
+        elif schema is int:
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise WireError("bad_field", f"{name} is not an integer")
+        elif not isinstance(value, schema):
+            raise WireError("bad_field", f"{name} is not {schema.__name__}")
+    if kind == "weights":
+        message["tensors"] = {k: _unpack_array(v, f"tensors.{k}", Array("f4", None)) for k, v in message["tensors"].items()}
+    return message
+
+
+def checksum(tensors: dict[str, np.ndarray]) -> str:
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(tensors[name]).tobytes())
+    return digest.hexdigest()[:16]

@@ -1,0 +1,173 @@
+"""The evaluator: test epochs with the current weights, and the run's best agent.
+
+A training epoch is ``epoch_steps`` environment steps counted over all actors (the replay
+server's insert count). At every epoch boundary, and at ``total_steps``, the evaluator runs a
+test epoch: ``test_steps`` environment steps with the newest weights at ``eval_epsilon``
+(0.05 by default, as DQN was tested; 0 is greedy). Only finished episodes count, as in the
+paper. It reports SR (success rate: exact reproduction, or the grid world's shortest path),
+OR (mean final overlap ratio, stacking only), the mean return and SR per target; appends the
+result to ``<run-dir>/evaluations.jsonl`` and publishes it on ``evaluation``.
+
+The best epoch (highest SR, then OR) keeps its weights in ``<run-dir>/best.pt``: the paper
+reports its best agent. If training outruns evaluation, boundaries that passed during a test
+epoch are skipped (and logged); the next test epoch is for the newest boundary. After the
+final test epoch the evaluator publishes a control stop: the run is over.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import time
+
+import numpy as np
+
+from common import checkpoint
+from common.bus import Bus
+from common.config import TrainConfig
+from common.episode_buffer import EpisodeBuffer
+from common.policy import Policy
+
+log = logging.getLogger(__name__)
+
+
+class Evaluator:
+    def __init__(self, config: TrainConfig, bus: Bus, run_dir: str, log_episodes: bool = True):
+        self.config, self.bus, self.run_dir = config, bus, run_dir
+        self.env = config.make_env()
+        self.policy = Policy(config, self.env, bus)
+        self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
+        self.rng = np.random.default_rng(config.seed + 999)
+        self.episode_log = EpisodeBuffer() if log_episodes else None
+        self.results_path = os.path.join(run_dir, "evaluations.jsonl")
+        self.best: dict | None = None
+        self.last: dict | None = None
+        self.done_epochs: set[int] = set()
+        self.episode_counter = 0
+        self._resume()
+
+    def _resume(self) -> None:
+        """Pick up this evaluator's own results after a restart."""
+        if not os.path.exists(self.results_path):
+            return
+        with open(self.results_path) as f:
+            for line in f:
+                try:
+                    result = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut short by a crash
+                self.done_epochs.add(result["epoch"])
+                if self._better(result):
+                    self.best = result
+
+    def _better(self, result: dict) -> bool:
+        key = lambda r: (r["SR"], r["OR"] if r["OR"] is not None else 0.0)  # noqa: E731
+        return self.best is None or key(result) > key(self.best)
+
+    def boundary(self, env_steps: int) -> int:
+        """The newest epoch boundary reached (the final one is at total_steps)."""
+        c = self.config
+        last_epoch = -(-c.total_steps // c.epoch_steps)
+        if env_steps >= c.total_steps:
+            return last_epoch
+        return env_steps // c.epoch_steps
+
+    def test_epoch(self, epoch: int, env_steps: int) -> dict:
+        if not self.policy.fetch_latest():  # ask: a broadcast may have gone by unseen
+            self.policy.refresh()
+        c, env = self.config, self.env
+        finished = []
+        obs, info = env.reset(seed=int(self.rng.integers(2**31)))
+        self._begin(obs, info)
+        ret, length = 0.0, 0
+        for _ in range(c.test_steps):
+            action, q = self.policy.act(obs["observation"], obs["desired_goal"], c.eval_epsilon, self.rng)
+            obs, reward, terminated, truncated, info = env.step(action)
+            if self.episode_log is not None:
+                self.episode_log.step(obs["observation"], action, reward, q)
+            ret += reward
+            length += 1
+            if terminated or truncated:
+                episode = {"return": ret, "length": length, "success": bool(info["success"]), "OR": info.get("OR"),
+                           "reason": info["reason"], "target": str(info.get("target", "")),
+                           "epsilon": c.eval_epsilon, "weight_version": self.policy.version, "epoch": epoch}
+                finished.append(episode)
+                self._end(episode)
+                obs, info = env.reset()
+                self._begin(obs, info)
+                ret, length = 0.0, 0
+        n = len(finished)
+        per_target = collections.defaultdict(list)
+        for e in finished:
+            per_target[e["target"]].append(e["success"])
+        ors = [e["OR"] for e in finished if e["OR"] is not None]
+        return {
+            "epoch": epoch, "env_steps": env_steps, "weight_version": self.policy.version,
+            "learner_updates": self.policy.updates, "episodes": n,
+            "SR": sum(e["success"] for e in finished) / n if n else 0.0,
+            "OR": (sum(ors) / len(ors) if ors else 0.0) if not c.is_grid else None,
+            "mean_return": sum(e["return"] for e in finished) / n if n else 0.0,
+            "mean_length": sum(e["length"] for e in finished) / n if n else 0.0,
+            "reasons": dict(collections.Counter(e["reason"] for e in finished)),
+            "SR_by_target": {t: sum(v) / len(v) for t, v in sorted(per_target.items())},
+            "time": time.time(),
+        }
+
+    def _begin(self, obs, info) -> None:
+        if self.episode_log is not None:
+            self.episode_log.begin(obs["observation"], obs["desired_goal"])
+
+    def _end(self, episode: dict) -> None:
+        ident = dict(role="evaluator", actor="evaluator", episode=self.episode_counter, fields=episode)
+        self.bus.send(f"{self.bus.keys.episodes}/evaluator/0", "episode", **ident)
+        if self.episode_log is not None:
+            self.bus.send(f"{self.bus.keys.episode_logs}/evaluator/0", "episode_log", **ident,
+                          **self.episode_log.message_fields())
+        self.episode_counter += 1
+
+    def record(self, result: dict) -> None:
+        with open(self.results_path, "a") as f:
+            f.write(json.dumps(result) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.last = result
+        if self._better(result):
+            self.best = result
+            state = {"online": {k: v.clone() for k, v in self.policy.net.state_dict().items()},
+                     "arch": self.policy.net.arch, "config": self.config.to_json(),
+                     "epoch": result["epoch"], "SR": result["SR"], "OR": result["OR"] or 0.0,
+                     "version": result["weight_version"]}
+            checkpoint.save_atomic(os.path.join(self.run_dir, "best.pt"), state)
+        result = dict(result, best_epoch=self.best["epoch"], best_SR=self.best["SR"], best_OR=self.best["OR"])
+        self.bus.send(self.bus.keys.evaluation, "evaluation", fields=result)
+        log.info("epoch %d at %d steps: SR %.3f OR %s (%d episodes, weights v%d)", result["epoch"], result["env_steps"],
+                 result["SR"], None if result["OR"] is None else round(result["OR"], 3), result["episodes"],
+                 result["weight_version"])
+
+    def run(self, stop, check_control=lambda: False) -> None:
+        final = -(-self.config.total_steps // self.config.epoch_steps)
+        last_stats = 0.0
+        while not stop.is_set() and not check_control():
+            flow = self.flow_inbox.latest()
+            if flow is not None:
+                steps = flow["inserts"]
+                epoch = self.boundary(steps)
+                if epoch >= 1 and epoch not in self.done_epochs:
+                    skipped = [e for e in range(max(self.done_epochs, default=0) + 1, epoch)]
+                    if skipped:
+                        log.warning("skipped test epochs %s: training outran evaluation", skipped)
+                    self.record(self.test_epoch(epoch, steps))
+                    self.done_epochs.add(epoch)
+                    if epoch >= final:
+                        self.bus.send(self.bus.keys.control, "control", command="stop")
+                        break
+            if time.monotonic() - last_stats > 1.0:
+                self.bus.send(self.bus.keys.stats_of("evaluator", "0"), "stats", role="evaluator", id="0",
+                              fields={"epochs": len(self.done_epochs), "best": self.best, "last": self.last,
+                                      "weight_version": self.policy.version,
+                                      "dropped": dict(self.bus.dropped)})
+                last_stats = time.monotonic()
+            time.sleep(0.02)
+        self.env.close()
+

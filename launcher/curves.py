@@ -1,0 +1,74 @@
+"""The run-level Rerun recording: training curves against environment steps.
+
+One recording (id ``<run>-training``) saved to ``<run-dir>/training.rrd`` and, with
+``--rerun-connect URL``, streamed live to a Rerun viewer. Timeline ``env_steps``. Curves:
+test-epoch SR and OR (and the best so far), learner loss and mean Q, actors' epsilon, replay
+size, weight version, training-episode success. A blueprint lays them out as a grid of plots.
+"""
+from __future__ import annotations
+
+import os
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+PLOTS = (
+    ("eval", "Test epochs: SR and OR"),
+    ("train", "Training episodes: success (moving mean)"),
+    ("learner/loss", "Learner loss"),
+    ("learner/q_mean", "Mean Q"),
+    ("actors/epsilon", "Epsilon"),
+    ("replay/size", "Replay size"),
+    ("learner/version", "Weight version"),
+    ("rates", "Replay inserts/s and samples/s"),
+)
+
+
+class TrainingCurves:
+    def __init__(self, run_dir: str, run: str, connect_url: str | None = None):
+        self.path = os.path.join(run_dir, "training.rrd")
+        self.rec = rr.RecordingStream("target-stacking", recording_id=f"{run}-training")
+        sinks = [rr.FileSink(self.path)]
+        if connect_url:
+            sinks.append(rr.GrpcSink(connect_url))
+        self.rec.set_sinks(*sinks)
+        self.rec.send_blueprint(rrb.Blueprint(rrb.Grid(*[rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS])))
+        self.steps = 0
+        self._successes: list[float] = []
+
+    def _at(self, env_steps: int) -> None:
+        self.steps = max(self.steps, int(env_steps))
+        self.rec.set_time("env_steps", sequence=self.steps)
+
+    def _scalar(self, path: str, value) -> None:
+        if value is not None:
+            self.rec.log(path, rr.Scalars(float(value)))
+
+    def stats(self, role: str, ident: str, fields: dict, env_steps: int) -> None:
+        self._at(env_steps)
+        if role == "learner":
+            self._scalar("learner/loss", fields.get("loss"))
+            self._scalar("learner/q_mean", fields.get("q_mean"))
+            self._scalar("learner/version", fields.get("version"))
+        elif role == "replay":
+            self._scalar("replay/size", fields.get("size"))
+            self._scalar("rates/inserts_per_s", fields.get("insert_rate"))
+            self._scalar("rates/samples_per_s", fields.get("sample_rate"))
+        elif role == "actor":
+            self._scalar(f"actors/epsilon/{ident}", fields.get("epsilon"))
+
+    def evaluation(self, fields: dict) -> None:
+        self._at(fields["env_steps"])
+        self._scalar("eval/SR", fields["SR"])
+        self._scalar("eval/OR", fields.get("OR"))
+        self._scalar("eval/best_SR", fields.get("best_SR"))
+
+    def episode(self, fields: dict) -> None:
+        self._successes.append(float(fields["success"]))
+        if len(self._successes) % 20 == 0:
+            self._at(fields.get("global_step", self.steps))
+            self._scalar("train/success", sum(self._successes[-100:]) / len(self._successes[-100:]))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()

@@ -1,0 +1,107 @@
+"""Watching a run from the bus: progress bar, latest stats, training curves.
+
+``Monitor`` subscribes to every service's ``stats``, to ``evaluation`` and to the actors'
+``episodes``; the launcher polls it to draw its progress bar and to write the run-level
+training curves (``common.curves``). ``python -m launcher.monitor`` runs it on its own, which
+is how a Docker deployment gets the same progress view and curves.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import time
+
+from common.bus import Bus
+
+
+class Monitor:
+    def __init__(self, bus: Bus, total_steps: int, curves=None):
+        self.bus, self.total_steps, self.curves = bus, total_steps, curves
+        self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=1024)
+        self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation")
+        self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096)
+        self.stats: dict[str, dict] = {}
+        self.evaluations: list[dict] = []
+        self.recent = collections.deque(maxlen=100)  # recent training episodes
+        self.training_episodes = 0
+
+    def poll(self) -> None:
+        for _, m in self.stats_inbox.poll():
+            self.stats[f"{m['role']}/{m['id']}"] = m["fields"]
+            if self.curves is not None:
+                self.curves.stats(m["role"], m["id"], m["fields"], self.env_steps)
+        for _, m in self.eval_inbox.poll():
+            self.evaluations.append(m["fields"])
+            if self.curves is not None:
+                self.curves.evaluation(m["fields"])
+        for _, m in self.episode_inbox.poll():
+            self.recent.append(m["fields"])
+            self.training_episodes += 1
+            if self.curves is not None:
+                self.curves.episode(m["fields"])
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.stats.get("replay/0", {}).get("inserts", 0))
+
+    def postfix(self) -> dict:
+        learner = self.stats.get("learner/0", {})
+        replay = self.stats.get("replay/0", {})
+        last = self.evaluations[-1] if self.evaluations else None
+        recent = list(self.recent)
+        eps = [a.get("epsilon") for k, a in self.stats.items() if k.startswith("actor/")]
+        out = {
+            "upd": learner.get("updates", 0),
+            "w": learner.get("version", 0),
+            "buf": replay.get("size", 0),
+            "eps": round(min(eps), 2) if eps else None,
+            "train_SR": round(sum(e["success"] for e in recent) / len(recent), 2) if recent else None,
+        }
+        if last:
+            out["SR"] = round(last["SR"], 2)
+            if last.get("OR") is not None:
+                out["OR"] = round(last["OR"], 2)
+        return out
+
+
+def main(argv=None) -> None:
+    import argparse
+
+    from tqdm import tqdm
+
+    from common.bus import endpoints
+
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--connect", default=None, help="hub endpoint(s)")
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--total-steps", type=int, default=0, help="for the progress bar")
+    parser.add_argument("--run-dir", default=None, help="write training curves (training.rrd) here")
+    parser.add_argument("--rerun-connect", default=None, help="also stream curves to a Rerun viewer at this URL")
+    args = parser.parse_args(argv)
+    bus = Bus(args.run, connect=endpoints(args.connect))
+    curves = None
+    if args.run_dir:
+        from launcher.curves import TrainingCurves
+
+        curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
+    monitor = Monitor(bus, args.total_steps, curves)
+    bar = tqdm(total=args.total_steps or None, unit="step", dynamic_ncols=True)
+    try:
+        while True:
+            monitor.poll()
+            bar.n = monitor.env_steps
+            bar.set_postfix(monitor.postfix(), refresh=True)
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bar.close()
+        if curves is not None:
+            curves.close()
+        bus.close()
+        if monitor.evaluations:
+            print(json.dumps(monitor.evaluations[-1], indent=1))
+
+
+if __name__ == "__main__":
+    main()

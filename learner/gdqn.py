@@ -1,0 +1,85 @@
+"""The GDQN (and DQN) update, top to bottom in one place.
+
+Q(s, g, a; θ) is trained on replayed n-step transitions (s, g, a, R, γ_n, s') where the actors'
+adder has already summed R = Σ_{i<k} γ^i r_{t+i} and set γ_n = γ^k, or 0 when the episode
+terminated within the k steps (a truncated episode still bootstraps). The loss is the paper's
+
+    L = E[(R + γ_n max_a' Q(s', g, a'; θ⁻) - Q(s, g, a; θ))²]
+
+with the Huber loss in place of the square (as DQN does) and, with ``double_dqn``, the
+bootstrap action chosen by the online network and valued by the target network. The target
+network θ⁻ is a copy of θ taken every ``target_update_every`` updates. DQN is the same with
+the goal input removed (the network ignores it).
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from common.networks import QNetwork
+
+
+def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
+    """A decoded ``batch`` message as tensors; goals expanded from their index."""
+    goals = batch["goals"][batch["goal_index"]]
+    as_tensor = lambda a: torch.from_numpy(np.array(a)).to(device)  # noqa: E731  (a copy: wire arrays are read-only)
+    return {
+        "obs": as_tensor(batch["obs"]),
+        "next_obs": as_tensor(batch["next_obs"]),
+        "goal": as_tensor(goals),
+        "action": as_tensor(batch["actions"].astype(np.int64)),
+        "reward": as_tensor(batch["rewards"]),
+        "discount": as_tensor(batch["discounts"]),
+    }
+
+
+class GDQNLearner:
+    def __init__(self, online: QNetwork, config, device: torch.device):
+        self.config, self.device = config, device
+        self.online = online.to(device)
+        self.target = copy.deepcopy(self.online).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        self.updates = 0
+
+    def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        q = self.online(b["obs"], b["goal"]).gather(1, b["action"].unsqueeze(1)).squeeze(1)
+        with torch.no_grad():
+            next_target = self.target(b["next_obs"], b["goal"])
+            if self.config.double_dqn:
+                best = self.online(b["next_obs"], b["goal"]).argmax(1, keepdim=True)
+                next_value = next_target.gather(1, best).squeeze(1)
+            else:
+                next_value = next_target.max(1).values
+            y = b["reward"] + b["discount"] * next_value
+        return F.smooth_l1_loss(q, y), q
+
+    def update(self, batch: dict) -> dict[str, float]:
+        """One gradient step on a decoded batch; returns metrics."""
+        b = batch_to_tensors(batch, self.device)
+        loss, q = self.loss(b)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.config.target_update_every == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": float(grad_norm)}
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+        }
+
+    def load_state(self, state: dict) -> None:
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])

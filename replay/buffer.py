@@ -1,0 +1,139 @@
+"""Uniform experience replay of n-step transitions, with each frame stored once.
+
+What is stored. Actors send their episodes in chunks (see ``common.wire``, kind
+``transitions``). Every observation ("frame") and the episode's goal image goes once into a
+ring of frames; a transition is a row of indices into it (obs, next obs, goal) plus action,
+n-step reward and discount. A k-step episode thus costs k + 2 frames, not 3k images.
+
+Capacity. At most ``capacity`` transitions are kept; inserting more evicts the oldest (a
+FIFO ring). The frame ring holds ``frame_capacity`` frames (default 1.5 x capacity); a
+transition whose frames have been overwritten is evicted too, so with very short episodes
+(more than one frame in three being a goal or first frame) fewer than ``capacity``
+transitions stay. Memory is bounded by ``frame_capacity`` images plus the index rows.
+
+Sampling is uniform over the stored transitions, with replacement. A batch carries each
+distinct goal once plus an index per transition ("goals by reference").
+
+Malformed input (a chunk of an unknown episode, a frame gap, indices out of range,
+mismatched lengths or image sizes) raises ``ValueError``; nothing is inserted from it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, frame_capacity: int | None = None):
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self.frame_capacity = frame_capacity or capacity + capacity // 2 + 1024
+        if self.frame_capacity < 4:
+            raise ValueError(f"frame_capacity must be >= 4, got {self.frame_capacity}")
+        self.frames: np.ndarray | None = None  # allocated on the first frame (its shape)
+        self.frames_written = 0  # global frame id of the next frame
+        c = capacity
+        self._obs = np.zeros(c, np.int64)
+        self._next = np.zeros(c, np.int64)
+        self._goal = np.zeros(c, np.int64)
+        self._action = np.zeros(c, np.uint8)
+        self._reward = np.zeros(c, np.float32)
+        self._discount = np.zeros(c, np.float32)
+        self.head = 0  # transitions ever inserted (global id of the next one)
+        self.tail = 0  # global id of the oldest stored transition
+        self._episodes: dict[str, tuple[int, list[int]]] = {}  # actor -> (episode, frame ids)
+        self.episodes_completed = 0
+
+    def __len__(self) -> int:
+        return self.head - self.tail
+
+    @property
+    def nbytes(self) -> int:
+        rows = sum(a.nbytes for a in (self._obs, self._next, self._goal, self._action, self._reward, self._discount))
+        return rows + (self.frames.nbytes if self.frames is not None else 0)
+
+    def _add_frame(self, image: np.ndarray) -> int:
+        if self.frames is None:
+            self.frames = np.empty((self.frame_capacity,) + image.shape, np.uint8)
+        elif image.shape != self.frames.shape[1:]:
+            raise ValueError(f"image shape {image.shape} differs from the buffer's {self.frames.shape[1:]}")
+        frame_id = self.frames_written
+        self.frames[frame_id % self.frame_capacity] = image
+        self.frames_written += 1
+        return frame_id
+
+    def insert_chunk(self, chunk: dict) -> int:
+        """Insert one decoded ``transitions`` message; return how many transitions went in."""
+        actor, episode = chunk["actor"], chunk["episode"]
+        n = len(chunk["actions"])
+        for name in ("obs_index", "next_index", "rewards", "discounts"):
+            if len(chunk[name]) != n:
+                raise ValueError(f"{name} has {len(chunk[name])} entries, actions {n}")
+        frames = chunk["frames"]
+        if self.frames is not None and frames.shape[1:] != self.frames.shape[1:] and len(frames):
+            raise ValueError(f"frames of shape {frames.shape[1:]}, the buffer holds {self.frames.shape[1:]}")
+        current = self._episodes.get(actor)
+        if chunk["chunk"] == 0:
+            if chunk["goal"] is None:
+                raise ValueError("the first chunk of an episode must carry its goal")
+            if len(frames) and chunk["goal"].shape != frames.shape[1:]:
+                raise ValueError(f"goal of shape {chunk['goal'].shape}, frames {frames.shape[1:]}")
+            local: list[int] = []  # global ids: the goal, then the episode's frames
+        elif current is None or current[0] != episode:
+            raise ValueError(f"chunk {chunk['chunk']} of episode {episode} of {actor} whose start was not seen")
+        else:
+            local = current[1]
+        seen = max(len(local) - 1, 0)
+        if chunk["frame_start"] != seen:
+            raise ValueError(f"frame gap: the chunk starts at frame {chunk['frame_start']}, {seen} frames seen")
+        known = seen + len(frames)
+        if n and (min(chunk["obs_index"].min(), chunk["next_index"].min()) < 0
+                  or max(chunk["obs_index"].max(), chunk["next_index"].max()) >= known):
+            raise ValueError("a transition points at a frame outside its episode")
+        if chunk["chunk"] == 0:
+            local.append(self._add_frame(chunk["goal"]))
+        for image in frames:
+            local.append(self._add_frame(image))
+        goal_id = local[0]
+        ids = np.asarray(local[1:], dtype=np.int64)
+        slots = (self.head + np.arange(n)) % self.capacity
+        self._obs[slots] = ids[chunk["obs_index"]]
+        self._next[slots] = ids[chunk["next_index"]]
+        self._goal[slots] = goal_id
+        self._action[slots] = chunk["actions"]
+        self._reward[slots] = chunk["rewards"]
+        self._discount[slots] = chunk["discounts"]
+        self.head += n
+        if chunk["last"]:
+            self._episodes.pop(actor, None)
+            self.episodes_completed += 1
+        else:
+            self._episodes[actor] = (episode, local)
+        self._evict()
+        return n
+
+    def _evict(self) -> None:
+        self.tail = max(self.tail, self.head - self.capacity)
+        oldest_frame = self.frames_written - self.frame_capacity
+        # The goal is an episode's oldest frame: once it is overwritten, so may be the rest.
+        while self.tail < self.head and self._goal[self.tail % self.capacity] < oldest_frame:
+            self.tail += 1
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A uniform batch (with replacement). Raises ValueError when empty."""
+        if len(self) == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        slots = (self.tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
+        f = self.frame_capacity
+        goal_ids, goal_index = np.unique(self._goal[slots], return_inverse=True)
+        return {
+            "obs": self.frames[self._obs[slots] % f],
+            "next_obs": self.frames[self._next[slots] % f],
+            "goals": self.frames[goal_ids % f],
+            "goal_index": goal_index.astype(np.int64),
+            "actions": self._action[slots],
+            "rewards": self._reward[slots],
+            "discounts": self._discount[slots],
+        }
