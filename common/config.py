@@ -54,7 +54,8 @@ class TrainConfig:
     apex_epsilons: give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
         instead of the annealed one.
     eval_epsilon: exploration during test epochs (0.05, as DQN tested; 0 = greedy).
-    total_steps: environment steps of the run, over all actors.
+    total_steps: environment steps of the run, over all actors (default: 100 epochs with the
+        paper preset, 40 with the fast one).
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
         and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.
     test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world).
@@ -197,7 +198,8 @@ class TrainConfig:
         if c.test_steps is None:
             c.test_steps = 100 if c.is_grid else 1000
         if c.total_steps is None:
-            c.total_steps = 100 * c.epoch_steps  # the paper's 100 epochs
+            # the paper's 100 epochs; the fast preset's 40 (about 10 minutes for 2 blocks here)
+            c.total_steps = (40 if fast else 100) * c.epoch_steps
         if c.replay_capacity is None:
             c.replay_capacity = max(c.anneal_steps, 10 * c.batch_size, c.min_replay)
         if c.rate_error_buffer is None:

@@ -79,6 +79,7 @@ class Launcher:
         with open(os.path.join(self.run_dir, "config.json"), "w") as f:
             json.dump(json.loads(c.to_json()), f, indent=1, sort_keys=True)
         self.children: list[tuple[str, str, subprocess.Popen]] = []
+        self.bus: Bus | None = None
         self.interrupted = False
         self.failed: str | None = None
 
@@ -99,7 +100,7 @@ class Launcher:
             argv.append("--no-episode-logs")
         return argv
 
-    def start(self) -> str:
+    def start(self, bus_factory) -> tuple[str, Bus]:
         if self.args.connect:
             connect = self.args.connect
         else:
@@ -111,9 +112,20 @@ class Launcher:
         self.spawn("replay", "replay", self.service_argv("replay", connect))
         self.spawn("learner", "learner", self.service_argv("learner", connect))
         self.spawn("evaluator", "evaluator", self.service_argv("evaluator", connect))
+        bus = self.bus = bus_factory(connect)
+        # Actors start once the others are up, so that no early epoch boundary goes by
+        # before the evaluator can see it.
+        needed = {"replay/0", "learner/0", "evaluator/0"}
+        deadline = time.monotonic() + 120
+        while not needed <= set(bus.alive(timeout=0.5)):
+            if not self.check_children() or self.interrupted:
+                return connect, bus
+            if time.monotonic() > deadline:
+                raise SystemExit(f"error: {sorted(needed - set(bus.alive()))} did not come up within 120 s; see {self.run_dir}/logs")
+            time.sleep(0.2)
         for i in range(self.config.actors):
             self.spawn("actor", f"actor-{i}", self.service_argv("actors", connect, ["--index", str(i)]))
-        return connect
+        return connect, bus
 
     def check_children(self) -> bool:
         """False when the run is over (a service stopped after the final test epoch's
@@ -167,11 +179,9 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
-    bus = curves = None
-    bar = None
+    curves = monitor = bar = None
     try:
-        connect = launcher.start()
-        bus = Bus(launcher.run, connect=[connect])
+        connect, bus = launcher.start(lambda endpoint: Bus(launcher.run, connect=[endpoint]))
         curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
         monitor = Monitor(bus, c.total_steps, curves)
         # On a terminal the bar redraws in place; in a log file, a line every 15 s.
@@ -191,16 +201,17 @@ def main(argv=None) -> int:
             bar.close()
         if launcher.interrupted:
             print("interrupted: stopping every service ...", flush=True)
-        launcher.stop_all(bus)
+        launcher.stop_all(launcher.bus)
         if curves is not None:
             curves.close()
-        if bus is not None:
-            bus.close()
+        if launcher.bus is not None:
+            launcher.bus.close()
+    evaluations = monitor.evaluations if monitor else []
     summary = {
         "run": launcher.run, "run_dir": launcher.run_dir, "interrupted": launcher.interrupted,
-        "failed": launcher.failed, "env_steps": monitor.env_steps, "config": json.loads(c.to_json()),
-        "final_evaluation": monitor.evaluations[-1] if monitor.evaluations else None,
-        "evaluations": len(monitor.evaluations),
+        "failed": launcher.failed, "env_steps": monitor.env_steps if monitor else 0,
+        "config": json.loads(c.to_json()), "final_evaluation": evaluations[-1] if evaluations else None,
+        "evaluations": len(evaluations),
     }
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
@@ -208,13 +219,13 @@ def main(argv=None) -> int:
         name = launcher.failed.split()[0]
         print(f"error: {launcher.failed}; the end of its log:\n{launcher.tail(name)}", file=sys.stderr)
         return 1
-    _print_summary(launcher, monitor)
+    _print_summary(launcher, evaluations)
     return 130 if launcher.interrupted else 0
 
 
-def _print_summary(launcher: Launcher, monitor: Monitor) -> None:
+def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     d = launcher.run_dir
-    last = monitor.evaluations[-1] if monitor.evaluations else None
+    last = evaluations[-1] if evaluations else None
     if last:
         orr = "" if last.get("OR") is None else f", OR {last['OR']:.3f}"
         print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}{orr} "

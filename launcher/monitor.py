@@ -42,7 +42,8 @@ class Monitor:
 
     @property
     def env_steps(self) -> int:
-        return int(self.stats.get("replay/0", {}).get("inserts", 0))
+        evaluated = self.evaluations[-1]["env_steps"] if self.evaluations else 0
+        return max(int(self.stats.get("replay/0", {}).get("inserts", 0)), evaluated)
 
     def postfix(self) -> dict:
         learner = self.stats.get("learner/0", {})

@@ -1,0 +1,78 @@
+"""python -m launcher.status: who is alive in a run, and how it is doing.
+
+    python -m launcher.status --run RUN [--connect tcp/HOST:7447] [--seconds 2]
+
+Lists the liveliness tokens (every service declares one), then listens to the services'
+stats for a couple of seconds: replay size and rates, learner updates and weight version,
+the weight version each actor holds, dropped-message counters, and the last test epoch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from common.bus import Bus, endpoints
+
+
+def collect(bus: Bus, seconds: float) -> dict[str, dict]:
+    inbox = bus.subscribe(bus.keys.stats + "/**", "stats")
+    seen: dict[str, dict] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        for _, m in inbox.poll():
+            seen[f"{m['role']}/{m['id']}"] = m["fields"]
+        time.sleep(0.05)
+    return seen
+
+
+def report(alive: list[str], stats: dict[str, dict]) -> str:
+    lines = [f"alive ({len(alive)}): {', '.join(alive) if alive else 'nobody'}"]
+    replay = stats.get("replay/0")
+    if replay:
+        lines.append(f"replay: {replay['size']:,}/{replay['capacity']:,} transitions, {replay['inserts']:,} inserted "
+                     f"({replay['insert_rate']:.0f}/s), {replay['samples']:,} sampled ({replay['sample_rate']:.0f}/s), "
+                     f"credit {replay['credit']}, {replay['memory_mb']} MB, refused {replay['refused']}")
+    learner = stats.get("learner/0")
+    if learner:
+        lines.append(f"learner: {learner['updates']:,} updates ({learner['updates_per_s']}/s) on {learner['device']}, "
+                     f"weights v{learner['version']}, loss {learner['loss']}, waited {learner['wait_s']} s for data")
+    for key in sorted(k for k in stats if k.startswith("actor/")):
+        a = stats[key]
+        lines.append(f"{key}: {a['steps']:,} steps, {a['episodes']:,} episodes, weights v{a['weight_version']} "
+                     f"(load latency {a['weight_load_latency_ms']} ms), epsilon {a['epsilon']}, throttled {a['throttled_s']} s")
+    evaluator = stats.get("evaluator/0")
+    if evaluator and evaluator.get("last"):
+        last = evaluator["last"]
+        lines.append(f"last test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}"
+                     + ("" if last.get("OR") is None else f", OR {last['OR']:.3f}")
+                     + f" (best epoch {evaluator['best']['epoch']}: SR {evaluator['best']['SR']:.3f})")
+    drops = {k: v["dropped"] for k, v in stats.items() if v.get("dropped")}
+    lines.append(f"dropped messages: {json.dumps(drops) if drops else 'none'}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True, help="run name (the run directory's name)")
+    parser.add_argument("--connect", default=None, help="hub endpoint(s) (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
+    parser.add_argument("--seconds", type=float, default=2.0, help="how long to listen for stats")
+    parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
+    args = parser.parse_args(argv)
+    try:
+        bus = Bus(args.run, connect=endpoints(args.connect))
+    except Exception as error:
+        print(f"error: cannot reach the bus: {error}", file=sys.stderr)
+        return 1
+    try:
+        stats = collect(bus, args.seconds)  # also gives the session time to reach the hub
+        alive = bus.alive()
+    finally:
+        bus.close()
+    print(json.dumps({"alive": alive, "stats": stats}, indent=1) if args.json else report(alive, stats))
+    return 0 if alive else 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""python -m launcher.together ROLE [ROLE ...]: several services in one process.
+
+Runs any of replay, learner, evaluator as threads over one Zenoh session; with --listen that
+session is also the hub (router mode) others connect to. The two-process smoke test runs
+``replay learner`` here and an actor in a second process; it also suits a small box.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+import torch
+
+from common.bus import Bus, endpoints
+from common.service import base_parser, setup, stop_on_signals, watch_control
+
+ROLES = ("replay", "learner", "evaluator")
+log = logging.getLogger("together")
+
+
+def main(argv=None) -> None:
+    parser = base_parser(__doc__)
+    parser.add_argument("roles", nargs="+", choices=ROLES, help="services to run in this process")
+    args = parser.parse_args(argv)
+    config, run, run_dir = setup(args, "+".join(args.roles))
+    torch.set_num_threads(1)
+    stop = stop_on_signals()
+    listen = [e for e in (args.listen or "").split(",") if e]
+    bus = Bus(run, connect=endpoints(args.connect) if args.connect else [], listen=listen,
+              mode="router" if listen else "peer")
+    services = []
+    if "replay" in args.roles:
+        from replay.server import ReplayServer
+
+        services.append(("replay", ReplayServer(config, bus)))
+    if "learner" in args.roles:
+        from learner.service import LearnerService, pick_device
+
+        services.append(("learner", LearnerService(config, bus, run_dir, pick_device(config.device))))
+    if "evaluator" in args.roles:
+        from evaluator.service import Evaluator
+
+        services.append(("evaluator", Evaluator(config, bus, run_dir)))
+    check = watch_control(bus, stop)
+    lock = threading.Lock()
+
+    def checked() -> bool:
+        with lock:  # one inbox, polled from several threads
+            return check()
+
+    def run(name, service):
+        try:
+            service.run(stop, checked)
+        except Exception:
+            log.exception("%s failed", name)
+        finally:
+            stop.set()
+
+    threads = [threading.Thread(target=run, args=s, name=s[0]) for s in services]
+    try:
+        for role, _ in services:
+            bus.declare_alive(role, "0")
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads):
+            for t in threads:
+                t.join(timeout=0.2)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+import argparse
+
+import pytest
+
+from common.config import TrainConfig, add_config_arguments, config_from_args
+
+
+def parse(*argv):
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    return config_from_args(parser.parse_args(list(argv)))
+
+
+def test_defaults_follow_the_paper_where_it_speaks():
+    paper = parse("--preset", "paper", "--task", "stacking-3")
+    assert paper.n_step == 1 and not paper.double_dqn
+    assert paper.epoch_steps == 10_000 and paper.test_steps == 1000 and paper.total_steps == 1_000_000
+    assert paper.replay_capacity == 200_000  # the annealing length: 20 of 100 epochs
+    assert paper.hidden == (64, 64) and paper.network == "mlp"
+    grid = parse("--preset", "paper", "--task", "grid-7")
+    assert grid.epoch_steps == 3000 and grid.test_steps == 100 and grid.replay_capacity == 60_000 and grid.pool == 1
+    assert grid.epsilon(0) == 1.0 and grid.epsilon(60_000) == pytest.approx(0.1) and grid.epsilon(10**9) == pytest.approx(0.1)
+    assert grid.epsilon(30_000) == pytest.approx(0.55)
+
+
+def test_flags_override_and_round_trip_through_json():
+    c = parse("--task", "stacking:random-4", "--reward", "distance", "--hidden", "128,32", "--double-dqn", "false")
+    assert c.target_set == "random-4" and c.hidden == (128, 32) and c.double_dqn is False
+    assert TrainConfig.from_json(c.to_json()) == c
+    apex = TrainConfig(apex_epsilons=True, actors=4).resolve()
+    assert apex.actor_epsilon(0, 0) == pytest.approx(0.4) and apex.actor_epsilon(3, 0) == pytest.approx(0.4**8)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--task", "stacking-9"], "stacking-9"),
+        (["--task", "stacking:nope"], "nope"),
+        (["--agent", "ppo"], "ppo"),
+        (["--reward", "shiny"], "shiny"),
+        (["--task", "grid-5", "--reward", "overlap"], "overlap"),
+        (["--total-steps", "0"], "total_steps"),
+        (["--gamma", "1.5"], "gamma"),
+        (["--min-replay", "5000", "--replay-capacity", "100"], "min_replay"),
+    ],
+)
+def test_bad_values_exit_with_a_message_naming_them(argv, message):
+    with pytest.raises(SystemExit) as info:
+        parse(*argv)
+    assert message in str(info.value)
+
+
+def test_malformed_flag_values_are_argparse_errors(capsys):
+    with pytest.raises(SystemExit):
+        parse("--hidden", "a,b")
+    assert "64,64" in capsys.readouterr().err

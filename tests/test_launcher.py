@@ -1,0 +1,73 @@
+"""`make run` end to end with a tiny budget, and Ctrl-C."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from common import checkpoint
+from tests.helpers import ROOT, tail, wait_for
+
+
+def launch(tmp_path, port, *extra):
+    env = dict(os.environ, HOME=str(tmp_path / "home"), PYTHONUNBUFFERED="1")
+    log = open(tmp_path / "launcher.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{port}", "--run-dir", str(tmp_path / "run"), *extra],
+        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+    log.close()
+    return proc
+
+
+def check_run_dir(run):
+    for name in ("config.json", "summary.json", "evaluations.jsonl", "training.rrd", "best.pt", "logs/learner.log"):
+        assert (run / name).exists(), name
+    evaluations = [json.loads(line) for line in (run / "evaluations.jsonl").read_text().splitlines()]
+    newest = checkpoint.newest_checkpoint(str(run / "checkpoints"))
+    state = checkpoint.load(newest)
+    assert state["updates"] > 0 and "online" in state
+    best = checkpoint.load(str(run / "best.pt"))
+    assert best["epoch"] in [e["epoch"] for e in evaluations]
+    return evaluations
+
+
+@pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
+def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, task):
+    proc = launch(tmp_path, port, "--task", task, "--total-steps", "3000", "--epoch-steps", "1000",
+                  "--test-steps", "200", "--min-replay", "300", "--no-episode-logs")
+    try:
+        code = proc.wait(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = tail(str(tmp_path / "launcher.log"), 40)
+    assert code == 0, log
+    assert "final test epoch 3" in log and "best epoch" in log
+    evaluations = check_run_dir(tmp_path / "run")
+    assert [e["epoch"] for e in evaluations] == [1, 2, 3]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
+
+
+def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
+    proc = launch(tmp_path, port, "--task", "stacking-2", "--total-steps", "1000000", "--epoch-steps", "1000",
+                  "--test-steps", "100", "--min-replay", "300", "--checkpoint-every", "100000")
+    children = []
+    try:
+        wait_for(lambda: (tmp_path / "run" / "evaluations.jsonl").exists(), 180, what="a first test epoch")
+        children = psutil.Process(proc.pid).children()
+        assert len(children) >= 6  # hub, replay, learner, evaluator, 2 actors
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130, tail(str(tmp_path / "launcher.log"))
+    time.sleep(0.5)
+    assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    check_run_dir(tmp_path / "run")  # the learner checkpointed on the way out
+    assert "interrupted" in tail(str(tmp_path / "launcher.log"))

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+import torch
+
+from common import checkpoint, wire
+from common.config import TrainConfig
+from common.networks import QNetwork, export_weights, load_weights
+from learner.gdqn import GDQNLearner
+
+
+def fixed_batch(rng, n=32, size=16):
+    obs = rng.integers(0, 2, (n, size, size), dtype=np.uint8) * 255
+    return {
+        "obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:3], "goal_index": rng.integers(0, 3, n),
+        "actions": rng.integers(0, 3, n).astype(np.uint8), "rewards": rng.normal(size=n).astype(np.float32),
+        "discounts": np.full(n, 0.9, np.float32),
+    }
+
+
+@pytest.mark.parametrize("double_dqn, kind", [(False, "mlp"), (True, "mlp"), (True, "cnn")])
+def test_learner_step_lowers_the_loss_on_a_fixed_batch(double_dqn, kind):
+    torch.manual_seed(0)
+    size = 40 if kind == "cnn" else 16
+    config = TrainConfig(double_dqn=double_dqn, target_update_every=10_000, lr=3e-3)
+    net = QNetwork((size, size), 3, goal_conditioned=True, kind=kind, pool=1 if kind == "cnn" else 4)
+    learner = GDQNLearner(net, config, torch.device("cpu"))
+    batch = fixed_batch(np.random.default_rng(0), size=size)
+    first = learner.update(batch)["loss"]
+    for _ in range(200):
+        last = learner.update(batch)["loss"]
+    assert last < 0.5 * first, (first, last)
+    assert learner.updates == 201
+
+
+def test_target_network_syncs_every_k_updates():
+    config = TrainConfig(target_update_every=5)
+    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    batch = fixed_batch(np.random.default_rng(1))
+    for i in range(1, 6):
+        learner.update(batch)
+        same = all(torch.equal(a, b) for a, b in zip(learner.online.parameters(), learner.target.parameters()))
+        assert same == (i == 5)
+
+
+def test_dqn_ignores_the_goal_and_gdqn_uses_it():
+    obs = torch.zeros(2, 16, 16, dtype=torch.uint8)
+    goals = torch.stack([torch.zeros(16, 16, dtype=torch.uint8), torch.full((16, 16), 255, dtype=torch.uint8)])
+    torch.manual_seed(0)
+    gdqn = QNetwork((16, 16), 3, True, pool=4)
+    q = gdqn(obs, goals)
+    assert not torch.allclose(q[0], q[1])
+    dqn = QNetwork((16, 16), 3, False, pool=4)
+    q = dqn(obs, goals)
+    assert torch.allclose(q[0], q[1])
+
+
+def test_checkpoint_round_trip_is_weights_only(tmp_path):
+    config = TrainConfig()
+    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    learner.update(fixed_batch(np.random.default_rng(2)))
+    state = learner.state()
+    state.update(version=4, arch=learner.online.arch, config=config.to_json())
+    path = checkpoint.save_checkpoint(str(tmp_path), learner.updates, state)
+    loaded = checkpoint.load(path)  # weights_only=True inside
+    other = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    other.load_state(loaded)
+    assert other.updates == 1 and loaded["version"] == 4
+    for a, b in zip(other.online.parameters(), learner.online.parameters()):
+        assert torch.equal(a, b)
+    for i in range(5):
+        checkpoint.save_checkpoint(str(tmp_path), 10 + i, state, keep=3)
+    assert [p[-7:] for p in checkpoint.list_checkpoints(str(tmp_path))] == ["0012.pt", "0013.pt", "0014.pt"]
+    assert not list(tmp_path.glob("*.tmp-*"))
+
+
+def test_weights_message_loads_only_into_the_same_architecture():
+    net = QNetwork((16, 16), 3, True, pool=4)
+    tensors = export_weights(net)
+    message = wire.decode(wire.encode("weights", version=1, updates=0, arch=net.arch, checksum=wire.checksum(tensors),
+                                      sent_at=0.0, tensors=tensors))
+    other = QNetwork((16, 16), 3, True, pool=4)
+    load_weights(other, message)
+    assert all(torch.equal(a, b) for a, b in zip(net.parameters(), other.parameters()))
+    with pytest.raises(ValueError, match="weights are for"):
+        load_weights(QNetwork((16, 16), 3, False, pool=4), message)
+    message["checksum"] = "0" * 16
+    with pytest.raises(ValueError, match="checksum"):
+        load_weights(other, message)

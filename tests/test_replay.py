@@ -1,0 +1,140 @@
+import numpy as np
+import pytest
+
+from actors.adder import NStepAdder
+from common import wire
+from replay.buffer import ReplayBuffer
+from replay.rate_limiter import SampleToInsertRatio
+
+
+def episode_chunks(actor, episode, length, n=1, gamma=0.5, send_every=4, value=None, terminated=True):
+    """Chunks of one synthetic episode: frame t is filled with t (or value)."""
+    adder = NStepAdder(n, gamma)
+    adder.episode = episode - 1
+    frame = lambda t: np.full((4, 4), t if value is None else value, np.uint8)  # noqa: E731
+    adder.reset(frame(0), np.full((4, 4), 200, np.uint8))
+    chunks = []
+    for t in range(length):
+        last = t == length - 1
+        adder.add(t % 3, float(t), frame(t + 1), terminated and last, not terminated and last)
+        if adder.pending >= send_every or last:
+            chunks.append(wire.decode(wire.encode("transitions", **adder.chunk(actor))))
+    return chunks
+
+
+def test_nstep_adder_returns_and_discounts():
+    adder = NStepAdder(3, 0.5)
+    adder.reset(np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8))
+    for t in range(5):
+        adder.add(1, 1.0, np.full((2, 2), t + 1, np.uint8), t == 4, False)
+    c = adder.chunk("a")
+    assert c["obs_index"].tolist() == [0, 1, 2, 3, 4]
+    assert c["next_index"].tolist() == [3, 4, 5, 5, 5]
+    np.testing.assert_allclose(c["rewards"], [1.75, 1.75, 1.75, 1.5, 1.0])
+    np.testing.assert_allclose(c["discounts"], [0.125, 0.125, 0.0, 0.0, 0.0])
+    # truncation keeps bootstrapping
+    adder.reset(np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8))
+    for t in range(2):
+        adder.add(0, 0.0, np.zeros((2, 2), np.uint8), False, t == 1)
+    np.testing.assert_allclose(adder.chunk("a")["discounts"], [0.25, 0.5])
+
+
+def test_buffer_stores_frames_once_and_samples_what_was_inserted():
+    buffer = ReplayBuffer(100)
+    for chunk in episode_chunks("a", 0, 10):
+        buffer.insert_chunk(chunk)
+    assert len(buffer) == 10 and buffer.frames_written == 12  # goal + 11 frames
+    batch = buffer.sample(64, np.random.default_rng(0))
+    # transition t: obs frame t, next frame t+1, reward t
+    np.testing.assert_array_equal(batch["obs"][:, 0, 0] + 1, batch["next_obs"][:, 0, 0])
+    np.testing.assert_array_equal(batch["obs"][:, 0, 0], batch["rewards"])
+    assert batch["goals"].shape == (1, 4, 4) and set(batch["goal_index"]) == {0}
+    assert set(batch["obs"][:, 0, 0]) == set(range(10))  # uniform sampling reaches everything
+
+
+def test_capacity_evicts_oldest_first_and_goals_by_reference():
+    buffer = ReplayBuffer(25)
+    for episode in range(5):
+        for chunk in episode_chunks("a", episode, 10, value=episode):
+            buffer.insert_chunk(chunk)
+    assert len(buffer) == 25
+    batch = buffer.sample(500, np.random.default_rng(1))
+    assert set(batch["obs"][:, 0, 0]) == {2, 3, 4}  # episodes 0 and 1 are gone, 2 half gone
+    # goals travel by reference: one image per episode in the batch, an index per transition
+    assert len(batch["goals"]) == 3 and batch["goal_index"].max() == 2
+
+
+def test_frame_ring_evicts_transitions_whose_frames_are_gone():
+    buffer = ReplayBuffer(100, frame_capacity=30)
+    for episode in range(6):
+        for chunk in episode_chunks("a", episode, 8, value=episode):
+            buffer.insert_chunk(chunk)
+    assert len(buffer) < 48
+    batch = buffer.sample(300, np.random.default_rng(2))
+    assert min(batch["obs"][:, 0, 0]) >= 3  # nothing from overwritten frames comes back
+    assert buffer.nbytes < 30 * 16 + 100 * 40
+
+
+def test_interleaved_actors_and_bad_chunks():
+    buffer = ReplayBuffer(1000)
+    a, b = episode_chunks("a", 0, 12, value=1), episode_chunks("b", 0, 12, value=2)
+    for x, y in zip(a, b):
+        buffer.insert_chunk(x)
+        buffer.insert_chunk(y)
+    assert len(buffer) == 24
+    orphan = episode_chunks("c", 0, 12)[1]
+    with pytest.raises(ValueError, match="start was not seen"):
+        buffer.insert_chunk(orphan)
+    chunks = episode_chunks("d", 0, 12)
+    buffer.insert_chunk(chunks[0])
+    with pytest.raises(ValueError, match="frame gap"):
+        buffer.insert_chunk(chunks[2])
+    bad = dict(episode_chunks("e", 0, 3)[0])
+    bad["next_index"] = np.array([0, 1, 99], np.int32)
+    with pytest.raises(ValueError, match="outside its episode"):
+        buffer.insert_chunk(bad)
+    wrong = episode_chunks("f", 0, 3)[0]
+    wrong = dict(wrong, frames=np.zeros((4, 5, 5), np.uint8), goal=np.zeros((5, 5), np.uint8))
+    with pytest.raises(ValueError, match="shape"):
+        buffer.insert_chunk(wrong)
+    assert len(buffer) == 24 + 4  # only the valid chunk of "d" went in
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(0)
+
+
+def test_rate_limiter_min_size_and_ratio():
+    limiter = SampleToInsertRatio(samples_per_insert=8, min_size=10, error_buffer=64)
+    assert limiter.can_sample(32, size=5) == (False, "min_size")
+    limiter.record_insert(10)
+    assert limiter.can_sample(32, size=10) == (True, "")
+    # samples may run ahead of inserts * 8 by at most the error buffer (below min_size * 8)
+    taken = 0
+    while limiter.can_sample(32, size=10)[0]:
+        limiter.record_sample(32)
+        taken += 32
+    assert limiter.can_sample(32, size=10) == (False, "rate_limited")
+    assert taken == 64  # diff 80 -> 48 -> 16; one more batch would go below min_diff = 16
+    # inserts are allowed up to max_diff: credit = (max_diff + samples) / 8 - inserts
+    assert limiter.insert_credit() == (10 * 8 + 64 + taken) // 8 - 10
+    limiter.record_insert(limiter.insert_credit())
+    assert limiter.insert_credit() == 0
+    assert limiter.can_sample(32, size=100)[0]
+    with pytest.raises(ValueError, match="error_buffer"):
+        SampleToInsertRatio(8, 10, 4)
+
+
+def test_rate_limiter_keeps_updates_per_step_whatever_the_speeds():
+    """Simulated fast actors vs a slow learner, and the reverse: the ratio holds."""
+    for actor_speed, learner_speed in ((50, 1), (1, 50)):
+        limiter = SampleToInsertRatio(8, 100, 800)
+        size = 0
+        for _ in range(2000):
+            for _ in range(actor_speed):
+                if limiter.insert_credit() > 0:
+                    limiter.record_insert(1)
+                    size += 1
+            for _ in range(learner_speed):
+                if limiter.can_sample(32, size)[0]:
+                    limiter.record_sample(32)
+        ratio = limiter.samples / limiter.inserts
+        assert abs(ratio - 8) < 1.5, (actor_speed, learner_speed, ratio)

@@ -1,0 +1,41 @@
+"""The two-process smoke test: replay + learner in one process, an actor in another."""
+import os
+
+from common.bus import Bus
+from tests.helpers import start, stop, tail, wait_for
+
+TINY = ["--task", "stacking-2", "--reward", "overlap", "--min-replay", "200", "--publish-every", "10",
+        "--total-steps", "100000", "--replay-capacity", "5000"]
+
+
+def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, port):
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run = f"smoke{port}"
+    server = start(["launcher.together", "replay", "learner", "--listen", endpoint, "--run", run,
+                    "--run-dir", str(tmp_path), *TINY], str(tmp_path / "server.log"))
+    actor = start(["actors", "--connect", endpoint, "--run", run, "--run-dir", str(tmp_path), "--index", "0",
+                   "--no-episode-logs", *TINY], str(tmp_path / "actor.log"))
+    bus = Bus(run, connect=[endpoint])
+    stats = bus.subscribe(bus.keys.stats + "/**", "stats")
+    seen = {}
+
+    def observed(key, check):
+        def probe():
+            for _, m in stats.poll():
+                seen[f"{m['role']}/{m['id']}"] = m["fields"]
+            assert server.poll() is None, tail(str(tmp_path / "server.log"))
+            assert actor.poll() is None, tail(str(tmp_path / "actor.log"))
+            return key in seen and check(seen[key])
+        return probe
+
+    try:
+        wait_for(observed("replay/0", lambda f: f["inserts"] >= 200), 90, what="transitions in replay")
+        wait_for(observed("learner/0", lambda f: f["updates"] >= 20), 90, what="learner updates")
+        wait_for(observed("actor/actor-0", lambda f: f["weight_version"] >= 2), 90, what="actor loading new weights")
+        assert set(bus.alive()) >= {"replay/0", "learner/0", "actor/actor-0"}
+        assert seen["replay/0"]["dropped"] == {}
+    finally:
+        bus.close()
+        codes = stop(actor), stop(server)
+    assert codes == (0, 0), (tail(str(tmp_path / "actor.log")), tail(str(tmp_path / "server.log")))
+    assert os.listdir(tmp_path / "checkpoints")  # the learner checkpointed on stop

@@ -1,0 +1,78 @@
+import msgpack
+import numpy as np
+import pytest
+
+from common import wire
+
+
+def _chunk(**overrides):
+    fields = dict(
+        actor="a", episode=0, chunk=0, frame_start=0, frames=np.zeros((3, 8, 8), np.uint8),
+        goal=np.ones((8, 8), np.uint8), obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
+        actions=np.array([2, 0], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
+        discounts=np.array([0.99, 0.0], np.float32), last=True,
+    )
+    fields.update(overrides)
+    return fields
+
+
+def test_round_trip_keeps_arrays_and_values():
+    payload = wire.encode("transitions", **_chunk())
+    message = wire.decode(payload, "transitions")
+    assert message["kind"] == "transitions" and message["v"] == wire.SCHEMA_VERSION
+    assert message["frames"].shape == (3, 8, 8) and message["frames"].dtype == np.uint8
+    np.testing.assert_array_equal(message["goal"], np.ones((8, 8)))
+    np.testing.assert_array_equal(message["rewards"], [0.5, 1.0])
+    assert message["last"] is True
+    assert wire.decode(wire.encode("transitions", **_chunk(goal=None)))["goal"] is None
+
+
+def test_weights_round_trip_and_checksum():
+    tensors = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.zeros(3, np.float32)}
+    payload = wire.encode("weights", version=3, updates=10, arch="x", checksum=wire.checksum(tensors), sent_at=1.5, tensors=tensors)
+    message = wire.decode(payload, "weights")
+    assert wire.checksum(message["tensors"]) == message["checksum"]
+    np.testing.assert_array_equal(message["tensors"]["w"], tensors["w"])
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"\xc1\xff\x00garbage", "garbage"),
+        (msgpack.packb([1, 2, 3]), "garbage"),
+        (msgpack.packb({"v": 99, "kind": "flow", "inserts": 1, "credit": 1, "actors": 1}), "wrong_version"),
+        (msgpack.packb({"v": 1, "kind": "nope"}), "unknown_kind"),
+        (msgpack.packb({"v": 1, "kind": "flow", "inserts": 1}), "missing_field"),
+        (msgpack.packb({"v": 1, "kind": "flow", "inserts": "1", "credit": 1, "actors": 1}), "bad_field"),
+        (b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), "oversized"),
+    ],
+)
+def test_bad_messages_are_rejected_with_a_reason(payload, reason):
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(payload)
+    assert info.value.reason == reason
+
+
+def test_truncated_and_tampered_arrays_are_rejected():
+    payload = wire.encode("transitions", **_chunk())
+    for cut in (1, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(wire.WireError):
+            wire.decode(payload[:cut])
+    message = msgpack.unpackb(payload)
+    message["frames"]["nd"][1] = [4, 8, 8]  # claims more bytes than it carries
+    with pytest.raises(wire.WireError, match="do not fill"):
+        wire.decode(msgpack.packb(message))
+    message = msgpack.unpackb(payload)
+    message["actions"]["nd"][0] = "f4"
+    with pytest.raises(wire.WireError, match="expected u1"):
+        wire.decode(msgpack.packb(message))
+
+
+def test_unexpected_kind_and_unencodable_values():
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(wire.encode("control", command="stop"), "flow")
+    assert info.value.reason == "unexpected_kind"
+    with pytest.raises(TypeError, match="cannot cross the bus"):
+        wire.encode("control", command=np.zeros(2, np.float16))
+    with pytest.raises(ValueError, match="lacks fields"):
+        wire.encode("flow", inserts=1)
