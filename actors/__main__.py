@@ -4,6 +4,7 @@ Run several with distinct --index values; on another machine, point --connect at
     python -m actors --connect tcp/HUB:7447 --run RUN --index 3 [same run flags as the learner]
 """
 import argparse
+import zlib
 
 import torch
 
@@ -14,11 +15,15 @@ from common.service import base_parser, open_bus, setup, stop_on_signals, watch_
 def main(argv=None) -> None:
     parser = base_parser(__doc__)
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--index", type=int, default=0, help="actor index (seed and Ape-X epsilon follow it)")
+    parser.add_argument("--index", type=int, default=None,
+                        help="actor index: its seed and Ape-X epsilon follow it (default 0, or derived from --id)")
     parser.add_argument("--id", default=None, help="actor id on the bus (default actor-INDEX)")
     parser.add_argument("--no-episode-logs", action="store_true", help="do not publish episodes for the MCAP/Rerun logs")
     args = parser.parse_args(argv)
     config, run, run_dir = setup(args, "actor")
+    if args.index is None:
+        # Replicas started from one command (docker compose) differ only by --id.
+        args.index = zlib.crc32(args.id.encode()) % 100_000 if args.id else 0
     if args.index < 0:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)

@@ -30,7 +30,7 @@ from common.service import PARENT_ENV
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
 
-STOP_ORDER = ("actor", "evaluator", "learner", "replay", "hub")
+STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
 
 
 def parse(argv):
@@ -39,7 +39,8 @@ def parse(argv):
     parser.add_argument("--listen", default="tcp/127.0.0.1:7447",
                         help="endpoint of the embedded hub (use tcp/0.0.0.0:7447 to let other machines join)")
     parser.add_argument("--connect", default=None, help="join the router at this endpoint instead of starting a hub")
-    parser.add_argument("--no-episode-logs", action="store_true", help="actors and evaluator write no MCAP/Rerun logs")
+    parser.add_argument("--no-episode-logs", action="store_true", help="no MCAP/Rerun episode logs (no recorder)")
+    parser.add_argument("--rrd-every", type=int, default=1, help="a Rerun .rrd for every K-th episode of each actor (MCAP gets every one)")
     parser.add_argument("--rerun-connect", default=None, help="stream training curves to a Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
     add_config_arguments(parser)
@@ -112,10 +113,13 @@ class Launcher:
         self.spawn("replay", "replay", self.service_argv("replay", connect))
         self.spawn("learner", "learner", self.service_argv("learner", connect))
         self.spawn("evaluator", "evaluator", self.service_argv("evaluator", connect))
+        needed = {"replay/0", "learner/0", "evaluator/0"}
+        if not self.args.no_episode_logs:
+            self.spawn("recorder", "recorder", self.service_argv("recorder", connect, ["--rrd-every", str(self.args.rrd_every)]))
+            needed.add("recorder/0")
         bus = self.bus = bus_factory(connect)
         # Actors start once the others are up, so that no early epoch boundary goes by
         # before the evaluator can see it.
-        needed = {"replay/0", "learner/0", "evaluator/0"}
         deadline = time.monotonic() + 120
         while not needed <= set(bus.alive(timeout=0.5)):
             if not self.check_children() or self.interrupted:
