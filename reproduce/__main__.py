@@ -1,0 +1,166 @@
+"""python -m reproduce: the paper's two result tables, through the real service.
+
+    python -m reproduce --profile quick            # every cell, ~60 min on 2 cores
+    python -m reproduce --profile paper            # the paper's protocol (many hours)
+    python -m reproduce --profile quick --only grid-5-gdqn --seeds 0
+
+Every cell runs ``python -m launcher`` (hub, replay, learner, evaluator, actors over Zenoh)
+with a fixed seed, two runs side by side by default (--jobs). Finished runs (a summary.json
+that says neither failed nor interrupted) are kept, so an interrupted sweep resumes where it
+stopped. At the end it writes ``results.md`` (tables: the paper's numbers beside ours, the
+best test epoch as the paper reports it and the mean of the last three test epochs, mean
+and spread over seeds), ``results.json`` and learning-curve PNGs into the sweep directory.
+
+Profiles:
+  paper  the paper's protocol: 100 epochs (10,000 steps stacking; 1,000 / 3,000 grid),
+         epsilon annealed over the first 20, replay = the annealing length, test epochs of
+         1,000 / 100 steps, MLP 2x64, 1-step targets (preset paper).
+  quick  the fast preset (3-step double DQN), shorter: grid 20 epochs of the paper's size,
+         stacking 10 (2 blocks) or 15 (3, 4 blocks) epochs of 10,000 steps; one actor each.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+
+from tqdm import tqdm
+
+from reproduce.report import write_report
+
+PAPER_GRID = {"grid-5": {"dqn": 0.67, "gdqn": 0.97}, "grid-7": {"dqn": 0.67, "gdqn": 0.95}}
+PAPER_STACKING = {  # (OR, SR)
+    2: {"DQN": (0.70, 0.70), "GDQN": (0.82, 0.72), "GDQN+OR": (0.84, 0.77), "GDQN+DT": (0.88, 0.78)},
+    3: {"DQN": (0.43, 0.43), "GDQN": (0.76, 0.67), "GDQN+OR": (0.86, 0.63), "GDQN+DT": (0.83, 0.65)},
+    4: {"DQN": (0.03, 0.0), "GDQN": (0.41, 0.17), "GDQN+OR": (0.73, 0.55), "GDQN+DT": (0.79, 0.56)},
+}
+VARIANTS = {"DQN": ("dqn", "sparse"), "GDQN": ("gdqn", "sparse"), "GDQN+OR": ("gdqn", "overlap"), "GDQN+DT": ("gdqn", "distance")}
+
+
+@dataclasses.dataclass
+class Cell:
+    name: str
+    table: str  # "grid" or "stacking"
+    task: str
+    agent: str
+    reward: str
+    column: str
+    flags: list
+
+    def run_dir(self, root: str, seed: int) -> str:
+        return os.path.join(root, f"{self.name}-s{seed}")
+
+
+def cells(profile: str) -> list[Cell]:
+    out = []
+    for size, epoch in (("grid-5", 1000), ("grid-7", 3000)):
+        epochs = 100 if profile == "paper" else 20
+        for agent in ("dqn", "gdqn"):
+            flags = ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
+            out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
+    for n in (2, 3, 4):
+        epochs = 100 if profile == "paper" else (10 if n == 2 else 15)
+        for column, (agent, reward) in VARIANTS.items():
+            flags = ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
+            name = f"stacking-{n}-{column.lower().replace('+', '-')}"
+            out.append(Cell(name, "stacking", f"stacking-{n}", agent, reward, column, flags))
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def finished(run_dir: str) -> bool:
+    path = os.path.join(run_dir, "summary.json")
+    if not os.path.exists(path):
+        return False
+    with open(path) as f:
+        summary = json.load(f)
+    return not summary.get("failed") and not summary.get("interrupted") and summary.get("final_evaluation") is not None
+
+
+def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:
+    run_dir = cell.run_dir(root, seed)
+    if finished(run_dir):
+        return {"cell": cell.name, "seed": seed, "skipped": True}
+    shutil.rmtree(run_dir, ignore_errors=True)
+    os.makedirs(run_dir)
+    argv = [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
+            "--seed", str(seed), "--preset", "paper" if profile == "paper" else "fast", "--actors", str(actors),
+            "--run-dir", run_dir, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-episode-logs", *cell.flags, *extra]
+    started = time.time()
+    with open(os.path.join(run_dir, "launcher.log"), "wb") as log:
+        code = subprocess.call(argv, stdout=log, stderr=subprocess.STDOUT)
+    elapsed = time.time() - started
+    with open(os.path.join(run_dir, "cell.json"), "w") as f:
+        json.dump({"cell": dataclasses.asdict(cell), "seed": seed, "command": argv, "exit_code": code,
+                   "wall_s": round(elapsed, 1), "profile": profile}, f, indent=1)
+    return {"cell": cell.name, "seed": seed, "exit_code": code, "wall_s": elapsed}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    parser.add_argument("--out", default=None, help="sweep directory (default runs/reproduce-PROFILE)")
+    parser.add_argument("--seeds", default="0,1", help="comma-separated seeds (at least two for stacking)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs side by side")
+    parser.add_argument("--actors", type=int, default=None, help="actors per run (quick: 1, paper: 2)")
+    parser.add_argument("--only", default=None, help="comma-separated cell names (default: all)")
+    parser.add_argument("--extra", default="", help="more launcher flags for every run, e.g. '--total-steps 600'")
+    parser.add_argument("--publish", default=None, help="also copy results.md and plots here (e.g. docs)")
+    args = parser.parse_args(argv)
+    root = os.path.abspath(args.out or os.path.join("runs", f"reproduce-{args.profile}"))
+    os.makedirs(root, exist_ok=True)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    except ValueError:
+        raise SystemExit(f"error: --seeds must be integers like 0,1, got {args.seeds!r}") from None
+    all_cells = cells(args.profile)
+    if args.only:
+        wanted = args.only.split(",")
+        unknown = sorted(set(wanted) - {c.name for c in all_cells})
+        if unknown:
+            raise SystemExit(f"error: unknown cells {unknown}; allowed: {[c.name for c in all_cells]}")
+        all_cells = [c for c in all_cells if c.name in wanted]
+    if args.jobs < 1:
+        raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
+    actors = args.actors or (1 if args.profile == "quick" else 2)
+    jobs = [(c, s) for c in all_cells for s in seeds]
+    print(f"{len(jobs)} runs ({len(all_cells)} cells x {len(seeds)} seeds), {args.jobs} at a time, into {root}", flush=True)
+    failed = []
+    pool = ThreadPoolExecutor(args.jobs)
+    futures = {pool.submit(run_cell, c, s, root, args.profile, actors, args.extra.split()): (c, s) for c, s in jobs}
+    try:
+        with tqdm(total=len(jobs), unit="run") as bar:
+            for future in as_completed(futures):
+                result = future.result()
+                bar.update(1)
+                if result.get("skipped"):
+                    bar.write(f"{result['cell']} seed {result['seed']}: already done")
+                elif result["exit_code"] != 0:
+                    failed.append(result)
+                    bar.write(f"{result['cell']} seed {result['seed']}: FAILED (exit {result['exit_code']}); see its launcher.log")
+                else:
+                    bar.write(f"{result['cell']} seed {result['seed']}: done in {result['wall_s']:.0f} s")
+    except KeyboardInterrupt:
+        print("interrupted: the runs in progress stop themselves; run the same command again to resume", file=sys.stderr)
+        pool.shutdown(wait=True, cancel_futures=True)
+        return 130
+    pool.shutdown()
+    write_report(root, cells(args.profile), seeds, args.profile, PAPER_GRID, PAPER_STACKING, args.publish)
+    print(f"wrote {os.path.join(root, 'results.md')}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

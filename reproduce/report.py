@@ -1,0 +1,131 @@
+"""Tables and learning curves from a sweep directory (see reproduce/__main__.py).
+
+Per run: the *best* test epoch (highest SR, then OR), which is what the paper reports, and
+the mean of the *last three* test epochs, which says whether the policy stayed good. Per
+cell: the mean over seeds with the spread (min-max) beside it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def load_run(run_dir: str) -> dict | None:
+    path = os.path.join(run_dir, "evaluations.jsonl")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        evals = [json.loads(line) for line in f if line.strip()]
+    if not evals:
+        return None
+    meta = {}
+    if os.path.exists(os.path.join(run_dir, "cell.json")):
+        with open(os.path.join(run_dir, "cell.json")) as f:
+            meta = json.load(f)
+    best = max(evals, key=lambda e: (e["SR"], e["OR"] or 0.0))
+    last = evals[-3:]
+    return {
+        "evals": evals, "best_SR": best["SR"], "best_OR": best["OR"], "best_epoch": best["epoch"],
+        "last3_SR": statistics.mean(e["SR"] for e in last),
+        "last3_OR": statistics.mean(e["OR"] for e in last) if last[0]["OR"] is not None else None,
+        "wall_s": meta.get("wall_s"), "command": meta.get("command"), "env_steps": evals[-1]["env_steps"],
+    }
+
+
+def _agg(values) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    mean = statistics.mean(values)
+    if len(values) == 1:
+        return f"{mean:.2f}"
+    return f"{mean:.2f} ({min(values):.2f}–{max(values):.2f})"
+
+
+def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_stacking: dict, publish: str | None) -> dict:
+    runs = {c.name: [r for s in seeds if (r := load_run(c.run_dir(root, s)))] for c in cells}
+    lines = [f"# Results: profile `{profile}`, seeds {', '.join(map(str, seeds))}", "",
+             "Each cell: mean over seeds, (min–max) beside it. *best* = the best test epoch of a run (the paper's",
+             "figure); *last 3* = mean of its last three test epochs.", ""]
+    lines += ["## Grid world: shortest-path success ratio", "",
+              "| grid | paper DQN | ours DQN best | ours DQN last 3 | paper GDQN | ours GDQN best | ours GDQN last 3 |",
+              "|---|---|---|---|---|---|---|"]
+    for size in ("grid-5", "grid-7"):
+        d, g = runs.get(f"{size}-dqn", []), runs.get(f"{size}-gdqn", [])
+        lines.append(f"| {size[5:]}x{size[5:]} | {paper_grid[size]['dqn']:.2f} | {_agg(r['best_SR'] for r in d)} | "
+                     f"{_agg(r['last3_SR'] for r in d)} | {paper_grid[size]['gdqn']:.2f} | {_agg(r['best_SR'] for r in g)} | "
+                     f"{_agg(r['last3_SR'] for r in g)} |")
+    lines += ["", "## Target stacking: overlap ratio (OR) and success rate (SR)", "",
+              "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best | ours OR last 3 | ours SR last 3 | steps | wall |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for n in (2, 3, 4):
+        for column, (p_or, p_sr) in paper_stacking[n].items():
+            name = f"stacking-{n}-{column.lower().replace('+', '-')}"
+            rs = runs.get(name, [])
+            steps = f"{rs[0]['env_steps']:,}" if rs else "–"
+            wall = f"{statistics.mean(r['wall_s'] for r in rs if r['wall_s']) / 60:.1f} min" if rs and all(r["wall_s"] for r in rs) else "–"
+            lines.append(f"| {n} | {column} | {p_or:.2f} | {p_sr:.2f} | {_agg(r['best_OR'] for r in rs)} | {_agg(r['best_SR'] for r in rs)} | "
+                         f"{_agg(r['last3_OR'] for r in rs)} | {_agg(r['last3_SR'] for r in rs)} | {steps} | {wall} |")
+    lines += ["", "## Commands", ""]
+    for c in cells:
+        for s, r in zip(seeds, runs.get(c.name, [])):
+            if r.get("command"):
+                cmd = " ".join(a for a in r["command"][2:] if not a.startswith("tcp/"))
+                lines.append(f"- `{c.name}` seed {s}: `python {cmd}` ({r['wall_s'] / 60:.1f} min)")
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(root, "results.md"), "w") as f:
+        f.write(text)
+    summary = {name: [{k: v for k, v in r.items() if k != "evals"} for r in rs] for name, rs in runs.items()}
+    with open(os.path.join(root, "results.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    plots = plot_curves(root, cells, runs)
+    if publish:
+        os.makedirs(publish, exist_ok=True)
+        for plot in plots:
+            shutil.copy(plot, publish)
+    return summary
+
+
+def plot_curves(root: str, cells, runs: dict) -> list[str]:
+    """One PNG per table: SR (and OR) per test epoch, one line per run."""
+    written = []
+    for table, groups in (("grid", ("grid-5", "grid-7")), ("stacking", ("stacking-2", "stacking-3", "stacking-4"))):
+        metrics = ("SR",) if table == "grid" else ("SR", "OR")
+        fig, axes = plt.subplots(len(metrics), len(groups), figsize=(4.5 * len(groups), 3.2 * len(metrics)), squeeze=False)
+        for col, group in enumerate(groups):
+            for c in cells:
+                if c.task != group:
+                    continue
+                for i, r in enumerate(runs.get(c.name, [])):
+                    for row, metric in enumerate(metrics):
+                        xs = [e["env_steps"] for e in r["evals"]]
+                        ys = [e[metric] for e in r["evals"]]
+                        ax = axes[row][col]
+                        ax.plot(xs, ys, alpha=0.8, lw=1.2, label=c.column if i == 0 else None,
+                                color=_colour(c.column), ls="-" if i == 0 else "--")
+            for row, metric in enumerate(metrics):
+                ax = axes[row][col]
+                ax.set_title(f"{group}: {metric}", fontsize=9)
+                ax.set_ylim(-0.02, 1.02)
+                ax.set_xlabel("environment steps", fontsize=8)
+                ax.grid(alpha=0.3)
+                if ax.get_legend_handles_labels()[0]:
+                    ax.legend(fontsize=7)
+        fig.suptitle("Test epochs (solid: seed 0, dashed: seed 1)", fontsize=10)
+        fig.tight_layout()
+        path = os.path.join(root, f"curves-{table}.png")
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def _colour(column: str) -> str:
+    return {"DQN": "tab:gray", "GDQN": "tab:blue", "GDQN+OR": "tab:orange", "GDQN+DT": "tab:green"}.get(column, "tab:blue")

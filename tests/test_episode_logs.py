@@ -1,0 +1,155 @@
+"""Episode logs of a short run read back: MCAP, Rerun, crash safety, `rerun mcap convert`."""
+import glob
+import io
+
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+from rerun.chunk import RrdReader
+
+from common.config import TrainConfig
+from recorder.episode_files import read_episodes, read_index
+from tests.conftest import free_port
+from tests.helpers import ROOT, tail, wait_for
+
+RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("logged")
+    env = dict(os.environ, HOME=str(tmp / "home"), PYTHONUNBUFFERED="1")
+    run = tmp / "run"
+    with open(tmp / "launcher.log", "wb") as log:
+        code = subprocess.call(
+            [sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run),
+             "--task", "stacking-2", "--reward", "overlap", "--actors", "1", "--total-steps", "2000",
+             "--epoch-steps", "1000", "--test-steps", "200", "--min-replay", "300"],
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, timeout=240)
+    assert code == 0, tail(str(tmp / "launcher.log"))
+    return run
+
+
+def rrd_env():
+    return dict(os.environ, HOME=os.environ.get("TGS_TEST_HOME", "/tmp"))
+
+
+def test_mcap_holds_every_episode_with_the_frames_the_environment_produced(run_dir):
+    root = run_dir / "episodes"
+    index = read_index(str(root / "index.jsonl"))
+    (path,) = glob.glob(str(root / "actor-0" / "*.mcap"))
+    episodes = read_episodes(path)
+    assert len(episodes) == sum(1 for e in index if e["source"] == "actor-0") > 5
+    assert [e["meta"]["episode"] for e in episodes] == list(range(len(episodes)))
+    evaluator = read_episodes(glob.glob(str(root / "evaluator" / "*.mcap"))[0])
+    assert evaluator and all(e["meta"]["role"] == "evaluator" for e in evaluator)
+    # Replay the recorded actions in a fresh environment seeded like actor 0: same frames.
+    config = TrainConfig(task="stacking-2", reward="overlap").resolve()
+    env = config.make_env()
+    obs, _ = env.reset(seed=config.actor_seed(0))
+    for episode in episodes[:5]:
+        meta, frames, steps = episode["meta"], episode["frames"], episode["steps"]
+        assert len(frames) == len(steps) + 1 == meta["length"] + 1
+        np.testing.assert_array_equal(episode["goal"], obs["desired_goal"])
+        np.testing.assert_array_equal(frames[0], obs["observation"])
+        total = 0.0
+        for step, frame in zip(steps, frames[1:]):
+            obs, reward, terminated, truncated, info = env.step(step["action"])
+            np.testing.assert_array_equal(frame, obs["observation"])
+            assert reward == step["reward"] and len(step["q"]) == 3
+            total += reward
+        assert terminated or truncated
+        assert info["reason"] == meta["reason"] and meta["return"] == pytest.approx(total)
+        for key in ("run", "source", "task", "target", "weight_version", "epsilon", "OR", "success"):
+            assert key in meta
+        obs, _ = env.reset()
+
+
+def test_each_episode_is_a_rerun_recording_with_the_same_frames(run_dir):
+    root = run_dir / "episodes"
+    episodes = read_episodes(glob.glob(str(root / "actor-0" / "*.mcap"))[0])
+    rrds = sorted(glob.glob(str(root / "actor-0" / "rrd" / "*.rrd")))
+    assert len(rrds) == len(episodes)
+    for episode in episodes[:3]:
+        n = episode["meta"]["episode"]
+        reader = RrdReader(str(root / "actor-0" / "rrd" / f"ep{n:06d}.rrd"))
+        (entry,) = reader.recordings()
+        assert entry.recording_id == f"{run_dir.name}-actor-0-ep{n}"
+        blobs = []
+        for chunk in reader.store().stream():
+            if chunk.entity_path == "/scene":
+                batch = chunk.to_record_batch()
+                blobs += [bytes(b[0]) for b in batch.column("EncodedImage:blob").to_pylist()]
+        frames = [np.array(Image.open(io.BytesIO(b))) for b in blobs]
+        assert len(frames) == len(episode["frames"])
+        for got, want in zip(frames, episode["frames"]):
+            np.testing.assert_array_equal(got, want)
+    result = subprocess.run([RERUN, "rrd", "verify", *rrds[:20], str(root / "episode.rbl"), str(run_dir / "training.rrd")],
+                            capture_output=True, text=True, env=rrd_env(), timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_rerun_mcap_convert_yields_images(run_dir, tmp_path):
+    (path,) = glob.glob(str(run_dir / "episodes" / "actor-0" / "*.mcap"))
+    out = tmp_path / "converted.rrd"
+    result = subprocess.run([RERUN, "mcap", "convert", path, "-o", str(out)], capture_output=True, text=True,
+                            env=rrd_env(), timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = str(RrdReader(str(out)).store().summary())
+    image_rows = [line for line in summary.splitlines() if line.startswith("/scene") and "Image:buffer" in line]
+    assert image_rows
+
+
+WRITER = """
+import sys, time, numpy as np
+sys.path.insert(0, {root!r})
+from recorder.episode_files import McapEpisodeWriter
+writer = McapEpisodeWriter({path!r}, "actor-9")
+for n in range(4):
+    T = 5 + n
+    log = dict(frames=np.full((T + 1, 8, 8), n, np.uint8), goal=np.zeros((8, 8), np.uint8),
+               actions=np.zeros(T, np.uint8), rewards=np.zeros(T, np.float32), q=np.zeros((T, 3), np.float32),
+               step_times=np.arange(T + 1, dtype=np.int64) + 1000 * n)
+    meta = dict(episode=n, length=T)
+    if n < 3:
+        writer.write(meta, log, ("left", "right", "down"))
+    else:  # the episode in progress: written, not yet flushed
+        writer.writer.add_message(writer.scene, log_time=1, publish_time=1, data=b"partial")
+open({marker!r}, "w").close()
+time.sleep(60)
+"""
+
+
+def test_sigkilled_writer_keeps_every_finished_episode(tmp_path):
+    path, marker = tmp_path / "killed.mcap", tmp_path / "ready"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=ROOT, path=str(path), marker=str(marker))])
+    try:
+        wait_for(marker.exists, 60, what="the writer to finish three episodes")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    episodes = read_episodes(str(path))
+    assert [e["meta"]["episode"] for e in episodes] == [0, 1, 2]
+    assert [len(e["frames"]) for e in episodes] == [6, 7, 8]
+    assert all((e["frames"][0] == i).all() for i, e in enumerate(episodes))
+
+
+def test_view_lists_and_saves_an_episode(run_dir, tmp_path):
+    env = rrd_env()
+    listing = subprocess.run([sys.executable, "-m", "tools.view", str(run_dir), "--source", "actor-0"],
+                             capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+    assert listing.returncode == 0 and "actor-0" in listing.stdout
+    out, png = tmp_path / "ep1.rrd", tmp_path / "ep1.png"
+    saved = subprocess.run([sys.executable, "-m", "tools.view", str(run_dir), "--source", "actor-0", "--episode", "1",
+                            "--save", str(out), "--frames", str(png)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+    assert saved.returncode == 0, saved.stderr
+    assert RrdReader(str(out)).recordings()[0].recording_id.endswith("actor-0-ep1") and png.stat().st_size > 1000
+    missing = subprocess.run([sys.executable, "-m", "tools.view", str(run_dir), "--source", "actor-0", "--episode", "99999"],
+                             capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+    assert missing.returncode != 0 and "99999" in missing.stderr
+
