@@ -94,7 +94,7 @@ class ActorService:
         obs, info = self.env.reset(seed=self.config.actor_seed(self.index))
         self._begin_episode(obs, info)
         last_stats = time.monotonic()
-        while True:
+        while not stop.is_set() and not check_control():
             if (not self._allowed() or self.flow["inserts"] >= self.config.total_steps) and not self._wait_for_credit(
                 stop, check_control
             ):

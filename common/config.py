@@ -37,7 +37,8 @@ class TrainConfig:
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
         1 for the grid world.
     image_size: side of the stacking observation in pixels.
-    gamma: discount factor.
+    gamma: discount factor (default 0.99 stacking; 0.9 grid world, where the success measure
+        is the shortest path and a steeper discount separates it from detours).
     n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
     double_dqn: pick the bootstrap action with the online network, value it with the target.
     lr: Adam learning rate.
@@ -53,7 +54,9 @@ class TrainConfig:
     epsilon_anneal_fraction: ... over this fraction of ``total_steps`` (paper: 0.2).
     apex_epsilons: give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
         instead of the annealed one.
-    eval_epsilon: exploration during test epochs (0.05, as DQN tested; 0 = greedy).
+    eval_epsilon: exploration during test epochs (default 0.05 for stacking, as DQN tested,
+        which breaks greedy left/right loops; 0 (greedy) for the grid world, where any random
+        step can spoil a shortest path: at 0.05 a 4-step path succeeds at most ~86% of the time).
     total_steps: environment steps of the run, over all actors (default: 100 epochs with the
         paper preset, 40 with the fast one).
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
@@ -75,7 +78,7 @@ class TrainConfig:
     hidden: tuple[int, ...] = (64, 64)
     pool: int | None = None
     image_size: int = 64
-    gamma: float = 0.99
+    gamma: float | None = None
     n_step: int | None = None
     double_dqn: bool | None = None
     lr: float = 5e-4
@@ -90,7 +93,7 @@ class TrainConfig:
     epsilon_end: float = 0.1
     epsilon_anneal_fraction: float = 0.2
     apex_epsilons: bool = False
-    eval_epsilon: float = 0.05
+    eval_epsilon: float | None = None
     total_steps: int | None = None
     epoch_steps: int | None = None
     test_steps: int | None = None
@@ -187,6 +190,10 @@ class TrainConfig:
         if c.is_grid and c.reward != "sparse":
             raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
         fast = c.preset == "fast"
+        if c.gamma is None:
+            c.gamma = 0.9 if c.is_grid else 0.99
+        if c.eval_epsilon is None:
+            c.eval_epsilon = 0.0 if c.is_grid else 0.05
         if c.n_step is None:
             c.n_step = 3 if fast else 1
         if c.double_dqn is None:

@@ -37,6 +37,7 @@ control      launcher -> every service. command str ("stop")
 from __future__ import annotations
 
 import hashlib
+import math
 from typing import Any
 
 import msgpack
@@ -119,14 +120,14 @@ def _unpack_array(value: Any, name: str, schema: Array | None) -> np.ndarray:
     if not (isinstance(value, dict) and list(value) == ["nd"] and isinstance(value["nd"], list) and len(value["nd"]) == 3):
         raise WireError("bad_field", f"{name} is not an array")
     code, shape, data = value["nd"]
-    if code not in _DTYPES or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+    if code not in _DTYPES or type(shape) is not list or any(type(s) is not int or s < 0 for s in shape):
         raise WireError("bad_field", f"{name} has a bad dtype or shape")
     if not isinstance(data, bytes):
         raise WireError("bad_field", f"{name} data is not bytes")
     dtype = np.dtype(_DTYPES[code])
     if schema is not None and (code != schema.dtype or (schema.rank is not None and len(shape) != schema.rank)):
         raise WireError("bad_field", f"{name} is {code} rank {len(shape)}, expected {schema.dtype} rank {schema.rank}")
-    if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+    if math.prod(shape) * dtype.itemsize != len(data):
         raise WireError("bad_field", f"{name}: {len(data)} bytes do not fill shape {shape}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 

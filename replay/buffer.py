@@ -52,15 +52,20 @@ class ReplayBuffer:
         rows = sum(a.nbytes for a in (self._obs, self._next, self._goal, self._action, self._reward, self._discount))
         return rows + (self.frames.nbytes if self.frames is not None else 0)
 
-    def _add_frame(self, image: np.ndarray) -> int:
+    def _add_frames(self, images: np.ndarray) -> range:
+        """Write images into the frame ring in one copy; return their global ids."""
         if self.frames is None:
-            self.frames = np.empty((self.frame_capacity,) + image.shape, np.uint8)
-        elif image.shape != self.frames.shape[1:]:
-            raise ValueError(f"image shape {image.shape} differs from the buffer's {self.frames.shape[1:]}")
-        frame_id = self.frames_written
-        self.frames[frame_id % self.frame_capacity] = image
-        self.frames_written += 1
-        return frame_id
+            self.frames = np.empty((self.frame_capacity,) + images.shape[1:], np.uint8)
+        elif images.shape[1:] != self.frames.shape[1:]:
+            raise ValueError(f"image shape {images.shape[1:]} differs from the buffer's {self.frames.shape[1:]}")
+        start, k = self.frames_written, len(images)
+        first = start % self.frame_capacity
+        if first + k <= self.frame_capacity:
+            self.frames[first : first + k] = images
+        else:
+            self.frames[(start + np.arange(k)) % self.frame_capacity] = images
+        self.frames_written += k
+        return range(start, start + k)
 
     def insert_chunk(self, chunk: dict) -> int:
         """Insert one decoded ``transitions`` message; return how many transitions went in."""
@@ -91,9 +96,9 @@ class ReplayBuffer:
                   or max(chunk["obs_index"].max(), chunk["next_index"].max()) >= known):
             raise ValueError("a transition points at a frame outside its episode")
         if chunk["chunk"] == 0:
-            local.append(self._add_frame(chunk["goal"]))
-        for image in frames:
-            local.append(self._add_frame(image))
+            local.extend(self._add_frames(chunk["goal"][None]))
+        if len(frames):
+            local.extend(self._add_frames(frames))
         goal_id = local[0]
         ids = np.asarray(local[1:], dtype=np.int64)
         slots = (self.head + np.arange(n)) % self.capacity

@@ -1,0 +1,43 @@
+"""Helpers shared by the benchmarks: machine description, a realistic transitions chunk."""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+
+import numpy as np
+
+from actors.adder import NStepAdder
+from common import wire
+from common.config import TrainConfig
+
+
+def machine() -> str:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or platform.machine()
+    return f"commit {commit}; {model}; {os.cpu_count()} cores; python {platform.python_version()}"
+
+
+def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:
+    """Encoded ``transitions`` messages from real 2-block episodes with a random policy."""
+    config = TrainConfig(task="stacking-2", reward="overlap").resolve()
+    env = config.make_env()
+    rng = np.random.default_rng(seed)
+    adder = NStepAdder(config.n_step, config.gamma)
+    out: list[bytes] = []
+    obs, _ = env.reset(seed=seed)
+    adder.reset(obs["observation"], obs["desired_goal"])
+    while len(out) < n_chunks:
+        obs, r, terminated, truncated, _ = env.step(int(rng.integers(3)))
+        adder.add(0, r, obs["observation"], terminated, truncated)
+        if terminated or truncated or adder.pending >= send_every:
+            out.append(wire.encode("transitions", **adder.chunk("bench")))
+        if terminated or truncated:
+            obs, _ = env.reset()
+            adder.reset(obs["observation"], obs["desired_goal"])
+    env.close()
+    return out

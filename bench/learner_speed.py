@@ -1,0 +1,137 @@
+"""Learner updates/s against a bare torch loop of the same network and batch, and the
+latency of a weight broadcast from the learner's publish to an actor's load.
+
+    python -m bench.learner_speed [--seconds 8] [--repeats 3]
+
+bare     plain torch: the GDQN MLP (64x64 images pooled to 16x16, goal as second input, 2x64),
+         batch 32 of random uint8 images already in memory, forward, Huber TD loss, Adam.
+service  the real LearnerService pulling batches from a real replay server process (filled
+         with real 2-block transitions, rate limiter wide open; plain DQN targets like the bare
+         loop), publishing weights every 50
+         updates. A third process holds a Policy, as an actor does, and reports how long
+         each broadcast took from publish to loaded weights.
+Goal: service >= 80% of bare.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import torch
+from torch.nn import functional as F
+
+from bench.common import machine, realistic_chunks
+from bench.replay_ingest import free_port
+from common.bus import Bus
+from common.config import TrainConfig
+from common.networks import QNetwork
+from learner.service import LearnerService
+
+LISTENER = r"""
+import sys, time, statistics
+sys.path.insert(0, ".")
+from common.bus import Bus
+from common.config import TrainConfig
+from common.policy import Policy
+config = TrainConfig(task="stacking-2", reward="overlap").resolve()
+env = config.make_env()
+bus = Bus("bench", connect=[{endpoint!r}])
+policy = Policy(config, env, bus)
+bus.declare_alive("listener", "0")
+latencies, version, deadline = [], 0, time.monotonic() + {seconds}
+while time.monotonic() < deadline:
+    if policy.refresh() and policy.version > version:
+        version = policy.version
+        latencies.append(policy.load_latency * 1e3)
+    time.sleep(0.0002)  # about one actor step
+print("latencies", " ".join(f"{{x:.3f}}" for x in latencies), flush=True)
+bus.close()
+"""
+
+
+def bare_updates_per_second(seconds: float) -> float:
+    torch.manual_seed(0)
+    online = QNetwork((64, 64), 3, True, pool=4)
+    target = QNetwork((64, 64), 3, True, pool=4)
+    target.load_state_dict(online.state_dict())
+    opt = torch.optim.Adam(online.parameters(), lr=5e-4)
+    g = torch.Generator().manual_seed(0)
+    obs, nxt, goal = (torch.randint(0, 256, (32, 64, 64), generator=g, dtype=torch.uint8) for _ in range(3))
+    action, reward, discount = torch.randint(0, 3, (32,), generator=g), torch.rand(32), torch.full((32,), 0.97)
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        q = online(obs, goal).gather(1, action[:, None]).squeeze(1)
+        with torch.no_grad():
+            y = reward + discount * target(nxt, goal).max(1).values
+        loss = F.smooth_l1_loss(q, y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        n += 1
+    return n / (time.perf_counter() - start)
+
+
+def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, list[float]]:
+    config = TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=False,
+                         checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12).resolve()
+    bus = Bus("bench", connect=[endpoint])
+    listener = subprocess.Popen([sys.executable, "-c", LISTENER.format(endpoint=endpoint, seconds=seconds + 4)],
+                                stdout=subprocess.PIPE, text=True)
+    while "listener/0" not in bus.alive(timeout=0.5):
+        time.sleep(0.2)
+    service = LearnerService(config, bus, "/tmp/tgs-bench/learner-bench", torch.device("cpu"))
+    stop = threading.Event()
+    marks = {}
+    threading.Timer(1.0, lambda: marks.update(start=(service.learner.updates, time.perf_counter()))).start()
+    threading.Timer(1.0 + seconds, lambda: (marks.update(end=(service.learner.updates, time.perf_counter())), stop.set())).start()
+    service.run(stop)
+    (u0, t0), (u1, t1) = marks["start"], marks["end"]
+    out = listener.communicate(timeout=60)[0]
+    latencies = [float(x) for x in out.split()[1:]]
+    bus.close()
+    return (u1 - u0) / (t1 - t0), latencies
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=8.0)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    replay = subprocess.Popen(
+        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", "/tmp/tgs-bench",
+         "--task", "stacking-2", "--replay-capacity", "50000", "--min-replay", "100", "--samples-per-insert", "1e9",
+         "--rate-error-buffer", "1e12"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bus = Bus("bench", connect=[endpoint])
+    try:
+        while "replay/0" not in bus.alive(timeout=0.5):
+            time.sleep(0.2)
+        for payload in realistic_chunks(800):
+            bus.put(bus.keys.transitions, payload)
+        print(machine())
+        bare, service, latencies = [], [], []
+        for _ in range(args.repeats):
+            bare.append(bare_updates_per_second(args.seconds))
+            rate, lat = service_updates_per_second(endpoint, args.seconds)
+            service.append(rate)
+            latencies += lat
+            print(f"  round: bare {bare[-1]:,.0f} updates/s, service {service[-1]:,.0f} updates/s, {len(lat)} broadcasts", flush=True)
+        b, s = statistics.median(bare), statistics.median(service)
+        print(f"| bare torch loop | {b:,.0f} updates/s |\n| learner service | {s:,.0f} updates/s |\n| ratio | {s / b:.0%} (goal >= 80%) |")
+        if latencies:
+            latencies.sort()
+            print(f"| weight broadcast, publish -> loaded | median {statistics.median(latencies):.2f} ms, "
+                  f"p95 {latencies[int(0.95 * (len(latencies) - 1))]:.2f} ms over {len(latencies)} broadcasts |")
+    finally:
+        bus.close()
+        replay.send_signal(2)
+        replay.wait(timeout=30)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Replay ingest (transitions/s) against raw Zenoh pub/sub of the same payloads.
+
+    python -m bench.replay_ingest [--chunks 3000] [--repeats 3]
+
+Both sides run the same publisher (this process, BLOCK + RELIABLE, as actors do) sending the
+same encoded chunks of real 2-block episodes to a second process: either a raw subscriber
+that only takes the bytes, or the real replay server (decode, validate, insert into the
+ring, rate limiter wide open). Rounds alternate to share the machine's noise. Goal: replay
+>= 80% of raw.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import msgpack
+
+from bench.common import machine, realistic_chunks
+from common.bus import Bus
+
+RAW_SUBSCRIBER = r"""
+import sys, time, zenoh
+sys.path.insert(0, {root!r})
+from common.bus import make_config
+session = zenoh.open(make_config("router", listen=[{endpoint!r}]))
+sub = session.declare_subscriber({key!r}, zenoh.handlers.FifoChannel(512))
+print("ready", flush=True)
+count, first = 0, None
+while count < {n}:
+    sample = sub.recv()
+    sample.payload.to_bytes()
+    if first is None:
+        first = time.perf_counter()
+    count += 1
+print("elapsed", time.perf_counter() - first, flush=True)
+session.close()
+"""
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def publish(bus: Bus, key: str, chunks: list[bytes]) -> None:
+    for payload in chunks:
+        bus.put(key, payload)
+
+
+def raw_round(chunks: list[bytes], transitions: int) -> float:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    code = RAW_SUBSCRIBER.format(root=os.getcwd(), endpoint=endpoint, key="tgs/bench/transitions", n=len(chunks))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    bus = Bus("bench", connect=[endpoint])
+    time.sleep(1.0)
+    publish(bus, bus.keys.transitions, chunks)
+    elapsed = float(proc.stdout.readline().split()[1])
+    proc.wait(timeout=30)
+    bus.close()
+    return transitions / elapsed
+
+
+def replay_round(chunks: list[bytes], transitions: int) -> float:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", "/tmp/tgs-bench",
+         "--replay-capacity", str(transitions + 10), "--min-replay", "10", "--rate-error-buffer", "1e12"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bus = Bus("bench", connect=[endpoint])
+    flow = bus.subscribe(bus.keys.flow, "flow")  # the replay's insert count, every few ms
+    deadline = time.monotonic() + 60
+    while "replay/0" not in bus.alive(timeout=0.5):
+        assert time.monotonic() < deadline, "replay server did not start"
+    time.sleep(1.0)
+    start = time.perf_counter()
+    publish(bus, bus.keys.transitions, chunks)
+    inserts = 0
+    while inserts < transitions:
+        for _, m in flow.poll():
+            inserts = m["inserts"]
+        time.sleep(0.0005)
+        assert time.perf_counter() - start < 120, f"replay ingested only {inserts}/{transitions}"
+    elapsed = time.perf_counter() - start
+    proc.send_signal(2)
+    proc.wait(timeout=30)
+    bus.close()
+    return transitions / elapsed
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--chunks", type=int, default=3000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    chunks = realistic_chunks(args.chunks)
+    transitions = sum(len(msgpack.unpackb(c)["actions"]["nd"][2]) for c in chunks)
+    size = sum(map(len, chunks)) / len(chunks)
+    print(machine())
+    print(f"{len(chunks)} chunks, {transitions} transitions, {size / 1024:.1f} KiB a chunk")
+    raw, replay = [], []
+    for _ in range(args.repeats):
+        raw.append(raw_round(chunks, transitions))
+        replay.append(replay_round(chunks, transitions))
+        print(f"  round: raw {raw[-1]:,.0f} transitions/s, replay {replay[-1]:,.0f} transitions/s", flush=True)
+    r, p = statistics.median(raw), statistics.median(replay)
+    print(f"| raw Zenoh pub/sub | {r:,.0f} transitions/s |\n| replay server ingest | {p:,.0f} transitions/s |\n"
+          f"| ratio (median of {args.repeats}) | {p / r:.0%} (goal >= 80%) |")
+
+
+if __name__ == "__main__":
+    main()
