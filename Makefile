@@ -37,8 +37,13 @@ targets: $(STAMP)
 frames: $(STAMP)
 	$(PY) -m tools.builder_frames --out docs/builder.png
 
+# Every benchmark in turn (a few minutes); figures go to docs/BENCHMARKS.md by hand.
 bench: $(STAMP)
-	$(PY) -m bench.env_speed $(ARGS)
+	$(PY) -m bench.env_speed
+	$(PY) -m bench.replay_ingest
+	$(PY) -m bench.actor_publish
+	$(PY) -m bench.learner_speed
+	$(PY) -m bench.episode_logs
 
 status: $(STAMP)
 	$(PY) -m launcher.status $(ARGS)

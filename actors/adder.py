@@ -8,6 +8,12 @@ A truncated episode keeps γ^k: its last state is not terminal, the learner boot
 Frames are numbered within the episode; each is sent once. ``chunk()`` returns the wire
 fields of everything not yet sent: the new frames, the transitions that became complete, and
 the goal in the episode's first chunk.
+
+Hindsight relabelling (``relabel``, stacking only). At episode end, each block's moves are
+also stored with a second goal: the structure as it stood right after that block was placed
+(HER's "future" strategy, restricted to placements). Under that goal the rewards are
+recomputed (``relabel(prev_frames, next_frames, goal)``) and the placement is terminal. A
+placement that completed the real target is not relabelled (it would repeat itself).
 """
 from __future__ import annotations
 
@@ -15,10 +21,10 @@ import numpy as np
 
 
 class NStepAdder:
-    def __init__(self, n: int, gamma: float):
+    def __init__(self, n: int, gamma: float, relabel=None):
         if n < 1:
             raise ValueError(f"n-step length must be >= 1, got {n}")
-        self.n, self.gamma = n, gamma
+        self.n, self.gamma, self.relabel = n, gamma, relabel
         self.episode = -1
 
     def reset(self, first_obs: np.ndarray, goal: np.ndarray) -> None:
@@ -28,7 +34,8 @@ class NStepAdder:
         self.actions: list[int] = []
         self.rewards: list[float] = []
         self.emitted = 0  # transitions complete so far (they are for steps 0..emitted-1)
-        self.ready: list[tuple[int, int, int, float, float]] = []
+        self.ready: list[tuple[int, int, int, float, float, int]] = []
+        self.hindsight_goals: list[np.ndarray] = []
         self.frames_sent = 0
         self.chunks_sent = 0
         self.done = False
@@ -38,7 +45,26 @@ class NStepAdder:
         k = end - t
         ret = sum(self.gamma**i * self.rewards[t + i] for i in range(k))
         discount = 0.0 if terminal and end == len(self.rewards) else self.gamma**k
-        self.ready.append((t, end, self.actions[t], ret, discount))
+        self.ready.append((t, end, self.actions[t], ret, discount, -1))
+
+    def _relabel_episode(self) -> None:
+        frames = np.stack(self.frames)
+        built = (frames == 255).reshape(len(frames), -1).sum(axis=1)
+        placements = np.flatnonzero(built[1:] > built[:-1])  # step p placed a block
+        start = 0
+        for p in placements:
+            goal = np.where(frames[p + 1] == 255, 255, 0).astype(np.uint8)
+            if not np.array_equal(goal > 0, self.goal > 0):
+                ref = len(self.hindsight_goals)
+                self.hindsight_goals.append(goal)
+                steps = np.arange(start, p + 1)
+                rewards = self.relabel(frames[steps], frames[steps + 1], np.broadcast_to(goal, frames[steps].shape))
+                for t in steps:
+                    end = min(t + self.n, p + 1)
+                    ret = sum(self.gamma**i * float(rewards[t + i - start]) for i in range(end - t))
+                    discount = 0.0 if end == p + 1 else self.gamma ** (end - t)
+                    self.ready.append((int(t), int(end), self.actions[t], ret, discount, ref))
+            start = p + 1
 
     def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         self.actions.append(action)
@@ -49,6 +75,8 @@ class NStepAdder:
                 self._emit(t, terminated)
             self.emitted = len(self.rewards)
             self.done = True
+            if self.relabel is not None:
+                self._relabel_episode()
         elif len(self.rewards) - self.emitted >= self.n:
             self._emit(self.emitted, False)
             self.emitted += 1
@@ -61,6 +89,7 @@ class NStepAdder:
     def chunk(self, actor: str) -> dict:
         """Wire fields of a ``transitions`` message with everything not yet sent."""
         ready, self.ready = self.ready, []
+        hindsight, self.hindsight_goals = self.hindsight_goals, []
         new_frames = self.frames[self.frames_sent :]
         fields = {
             "actor": actor,
@@ -75,6 +104,8 @@ class NStepAdder:
             "rewards": np.array([r[3] for r in ready], np.float32),
             "discounts": np.array([r[4] for r in ready], np.float32),
             "last": self.done,
+            "hindsight_goals": np.stack(hindsight) if hindsight else np.zeros((0,) + self.goal.shape, np.uint8),
+            "goal_ref": np.array([r[5] for r in ready], np.int32),
         }
         self.frames_sent = len(self.frames)
         self.chunks_sent += 1

@@ -25,6 +25,7 @@ from actors.adder import NStepAdder
 from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
+from common.envs import shaping
 from common.episode_buffer import EpisodeBuffer
 from common.policy import Policy
 
@@ -39,7 +40,10 @@ class ActorService:
         self.role = role
         self.env = config.make_env()
         self.policy = Policy(config, self.env, bus)
-        self.adder = NStepAdder(config.n_step, config.gamma)
+        relabel = None
+        if config.her:
+            relabel = lambda prev, nxt, goal: shaping.shaped_reward(config.reward, prev, nxt, goal)  # noqa: E731
+        self.adder = NStepAdder(config.n_step, config.gamma, relabel)
         self.rng = np.random.default_rng(config.actor_seed(index))
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.episode_log = EpisodeBuffer() if log_episodes else None

@@ -41,6 +41,10 @@ class TrainConfig:
         is the shortest path and a steeper discount separates it from detours).
     n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
     double_dqn: pick the bootstrap action with the online network, value it with the target.
+    her: hindsight relabelling (stacking): the actors also store each block's moves with the
+        structure as it stood after that block's placement as the goal, rewards recomputed
+        and the placement terminal (HER's "future" strategy, at placements). Relabelled
+        transitions count as inserts for the rate limiter.
     lr: Adam learning rate.
     batch_size: transitions per learner update.
     target_update_every: learner updates between target-network syncs.
@@ -81,6 +85,7 @@ class TrainConfig:
     gamma: float | None = None
     n_step: int | None = None
     double_dqn: bool | None = None
+    her: bool = False
     lr: float = 5e-4
     batch_size: int = 32
     target_update_every: int = 500
@@ -187,6 +192,8 @@ class TrainConfig:
         if c.reward is None:
             c.reward = "sparse"
         _choice("reward", c.reward, REWARD_MODES)
+        if c.is_grid and c.her:
+            raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
         if c.is_grid and c.reward != "sparse":
             raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
         fast = c.preset == "fast"

@@ -14,7 +14,9 @@ transitions  actor -> replay. One chunk of an episode's n-step transitions. Fram
              The goal image travels once per episode, in chunk 0.
              actor str, episode int, chunk int, frame_start int, frames A[u1,3],
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
-             rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool
+             rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,
+             hindsight_goals A[u1,3] (relabelled goals, often none), goal_ref A[i4,1] (per
+             transition: -1 = the episode's goal, i = hindsight_goals[i])
 sample_request learner -> replay (query payload). batch_size int
 batch        replay -> learner (reply). obs A[u1,3], next_obs A[u1,3], goals A[u1,3] (distinct
              goals of the batch), goal_index A[i8,1], actions A[u1,1], rewards A[f4,1],
@@ -70,6 +72,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "frames": A("u1", 3), "goal": A("u1", 2, optional=True),
         "obs_index": A("i4", 1), "next_index": A("i4", 1), "actions": A("u1", 1),
         "rewards": A("f4", 1), "discounts": A("f4", 1), "last": bool,
+        "hindsight_goals": A("u1", 3), "goal_ref": A("i4", 1),
     },
     "sample_request": {"batch_size": int},
     "batch": {
@@ -95,7 +98,8 @@ def _pack_array(array: np.ndarray) -> dict:
     code = next((k for k, v in _DTYPES.items() if np.dtype(v) == array.dtype), None)
     if code is None:
         raise TypeError(f"dtype {array.dtype} cannot cross the bus; allowed: {list(_DTYPES)}")
-    return {"nd": [code, list(array.shape), memoryview(array).cast("B")]}
+    data = memoryview(array).cast("B") if array.size else b""  # no copy for the big ones
+    return {"nd": [code, list(array.shape), data]}
 
 
 def _default(value):

@@ -36,6 +36,7 @@ class ReplayBuffer:
         self._obs = np.zeros(c, np.int64)
         self._next = np.zeros(c, np.int64)
         self._goal = np.zeros(c, np.int64)
+        self._oldest = np.zeros(c, np.int64)  # the oldest frame a row needs
         self._action = np.zeros(c, np.uint8)
         self._reward = np.zeros(c, np.float32)
         self._discount = np.zeros(c, np.float32)
@@ -49,7 +50,7 @@ class ReplayBuffer:
 
     @property
     def nbytes(self) -> int:
-        rows = sum(a.nbytes for a in (self._obs, self._next, self._goal, self._action, self._reward, self._discount))
+        rows = sum(a.nbytes for a in (self._obs, self._next, self._goal, self._oldest, self._action, self._reward, self._discount))
         return rows + (self.frames.nbytes if self.frames is not None else 0)
 
     def _add_frames(self, images: np.ndarray) -> range:
@@ -71,7 +72,7 @@ class ReplayBuffer:
         """Insert one decoded ``transitions`` message; return how many transitions went in."""
         actor, episode = chunk["actor"], chunk["episode"]
         n = len(chunk["actions"])
-        for name in ("obs_index", "next_index", "rewards", "discounts"):
+        for name in ("obs_index", "next_index", "rewards", "discounts", "goal_ref"):
             if len(chunk[name]) != n:
                 raise ValueError(f"{name} has {len(chunk[name])} entries, actions {n}")
         frames = chunk["frames"]
@@ -95,16 +96,23 @@ class ReplayBuffer:
         if n and (min(chunk["obs_index"].min(), chunk["next_index"].min()) < 0
                   or max(chunk["obs_index"].max(), chunk["next_index"].max()) >= known):
             raise ValueError("a transition points at a frame outside its episode")
+        hindsight = chunk["hindsight_goals"]
+        if n and (chunk["goal_ref"].min() < -1 or chunk["goal_ref"].max() >= len(hindsight)):
+            raise ValueError(f"goal_ref outside -1..{len(hindsight) - 1}")
+        if len(hindsight) and len(frames) and hindsight.shape[1:] != frames.shape[1:]:
+            raise ValueError(f"hindsight goals of shape {hindsight.shape[1:]}, frames {frames.shape[1:]}")
         if chunk["chunk"] == 0:
             local.extend(self._add_frames(chunk["goal"][None]))
         if len(frames):
             local.extend(self._add_frames(frames))
-        goal_id = local[0]
+        # goal ids per transition: the episode's goal (ref -1) or a hindsight goal
+        goal_ids = np.asarray([local[0], *(self._add_frames(hindsight) if len(hindsight) else ())], dtype=np.int64)
         ids = np.asarray(local[1:], dtype=np.int64)
         slots = (self.head + np.arange(n)) % self.capacity
         self._obs[slots] = ids[chunk["obs_index"]]
         self._next[slots] = ids[chunk["next_index"]]
-        self._goal[slots] = goal_id
+        self._goal[slots] = goal_ids[chunk["goal_ref"] + 1]
+        self._oldest[slots] = np.minimum(self._obs[slots], self._goal[slots])
         self._action[slots] = chunk["actions"]
         self._reward[slots] = chunk["rewards"]
         self._discount[slots] = chunk["discounts"]
@@ -120,8 +128,8 @@ class ReplayBuffer:
     def _evict(self) -> None:
         self.tail = max(self.tail, self.head - self.capacity)
         oldest_frame = self.frames_written - self.frame_capacity
-        # The goal is an episode's oldest frame: once it is overwritten, so may be the rest.
-        while self.tail < self.head and self._goal[self.tail % self.capacity] < oldest_frame:
+        # Rows are evicted oldest first, by capacity or once a frame they need is overwritten.
+        while self.tail < self.head and self._oldest[self.tail % self.capacity] < oldest_frame:
             self.tail += 1
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -72,7 +72,7 @@ def test_frame_ring_evicts_transitions_whose_frames_are_gone():
     assert len(buffer) < 48
     batch = buffer.sample(300, np.random.default_rng(2))
     assert min(batch["obs"][:, 0, 0]) >= 3  # nothing from overwritten frames comes back
-    assert buffer.nbytes < 30 * 16 + 100 * 40
+    assert buffer.nbytes <= 30 * 16 + 100 * 48  # 30 frames of 4x4 and 100 rows of 48 bytes
 
 
 def test_interleaved_actors_and_bad_chunks():
@@ -138,3 +138,38 @@ def test_rate_limiter_keeps_updates_per_step_whatever_the_speeds():
                     limiter.record_sample(32)
         ratio = limiter.samples / limiter.inserts
         assert abs(ratio - 8) < 1.5, (actor_speed, learner_speed, ratio)
+
+
+def test_hindsight_relabelling_makes_each_placement_a_goal():
+    """Block 1 is placed at step 2, block 2 at step 5: steps 0..2 are relabelled with the
+    structure after step 2 as goal, steps 3..5 with the structure after step 5."""
+    from common.envs import shaping
+
+    goal = np.zeros((4, 4), np.uint8)
+    goal[3, 0:2] = 255  # the real target differs from what gets built
+    frames = [np.zeros((4, 4), np.uint8) for _ in range(7)]
+    for t in (3, 4, 5):
+        frames[t][3, 2:4] = 255  # first block placed by step 2
+    frames[6][3, 2:4] = 255
+    frames[6][2, 2:4] = 255  # second block placed by step 5
+    relabel = lambda prev, nxt, g: shaping.shaped_reward("sparse", prev, nxt, g)  # noqa: E731
+    adder = NStepAdder(2, 0.5, relabel=relabel)
+    adder.reset(frames[0], goal)
+    for t in range(6):
+        adder.add(2, 0.0, frames[t + 1], t == 5, False)
+    chunk = adder.chunk("a")
+    hindsight = chunk["goal_ref"] >= 0
+    assert hindsight.sum() == 6 and len(chunk["hindsight_goals"]) == 2
+    np.testing.assert_array_equal(chunk["hindsight_goals"][0], frames[3])
+    ref, obs, nxt = chunk["goal_ref"][hindsight], chunk["obs_index"][hindsight], chunk["next_index"][hindsight]
+    rewards, discounts = chunk["rewards"][hindsight], chunk["discounts"][hindsight]
+    assert ref.tolist() == [0, 0, 0, 1, 1, 1]
+    assert obs.tolist() == [0, 1, 2, 3, 4, 5] and nxt.tolist() == [2, 3, 3, 5, 6, 6]
+    np.testing.assert_allclose(rewards, [0, 0.5, 1, 0, 0.5, 1])
+    np.testing.assert_allclose(discounts, [0.25, 0, 0, 0.25, 0, 0])
+    # the replay stores the relabelled goals and serves them by reference
+    buffer = ReplayBuffer(100)
+    buffer.insert_chunk(wire.decode(wire.encode("transitions", **chunk)))
+    assert len(buffer) == 12
+    batch = buffer.sample(400, np.random.default_rng(0))
+    assert len(batch["goals"]) == 3  # the real target and the two hindsight goals

@@ -11,6 +11,7 @@ def _chunk(**overrides):
         goal=np.ones((8, 8), np.uint8), obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
         actions=np.array([2, 0], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
         discounts=np.array([0.99, 0.0], np.float32), last=True,
+        hindsight_goals=np.zeros((0, 8, 8), np.uint8), goal_ref=np.array([-1, -1], np.int32),
     )
     fields.update(overrides)
     return fields
