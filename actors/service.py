@@ -63,9 +63,14 @@ class ActorService:
     def global_step(self) -> int:
         return (self.flow["inserts"] if self.flow else 0) + self.steps_since_flow
 
-    def _allowed(self) -> bool:
-        share = self.flow["credit"] // max(1, self.flow["actors"])
-        return self.steps_since_flow < max(share, 0) or (share == 0 and self.flow["credit"] > 0 and self.steps_since_flow == 0)
+    def _budget_done(self) -> bool:
+        return self.flow["inserts"] >= self.config.total_steps
+
+    def _may_step(self) -> bool:
+        """Within this actor's share of the replay's insert credit, and the budget not spent."""
+        credit = self.flow["credit"]
+        share = max(1, credit // max(1, self.flow["actors"])) if credit > 0 else 0
+        return self.steps_since_flow < share and not self._budget_done()
 
     def _wait_for_credit(self, stop, check_control) -> bool:
         """Block until the replay server lets this actor insert; False when told to stop."""
@@ -73,12 +78,13 @@ class ActorService:
         warned = False
         while not stop.is_set() and not check_control():
             self._take_flow()
-            if self.flow is not None and self.flow["inserts"] >= self.config.total_steps:
-                return False  # the run's budget is in replay
-            if self.flow is not None and self._allowed():
-                self.throttled_s += time.monotonic() - started
-                return True
-            if self.flow is None and not warned and time.monotonic() - started > 5:
+            if self.flow is not None:
+                if self._budget_done():
+                    return False  # the run's budget is in replay
+                if self._may_step():
+                    self.throttled_s += time.monotonic() - started
+                    return True
+            elif not warned and time.monotonic() - started > 5:
                 log.info("waiting for the replay server on %s", self.bus.keys.flow)
                 warned = True
             time.sleep(0.001)
@@ -99,9 +105,7 @@ class ActorService:
         self._begin_episode(obs, info)
         last_stats = time.monotonic()
         while not stop.is_set() and not check_control():
-            if (not self._allowed() or self.flow["inserts"] >= self.config.total_steps) and not self._wait_for_credit(
-                stop, check_control
-            ):
+            if not self._may_step() and not self._wait_for_credit(stop, check_control):
                 break
             self.policy.refresh()
             epsilon = self.epsilon()

@@ -44,7 +44,12 @@ def parse(argv):
     parser.add_argument("--rerun-connect", default=None, help="stream training curves to a Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
     add_config_arguments(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.rrd_every < 1:
+        parser.error(f"--rrd-every must be >= 1, got {args.rrd_every}")
+    if args.stop_timeout <= 0:
+        parser.error(f"--stop-timeout must be > 0, got {args.stop_timeout}")
+    return args
 
 
 def _host_port(endpoint: str) -> tuple[str, int]:

@@ -1,8 +1,13 @@
 """The two-process smoke test: replay + learner in one process, an actor in another."""
 import os
+import subprocess
+import sys
 
+import msgpack
+
+from common import wire
 from common.bus import Bus
-from tests.helpers import start, stop, tail, wait_for
+from tests.helpers import ROOT, start, stop, tail, wait_for
 
 TINY = ["--task", "stacking-2", "--reward", "overlap", "--min-replay", "200", "--publish-every", "10",
         "--total-steps", "100000", "--replay-capacity", "5000"]
@@ -34,6 +39,19 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         wait_for(observed("actor/actor-0", lambda f: f["weight_version"] >= 2), 90, what="actor loading new weights")
         assert set(bus.alive()) >= {"replay/0", "learner/0", "actor/actor-0"}
         assert seen["replay/0"]["dropped"] == {}
+        # Malformed messages on the replay's key: dropped and counted, and ingest goes on.
+        good = wire.encode("control", command="stop")  # valid, but not a transitions message
+        for payload in (b"\x00garbage\xff", msgpack.packb({"v": 99, "kind": "transitions"}), good, good[:-3]):
+            bus.put(bus.keys.transitions, payload)
+        inserted = seen["replay/0"]["inserts"]
+        wait_for(observed("replay/0", lambda f: sum(f["dropped"].values()) >= 4 and f["inserts"] > inserted + 100), 60,
+                 what="the replay to count the bad messages and keep ingesting")
+        assert set(seen["replay/0"]["dropped"]) >= {"garbage", "wrong_version", "unexpected_kind"}
+        status = subprocess.run([sys.executable, "-m", "launcher.status", "--run", run, "--connect", endpoint, "--seconds", "1.5"],
+                                capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert status.returncode == 0, status.stderr
+        for expected in ("alive (3)", "replay:", "learner:", "actor/actor-0:", "garbage"):
+            assert expected in status.stdout, status.stdout
     finally:
         bus.close()
         codes = stop(actor), stop(server)
