@@ -27,7 +27,9 @@ class TrainConfig:
     task: ``stacking-N`` (the paper's N-block targets, N in 2..4), ``stacking:SET`` for any
         named target set (e.g. ``stacking:random-4``), or ``grid-N`` (the N x N grid world).
     reward: stacking reward: ``sparse`` (+1 on exact reproduction), ``overlap`` or
-        ``distance`` (the paper's shaping, plus the completion reward). Grid world: sparse.
+        ``distance`` (the paper's shaping, plus the completion reward). Default ``overlap``
+        with the fast preset (sparse rewards learn nothing within minutes here), ``sparse``
+        with the paper preset. Grid world: sparse.
     agent: ``gdqn`` (Q(s, g, a), the goal image is a second input) or ``dqn`` (Q(s, a)).
     preset: ``fast`` (3-step returns and double DQN: what learned fastest on these CPUs) or
         ``paper`` (1-step DQN targets, the paper's protocol).
@@ -190,7 +192,7 @@ class TrainConfig:
         _choice("network", c.network, NETWORKS)
         _choice("device", c.device, ("auto", "cpu", "cuda"))
         if c.reward is None:
-            c.reward = "sparse"
+            c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
         _choice("reward", c.reward, REWARD_MODES)
         if c.is_grid and c.her:
             raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
