@@ -311,7 +311,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             default=None,
             dest=field.name,
             metavar=field.name.upper() if parse is not _parse_bool else "BOOL",
-            help=f"{helps.get(field.name, '')} (default: {default if default is not None else 'derived'})",
+            help=f"{helps.get(field.name, '')} (default: {default if default is not None else 'derived'})".replace("%", "%%"),
         )
 
 

@@ -77,8 +77,12 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
     for c in cells:
         for s, r in zip(seeds, runs.get(c.name, [])):
             if r.get("command"):
-                cmd = " ".join(a for a in r["command"][2:] if not a.startswith("tcp/"))
-                lines.append(f"- `{c.name}` seed {s}: `python {cmd}` ({r['wall_s'] / 60:.1f} min)")
+                argv = list(r["command"][1:])
+                if "--listen" in argv:  # a free port picked for that run
+                    i = argv.index("--listen")
+                    del argv[i : i + 2]
+                argv = [os.path.relpath(a) if a.startswith("/") else a for a in argv]
+                lines.append(f"- `{c.name}` seed {s}: `python {' '.join(argv)}` ({r['wall_s'] / 60:.1f} min)")
     text = "\n".join(lines) + "\n"
     with open(os.path.join(root, "results.md"), "w") as f:
         f.write(text)
