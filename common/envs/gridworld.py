@@ -2,7 +2,9 @@
 
 Start and goal are drawn at random and distinct each episode. Actions ``0 = left``,
 ``1 = right``, ``2 = up``, ``3 = down``; a move off the grid leaves the agent where it is.
-Reaching the goal pays +1 and ends the episode; ``max_steps`` truncates it (default 2 N^2).
+Reaching the goal pays +1 and ends the episode; ``max_steps`` truncates it (default 4 (N - 1):
+twice the longest shortest path, so that a policy caught in a loop does not use up a whole
+100-step test epoch with one episode).
 
 Observations follow the GoalEnv convention with N x N uint8 planes: ``observation`` and
 ``achieved_goal`` mark the agent (255), ``desired_goal`` the goal. The final ``info`` says
@@ -24,7 +26,7 @@ class GoalGridWorldEnv(gym.Env):
     """See the module docstring.
 
     size: N, the side of the grid (>= 2; the paper uses 5 and 7).
-    max_steps: step limit (default 2 * N * N).
+    max_steps: step limit (default 4 * (N - 1), twice the longest shortest path).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -35,7 +37,7 @@ class GoalGridWorldEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: None, 'rgb_array'")
         self.size = int(size)
-        self.max_steps = int(max_steps) if max_steps is not None else 2 * self.size**2
+        self.max_steps = int(max_steps) if max_steps is not None else 4 * (self.size - 1)
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         self.render_mode = render_mode
