@@ -255,6 +255,15 @@ def test_random_targets_are_seeded_stable_and_split():
         assert build(env, seed=i, target=i)[0]["success"]
 
 
+def _walk_to_goal(env):
+    while True:
+        (ar, ac), (gr, gc) = env._agent, env._goal
+        a = 0 if ac > gc else 1 if ac < gc else 2 if ar > gr else 3
+        obs, r, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            return obs, r, terminated, truncated, info
+
+
 def test_gridworld_rules():
     env = gym.make("GoalGridWorld-v0", size=5).unwrapped
     obs, info = env.reset(seed=0)
@@ -265,22 +274,14 @@ def test_gridworld_rules():
     assert env._agent == (0, 0) and r == 0 and not terminated
     # walk the shortest path to the goal
     env.reset(seed=3)
-    while True:
-        (ar, ac), (gr, gc) = env._agent, env._goal
-        a = 0 if ac > gc else 1 if ac < gc else 2 if ar > gr else 3
-        obs, r, terminated, truncated, info = env.step(a)
-        if terminated or truncated:
-            break
+    obs, r, terminated, truncated, info = _walk_to_goal(env)
     assert terminated and r == 1.0 and info["shortest"] and info["success"]
-    # a detour reaches the goal but is not a success
+    # a detour (one step away from the goal first) reaches it, but is not a success
     env.reset(seed=3)
-    env._shortest -= 1  # pretend the goal was one step nearer
-    while True:
-        (ar, ac), (gr, gc) = env._agent, env._goal
-        a = 0 if ac > gc else 1 if ac < gc else 2 if ar > gr else 3
-        obs, r, terminated, truncated, info = env.step(a)
-        if terminated or truncated:
-            break
+    (ar, ac), (gr, gc) = env._agent, env._goal
+    away = 1 if ac >= gc and ac < env.size - 1 else 0 if ac <= gc and ac > 0 else 3 if ar >= gr and ar < env.size - 1 else 2
+    env.step(away)
+    obs, r, terminated, truncated, info = _walk_to_goal(env)
     assert info["reached"] and not info["shortest"]
     batch = env.compute_reward(np.stack([obs["achieved_goal"]] * 2), np.stack([obs["desired_goal"], obs["observation"]]), None)
     assert batch.tolist() == [1.0, 1.0]

@@ -18,6 +18,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from common.envs.checks import check_step
+
 ACTIONS = ("left", "right", "up", "down")
 _MOVES = ((0, -1), (0, 1), (-1, 0), (1, 0))  # (row, column) steps; row 0 is the top
 
@@ -70,12 +72,7 @@ class GoalGridWorldEnv(gym.Env):
         return self._observation(), {"shortest_path": self._shortest}
 
     def step(self, action):
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
-        if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
-            raise ValueError(
-                f"invalid action {action!r}; allowed: 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)})"
-            )
+        check_step(self._done, action, ACTIONS)
         dr, dc = _MOVES[int(action)]
         row = min(max(self._agent[0] + dr, 0), self.size - 1)
         col = min(max(self._agent[1] + dc, 0), self.size - 1)

@@ -36,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 
 from common.envs import shaping
+from common.envs.checks import check_step
 from common.envs.physics import PhysicsParams, PhysicsWorld
 from common.envs.targets import (
     GRID_HEIGHT,
@@ -205,12 +206,7 @@ class TargetStackingEnv(gym.Env):
         return fits(self._cells > 0, block)
 
     def step(self, action):
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
-        if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
-            raise ValueError(
-                f"invalid action {action!r}; allowed: 0..{len(ACTIONS) - 1} ({', '.join(ACTIONS)})"
-            )
+        check_step(self._done, action, ACTIONS)
         self._steps += 1
         block = self._moving
         occupied = self._cells > 0

@@ -261,7 +261,3 @@ def validate_targets(targets: Iterable[Target], width: int, height: int) -> tupl
     for target in targets:
         check_buildable(target, width, height)
     return targets
-
-
-def max_blocks(targets: Sequence[Target]) -> int:
-    return max(len(t.blocks) for t in targets)
