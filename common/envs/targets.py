@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import zlib
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
