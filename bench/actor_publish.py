@@ -59,10 +59,8 @@ class LocalBus:
 def steps_per_second(config, bus, log_episodes: bool, seconds: float) -> float:
     actor = ActorService(config, bus, 0, "actor-0", log_episodes=log_episodes)
     stop = threading.Event()
-    timer = threading.Timer(seconds + 1.0, stop.set)
-    timer.start()
-    time.sleep(0)  # the first second warms up; count the rest
-    start_steps, started = None, None
+    threading.Timer(seconds + 1.0, stop.set).start()
+    start_steps, started = None, None  # the first second warms up; count the rest
 
     def mark():
         nonlocal start_steps, started

@@ -86,3 +86,27 @@ def test_weights_message_loads_only_into_the_same_architecture():
     message["checksum"] = "0" * 16
     with pytest.raises(ValueError, match="checksum"):
         load_weights(other, message)
+
+
+def test_learner_service_resumes_from_the_newest_checkpoint(tmp_path):
+    from common.bus import Bus
+    from learner.service import LearnerService
+
+    config = TrainConfig(task="stacking-2").resolve()
+    bus = Bus("resume-test")  # no endpoints: nothing to reach, nothing needed
+    try:
+        first = LearnerService(config, bus, str(tmp_path), torch.device("cpu"))
+        env_batch = fixed_batch(np.random.default_rng(3), size=64)
+        for _ in range(3):
+            first.learner.update(env_batch)
+        first.version = 7
+        first.save()
+        resumed = LearnerService(config, bus, str(tmp_path), torch.device("cpu"))
+        assert resumed.learner.updates == 3 and resumed.version == 7
+        for a, b in zip(first.learner.online.parameters(), resumed.learner.online.parameters()):
+            assert torch.equal(a, b)
+        other = TrainConfig(task="stacking-2", hidden=(32,)).resolve()
+        with pytest.raises(SystemExit, match="checkpoint"):
+            LearnerService(other, bus, str(tmp_path), torch.device("cpu"))
+    finally:
+        bus.close()
