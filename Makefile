@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv demo bench targets frames view status reproduce compose-tool clean
+.PHONY: run test venv bench targets frames view status reproduce compose-tool clean
 
 $(STAMP): requirements.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,9 +27,6 @@ compose-tool:
 
 test: $(STAMP) compose-tool
 	$(PY) -m pytest -q tests $(ARGS)
-
-demo: $(STAMP)
-	$(PY) -m tools.demo $(ARGS)
 
 targets: $(STAMP)
 	$(PY) -m tools.draw_targets --out docs/targets.png
