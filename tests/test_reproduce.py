@@ -1,0 +1,29 @@
+"""One tiny cell through the reproduction command, end to end, and its resume."""
+import os
+import subprocess
+import sys
+
+from tests.helpers import ROOT
+
+TINY = "--total-steps 600 --epoch-steps 300 --test-steps 60 --min-replay 100"
+
+
+def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
+    out = tmp_path / "sweep"
+    argv = [sys.executable, "-m", "reproduce", "--profile", "quick", "--only", "grid-5-gdqn", "--seeds", "0",
+            "--jobs", "1", "--out", str(out), "--extra", TINY]
+    env = dict(os.environ, HOME=str(tmp_path / "home"))
+    first = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+    results = (out / "results.md").read_text()
+    row = next(line for line in results.splitlines() if line.startswith("| 5x5 "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[4] == "0.97" and cells[5] != "–" and cells[6] != "–"  # paper GDQN, ours best, ours last 3
+    assert (out / "curves-grid.png").stat().st_size > 10_000
+    assert (out / "grid-5-gdqn-s0" / "evaluations.jsonl").exists()
+    assert "python -m launcher --task grid-5 --agent gdqn" in results
+    again = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert again.returncode == 0 and "already done" in again.stdout + again.stderr
+    bad = subprocess.run([sys.executable, "-m", "reproduce", "--only", "grid-9-gdqn", "--out", str(out)],
+                         capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+    assert bad.returncode != 0 and "grid-9-gdqn" in bad.stderr
