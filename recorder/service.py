@@ -40,7 +40,7 @@ class Recorder:
 
     def write(self, message: dict) -> None:
         source = message["actor"]
-        if not source or any(c in source for c in "/\\.") :
+        if not source or any(c in source for c in "/\\."):
             self.bus.dropped["bad_source"] += 1
             return
         n = len(message["actions"])
