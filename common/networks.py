@@ -55,7 +55,11 @@ class QNetwork(nn.Module):
         else:
             raise ValueError(f"unknown network kind {kind!r}; allowed: mlp, cnn")
 
-    def forward(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+    def prepare(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's input from uint8 images: scaled, goal stacked, pooled (MLP).
+
+        Parameter-free, so one prepared input serves the online and the target network.
+        """
         x = obs.float().unsqueeze(1) / 255.0
         if self.goal_conditioned:
             if goal is None:
@@ -65,7 +69,10 @@ class QNetwork(nn.Module):
             if self.pool > 1:
                 x = F.avg_pool2d(x, self.pool)
             x = x.flatten(1)
-        return self.body(x)
+        return x
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        return self.body(self.prepare(obs, goal))
 
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:

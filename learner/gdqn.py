@@ -45,11 +45,14 @@ class GDQNLearner:
         self.updates = 0
 
     def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        q = self.online(b["obs"], b["goal"]).gather(1, b["action"].unsqueeze(1)).squeeze(1)
+        # Inputs are prepared (scaled, pooled) once and shared by both networks: pooling
+        # 64x64 images is a good part of an update's cost on a CPU.
+        x, x_next = self.online.prepare(b["obs"], b["goal"]), self.online.prepare(b["next_obs"], b["goal"])
+        q = self.online.body(x).gather(1, b["action"].unsqueeze(1)).squeeze(1)
         with torch.no_grad():
-            next_target = self.target(b["next_obs"], b["goal"])
+            next_target = self.target.body(x_next)
             if self.config.double_dqn:
-                best = self.online(b["next_obs"], b["goal"]).argmax(1, keepdim=True)
+                best = self.online.body(x_next).argmax(1, keepdim=True)
                 next_value = next_target.gather(1, best).squeeze(1)
             else:
                 next_value = next_target.max(1).values
