@@ -31,8 +31,9 @@ def main(argv=None) -> None:
     bus = open_bus(args, run)
     ident = args.id or f"actor-{args.index}"
     try:
-        bus.declare_alive("actor", ident)
-        ActorService(config, bus, args.index, ident, not args.no_episode_logs).run(stop, watch_control(bus, stop))
+        actor = ActorService(config, bus, args.index, ident, not args.no_episode_logs)
+        bus.declare_alive("actor", ident)  # alive = ready: declared once constructed
+        actor.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
 

@@ -14,8 +14,9 @@ def main(argv=None) -> None:
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
-        bus.declare_alive("evaluator", "0")
-        Evaluator(config, bus, run_dir, not args.no_episode_logs).run(stop, watch_control(bus, stop))
+        evaluator = Evaluator(config, bus, run_dir, not args.no_episode_logs)
+        bus.declare_alive("evaluator", "0")  # alive = ready: the launcher starts actors after this
+        evaluator.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
 

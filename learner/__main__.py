@@ -14,8 +14,9 @@ def main(argv=None) -> None:
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
-        bus.declare_alive("learner", "0")
-        LearnerService(config, bus, run_dir, device).run(stop, watch_control(bus, stop))
+        learner = LearnerService(config, bus, run_dir, device)
+        bus.declare_alive("learner", "0")  # alive = ready
+        learner.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
 

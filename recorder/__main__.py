@@ -11,8 +11,9 @@ def main(argv=None) -> None:
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
-        bus.declare_alive("recorder", "0")
-        Recorder(config, bus, run, run_dir, args.rrd_every).run(stop, watch_control(bus, stop))
+        recorder = Recorder(config, bus, run, run_dir, args.rrd_every)
+        bus.declare_alive("recorder", "0")  # alive = ready
+        recorder.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
 

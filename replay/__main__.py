@@ -11,8 +11,9 @@ def main(argv=None) -> None:
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
-        bus.declare_alive("replay", args.id)
-        ReplayServer(config, bus, args.id).run(stop, watch_control(bus, stop))
+        server = ReplayServer(config, bus, args.id)
+        bus.declare_alive("replay", args.id)  # alive = ready
+        server.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
 

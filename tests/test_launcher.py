@@ -48,7 +48,10 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     assert code == 0, log
     assert "final test epoch 3" in log and "best epoch" in log
     evaluations = check_run_dir(tmp_path / "run")
-    assert [e["epoch"] for e in evaluations] == [1, 2, 3]
+    epochs = [e["epoch"] for e in evaluations]
+    # Every boundary gets a test epoch unless training outruns the evaluator (the grid world
+    # trains at thousands of steps/s): then it skips to the newest boundary and says so.
+    assert epochs[-1] == 3 and epochs == sorted(set(epochs)) and len(epochs) >= 2
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
 
