@@ -9,7 +9,7 @@ import zlib
 import torch
 
 from actors.service import ActorService
-from common.service import base_parser, open_bus, setup, stop_on_signals, watch_control
+from common.service import base_parser, serve, setup
 
 
 def main(argv=None) -> None:
@@ -20,22 +20,15 @@ def main(argv=None) -> None:
     parser.add_argument("--id", default=None, help="actor id on the bus (default actor-INDEX)")
     parser.add_argument("--no-episode-logs", action="store_true", help="do not publish episodes for the MCAP/Rerun logs")
     args = parser.parse_args(argv)
-    config, run, run_dir = setup(args, "actor")
+    config, run, _ = setup(args, "actor")
     if args.index is None:
         # Replicas started from one command (docker compose) differ only by --id.
         args.index = zlib.crc32(args.id.encode()) % 100_000 if args.id else 0
     if args.index < 0:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)
-    stop = stop_on_signals()
-    bus = open_bus(args, run)
     ident = args.id or f"actor-{args.index}"
-    try:
-        actor = ActorService(config, bus, args.index, ident, not args.no_episode_logs)
-        bus.declare_alive("actor", ident)  # alive = ready: declared once constructed
-        actor.run(stop, watch_control(bus, stop))
-    finally:
-        bus.close()
+    serve(args, run, "actor", ident, lambda bus: ActorService(config, bus, args.index, ident, not args.no_episode_logs))
 
 
 if __name__ == "__main__":

@@ -22,8 +22,7 @@ import time
 import torch
 
 from actors.service import ActorService
-from bench.common import machine
-from bench.replay_ingest import free_port
+from bench.common import free_port, machine
 from common.bus import Bus, Keys
 from common.config import TrainConfig
 

@@ -22,6 +22,14 @@ def machine() -> str:
     return f"commit {commit}; {model}; {os.cpu_count()} cores; python {platform.python_version()}"
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:
     """Encoded ``transitions`` messages from real 2-block episodes with a random policy."""
     config = TrainConfig(task="stacking-2", reward="overlap").resolve()

@@ -24,8 +24,7 @@ import time
 import torch
 from torch.nn import functional as F
 
-from bench.common import machine, realistic_chunks
-from bench.replay_ingest import free_port
+from bench.common import free_port, machine, realistic_chunks
 from common.bus import Bus
 from common.config import TrainConfig
 from common.networks import QNetwork

@@ -19,7 +19,7 @@ import time
 
 import msgpack
 
-from bench.common import machine, realistic_chunks
+from bench.common import free_port, machine, realistic_chunks
 from common.bus import Bus
 
 RAW_SUBSCRIBER = r"""
@@ -39,14 +39,6 @@ while count < {n}:
 print("elapsed", time.perf_counter() - first, flush=True)
 session.close()
 """
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def publish(bus: Bus, key: str, chunks: list[bytes]) -> None:

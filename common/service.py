@@ -70,6 +70,19 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def serve(args, run: str, role: str, ident: str, build) -> None:
+    """Open the bus, build the service (``build(bus)``), declare it alive once it is ready,
+    run it until stopped, and always close the bus."""
+    stop = stop_on_signals()
+    bus = open_bus(args, run)
+    try:
+        service = build(bus)
+        bus.declare_alive(role, ident)  # alive = ready: the launcher starts actors after the others
+        service.run(stop, watch_control(bus, stop))
+    finally:
+        bus.close()
+
+
 def watch_control(bus: Bus, stop: threading.Event):
     """An inbox of control messages; call ``check()`` in the loop to honour ``stop``."""
     inbox = bus.subscribe(bus.keys.control, "control")

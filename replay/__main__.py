@@ -1,5 +1,5 @@
 """python -m replay: the replay server (see replay/server.py)."""
-from common.service import base_parser, open_bus, setup, stop_on_signals, watch_control
+from common.service import base_parser, serve, setup
 from replay.server import ReplayServer
 
 
@@ -8,14 +8,7 @@ def main(argv=None) -> None:
     parser.add_argument("--id", default="0", help="this replay server's id")
     args = parser.parse_args(argv)
     config, run, _ = setup(args, "replay")
-    stop = stop_on_signals()
-    bus = open_bus(args, run)
-    try:
-        server = ReplayServer(config, bus, args.id)
-        bus.declare_alive("replay", args.id)  # alive = ready
-        server.run(stop, watch_control(bus, stop))
-    finally:
-        bus.close()
+    serve(args, run, "replay", args.id, lambda bus: ReplayServer(config, bus, args.id))
 
 
 if __name__ == "__main__":
