@@ -14,17 +14,25 @@ also stored with a second goal: the structure as it stood right after that block
 (HER's "future" strategy, restricted to placements). Under that goal the rewards are
 recomputed (``relabel(prev_frames, next_frames, goal)``) and the placement is terminal. A
 placement that completed the real target is not relabelled (it would repeat itself).
+
+Frames and goals go on the wire pooled by ``pool`` (``common.networks.pool_frames``: replay
+stores them at the network's input resolution); the adder itself keeps full-size frames, so
+relabelled rewards are computed exactly as the environment computes them.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from common.networks import pool_frames
+
 
 class NStepAdder:
-    def __init__(self, n: int, gamma: float, relabel=None):
+    def __init__(self, n: int, gamma: float, relabel=None, pool: int = 1):
         if n < 1:
             raise ValueError(f"n-step length must be >= 1, got {n}")
-        self.n, self.gamma, self.relabel = n, gamma, relabel
+        if pool < 1:
+            raise ValueError(f"pool must be >= 1, got {pool}")
+        self.n, self.gamma, self.relabel, self.pool = n, gamma, relabel, pool
         self.episode = -1
 
     def reset(self, first_obs: np.ndarray, goal: np.ndarray) -> None:
@@ -91,20 +99,22 @@ class NStepAdder:
         ready, self.ready = self.ready, []
         hindsight, self.hindsight_goals = self.hindsight_goals, []
         new_frames = self.frames[self.frames_sent :]
+        wire_images = lambda images: pool_frames(np.stack(images), self.pool)  # noqa: E731
+        empty = np.zeros((0,) + pool_frames(self.goal, self.pool).shape, np.uint8)
         fields = {
             "actor": actor,
             "episode": self.episode,
             "chunk": self.chunks_sent,
             "frame_start": self.frames_sent,
-            "frames": np.stack(new_frames) if new_frames else np.zeros((0,) + self.goal.shape, np.uint8),
-            "goal": self.goal if self.chunks_sent == 0 else None,
+            "frames": wire_images(new_frames) if new_frames else empty,
+            "goal": pool_frames(self.goal, self.pool) if self.chunks_sent == 0 else None,
             "obs_index": np.array([r[0] for r in ready], np.int32),
             "next_index": np.array([r[1] for r in ready], np.int32),
             "actions": np.array([r[2] for r in ready], np.uint8),
             "rewards": np.array([r[3] for r in ready], np.float32),
             "discounts": np.array([r[4] for r in ready], np.float32),
             "last": self.done,
-            "hindsight_goals": np.stack(hindsight) if hindsight else np.zeros((0,) + self.goal.shape, np.uint8),
+            "hindsight_goals": wire_images(hindsight) if hindsight else empty,
             "goal_ref": np.array([r[5] for r in ready], np.int32),
         }
         self.frames_sent = len(self.frames)

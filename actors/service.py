@@ -27,6 +27,7 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.envs import shaping
 from common.episode_buffer import EpisodeBuffer
+from common.networks import replay_pool
 from common.policy import Policy
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,7 @@ class ActorService:
         relabel = None
         if config.her:
             relabel = lambda prev, nxt, goal: shaping.shaped_reward(config.reward, prev, nxt, goal)  # noqa: E731
-        self.adder = NStepAdder(config.n_step, config.gamma, relabel)
+        self.adder = NStepAdder(config.n_step, config.gamma, relabel, pool=replay_pool(config))
         self.rng = np.random.default_rng(config.actor_seed(index))
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.episode_log = EpisodeBuffer() if log_episodes else None

@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 
 from actors.adder import NStepAdder
+from common.networks import replay_pool
 from common import wire
 from common.config import TrainConfig
 
@@ -30,12 +31,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:
-    """Encoded ``transitions`` messages from real 2-block episodes with a random policy."""
+def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0, pool: int | None = None) -> list[bytes]:
+    """Encoded ``transitions`` messages from real 2-block episodes with a random policy.
+
+    pool: frames pooled on the wire as the actors do (default: what they do now, 4).
+    """
     config = TrainConfig(task="stacking-2", reward="overlap").resolve()
     env = config.make_env()
     rng = np.random.default_rng(seed)
-    adder = NStepAdder(config.n_step, config.gamma)
+    adder = NStepAdder(config.n_step, config.gamma, pool=replay_pool(config) if pool is None else pool)
     out: list[bytes] = []
     obs, _ = env.reset(seed=seed)
     adder.reset(obs["observation"], obs["desired_goal"])

@@ -1,10 +1,17 @@
-"""The double-DQN update with inputs prepared once against preparing them per network call.
+"""What one double-DQN update costs, step by step from the update as first written.
 
-    python -m bench.learner_update [--rounds 4]
+    python -m bench.learner_update [--rounds 4] [--updates 300]
 
-Same learner, same fixed batch (32 transitions of 64x64 images), rounds interleaved. The
-"per call" variant is the update as first written: each of the three network calls scaled
-and pooled its own 64x64 input.
+Same network (GDQN MLP 2x64, pool 4), same fixed batch of 32 transitions, rounds interleaved,
+one torch thread. Variants, each adding one change to the one before:
+
+- per call, 64x64: every network call scales and pools its own 64x64 input, stock Adam
+  (the update as first written);
+- prepared once: inputs scaled and pooled once per batch, shared by both networks;
+- pooled on the wire: the batch arrives at 16x16 (the actors pool before publishing);
+- fused Adam: ``torch.optim.Adam(fused=True)`` (the current update);
+- one online call: the online network evaluates s and s' in one batched call (tried, slower:
+  the backward pass then runs over both halves).
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ from torch.nn import functional as F
 
 from bench.common import machine
 from common.config import TrainConfig
-from common.networks import QNetwork
+from common.networks import QNetwork, pool_frames
 from learner.gdqn import GDQNLearner
 
 
@@ -31,6 +38,25 @@ def per_call_loss(self, b):
     return F.smooth_l1_loss(q, y), q
 
 
+def three_call_loss(self, b):
+    x, x_next = self.online.prepare(b["obs"], b["goal"]), self.online.prepare(b["next_obs"], b["goal"])
+    q = self.online.body(x).gather(1, b["action"].unsqueeze(1)).squeeze(1)
+    with torch.no_grad():
+        best = self.online.body(x_next).argmax(1, keepdim=True)
+        y = b["reward"] + b["discount"] * self.target.body(x_next).gather(1, best).squeeze(1)
+    return F.smooth_l1_loss(q, y), q
+
+
+def one_call_loss(self, b):
+    x, x_next = self.online.prepare(b["obs"], b["goal"]), self.online.prepare(b["next_obs"], b["goal"])
+    q_all, q_next_online = self.online.body(torch.cat([x, x_next])).split(len(x))
+    q = q_all.gather(1, b["action"].unsqueeze(1)).squeeze(1)
+    with torch.no_grad():
+        best = q_next_online.argmax(1, keepdim=True)
+        y = b["reward"] + b["discount"] * self.target.body(x_next).gather(1, best).squeeze(1)
+    return F.smooth_l1_loss(q, y), q
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=4)
@@ -38,26 +64,36 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    obs = rng.integers(0, 2, (32, 64, 64), dtype=np.uint8) * 255
-    batch = {"obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:3], "goal_index": rng.integers(0, 3, 32),
-             "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.normal(size=32).astype(np.float32),
-             "discounts": np.full(32, 0.97, np.float32)}
+    # Grid-aligned random frames, like the environment's (4x4-pixel cells).
+    obs = np.kron(rng.integers(0, 2, (32, 16, 16), dtype=np.uint8) * 255, np.ones((4, 4), np.uint8))
+    full = {"obs": obs, "next_obs": np.roll(obs, 4, axis=2), "goals": obs[:3], "goal_index": rng.integers(0, 3, 32),
+            "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.normal(size=32).astype(np.float32),
+            "discounts": np.full(32, 0.97, np.float32)}
+    pooled = dict(full, **{k: pool_frames(full[k], 4) for k in ("obs", "next_obs", "goals")})
     learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), TrainConfig(double_dqn=True).resolve(), torch.device("cpu"))
-    variants = {"per call": per_call_loss, "prepared once": GDQNLearner.loss}
+    fused, stock = learner.optimizer, torch.optim.Adam(learner.online.parameters(), lr=learner.config.lr)
+    variants = {  # name: (loss, optimizer, batch)
+        "per call, 64x64": (per_call_loss, stock, full),
+        "prepared once": (three_call_loss, stock, full),
+        "pooled on the wire": (three_call_loss, stock, pooled),
+        "fused Adam (now)": (GDQNLearner.loss, fused, pooled),
+        "one online call": (one_call_loss, fused, pooled),
+    }
     results = {name: [] for name in variants}
     print(machine())
     for _ in range(args.rounds):
-        for name, loss in variants.items():
-            learner.loss = loss.__get__(learner)
+        for name, (loss, optimizer, batch) in variants.items():
+            learner.loss, learner.optimizer = loss.__get__(learner), optimizer
             for _ in range(20):
                 learner.update(batch)
             start = time.perf_counter()
             for _ in range(args.updates):
                 learner.update(batch)
             results[name].append(args.updates / (time.perf_counter() - start))
-    base = statistics.median(results["per call"])
+    base = statistics.median(results["per call, 64x64"])
+    print("| variant | updates/s | vs first |\n|---|---|---|")
     for name, values in results.items():
-        print(f"| {name} | {statistics.median(values):,.0f} updates/s | {statistics.median(values) / base:.2f}x |")
+        print(f"| {name} | {statistics.median(values):,.0f} | {statistics.median(values) / base:.2f}x |")
 
 
 if __name__ == "__main__":

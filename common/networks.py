@@ -3,6 +3,10 @@
 GDQN is the same network family with the goal image as a second input: the MLP concatenates
 the flattened goal to the flattened state; the CNN stacks it as a second channel. Inputs are
 uint8 images (B, H, W); they are scaled to [0, 1] inside the network.
+
+Replay holds frames at the network's input resolution (``pool_frames``: the MLP's pooling done
+once by the actor, before the wire): the learner's batches are 16x smaller, and the stacking
+frames are grid-aligned, so pooling before or inside the network gives the same input.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ class QNetwork(nn.Module):
             f"-{height}x{width}-a{n_actions}"
         )
         channels = 2 if goal_conditioned else 1
+        # What prepare() feeds the body, per image: pooled for the MLP.
+        self.input_shape = (height // pool, width // pool) if kind == "mlp" else (height, width)
         if kind == "mlp":
             if height % pool or width % pool:
                 raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
@@ -56,23 +62,47 @@ class QNetwork(nn.Module):
             raise ValueError(f"unknown network kind {kind!r}; allowed: mlp, cnn")
 
     def prepare(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
-        """The network's input from uint8 images: scaled, goal stacked, pooled (MLP).
+        """The network's input from uint8 images: pooled (MLP), scaled, goal stacked.
 
-        Parameter-free, so one prepared input serves the online and the target network.
+        Takes full-size images (the environment's, when acting) or images already pooled by
+        ``pool_frames`` (replay's, when learning). Parameter-free, so one prepared input
+        serves the online and the target network.
         """
-        x = obs.float().unsqueeze(1) / 255.0
+        images = [obs]
         if self.goal_conditioned:
             if goal is None:
                 raise ValueError("GDQN needs a goal image")
-            x = torch.cat([x, goal.float().unsqueeze(1) / 255.0], dim=1)
-        if self.kind == "mlp":
-            if self.pool > 1:
-                x = F.avg_pool2d(x, self.pool)
-            x = x.flatten(1)
-        return x
+            images.append(goal)
+        x = torch.stack([self._pooled(i.float()) for i in images], dim=1) / 255.0
+        return x.flatten(1) if self.kind == "mlp" else x
+
+    def _pooled(self, images: torch.Tensor) -> torch.Tensor:
+        if self.kind != "mlp" or self.pool == 1 or tuple(images.shape[1:]) == self.input_shape:
+            return images
+        return F.avg_pool2d(images.unsqueeze(1), self.pool).squeeze(1)
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         return self.body(self.prepare(obs, goal))
+
+
+def pool_frames(images: np.ndarray, pool: int) -> np.ndarray:
+    """uint8 images (..., H, W) averaged over pool x pool squares, rounded back to uint8.
+
+    Exact for grid-aligned frames (every square one value), which the stacking frames are.
+    """
+    if pool == 1:
+        return images
+    *lead, height, width = images.shape
+    if height % pool or width % pool:
+        raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
+    squares = images.reshape(*lead, height // pool, pool, width // pool, pool)
+    sums = squares.sum(axis=(-3, -1), dtype=np.uint32)
+    return ((sums + pool * pool // 2) // (pool * pool)).astype(np.uint8)
+
+
+def replay_pool(config) -> int:
+    """The pooling the actors apply before the wire: the MLP's, none for the CNN."""
+    return config.pool if config.network == "mlp" else 1
 
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:

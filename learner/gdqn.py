@@ -41,7 +41,10 @@ class GDQNLearner:
         self.config, self.device = config, device
         self.online = online.to(device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        # The fused Adam is one kernel for all parameters: half the optimizer's cost for this
+        # small MLP on a CPU (bench.learner_update).
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr,
+                                          fused=device.type in ("cpu", "cuda"))
         self.updates = 0
 
     def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

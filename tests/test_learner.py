@@ -4,7 +4,8 @@ import torch
 
 from common import checkpoint, wire
 from common.config import TrainConfig
-from common.networks import QNetwork, export_weights, load_weights
+from actors.adder import NStepAdder
+from common.networks import QNetwork, export_weights, load_weights, pool_frames
 from learner.gdqn import GDQNLearner
 
 
@@ -110,3 +111,34 @@ def test_learner_service_resumes_from_the_newest_checkpoint(tmp_path):
             LearnerService(other, bus, str(tmp_path), torch.device("cpu"))
     finally:
         bus.close()
+
+
+def test_replay_frames_pooled_by_the_actor_give_the_network_the_same_input():
+    """Actors pool frames before the wire; on grid-aligned frames that changes nothing."""
+    rng = np.random.default_rng(0)
+    cells = rng.integers(0, 2, (5, 16, 16), dtype=np.uint8) * 255
+    full = np.kron(cells, np.ones((4, 4), np.uint8))  # 64x64, every 4x4 square one value
+    pooled = pool_frames(full, 4)
+    np.testing.assert_array_equal(pooled, cells)
+    net = QNetwork((64, 64), 3, goal_conditioned=True, pool=4)
+    as_tensor = torch.from_numpy
+    with torch.no_grad():
+        torch.testing.assert_close(net.prepare(as_tensor(full), as_tensor(full[::-1].copy())),
+                                   net.prepare(as_tensor(pooled), as_tensor(pooled[::-1].copy())))
+    # Not grid-aligned: the rounded mean, within half a grey level of the exact one.
+    noisy = rng.integers(0, 256, (2, 8, 8), dtype=np.uint8)
+    exact = noisy.reshape(2, 4, 2, 4, 2).mean(axis=(2, 4))
+    assert np.abs(pool_frames(noisy, 2) - exact).max() <= 0.5
+    with pytest.raises(ValueError, match="multiple of pool 3"):
+        pool_frames(noisy, 3)
+
+
+def test_adder_publishes_pooled_frames_and_goals():
+    adder = NStepAdder(1, 0.9, pool=4)
+    frame = np.kron(np.eye(4, dtype=np.uint8) * 255, np.ones((4, 4), np.uint8))  # 16x16
+    adder.reset(frame, frame.T.copy())
+    adder.add(1, 0.5, frame, True, False)
+    chunk = adder.chunk("a")
+    assert chunk["frames"].shape == (2, 4, 4) and chunk["goal"].shape == (4, 4)
+    np.testing.assert_array_equal(chunk["frames"][0], np.eye(4, dtype=np.uint8) * 255)
+    assert chunk["hindsight_goals"].shape == (0, 4, 4)
