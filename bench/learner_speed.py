@@ -3,8 +3,9 @@ latency of a weight broadcast from the learner's publish to an actor's load.
 
     python -m bench.learner_speed [--seconds 8] [--repeats 3]
 
-bare     plain torch: the GDQN MLP (64x64 images pooled to 16x16, goal as second input, 2x64),
-         batch 32 of random uint8 images already in memory, forward, Huber TD loss, Adam.
+bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a second input,
+         Huber TD loss, fused Adam) on one batch of 32 already in memory, at the resolution
+         replay serves (16x16, pooled by the actors).
 service  the real LearnerService pulling batches from a real replay server process (filled
          with real 2-block transitions, rate limiter wide open; plain DQN targets like the bare
          loop), publishing weights every 50
@@ -21,13 +22,14 @@ import sys
 import threading
 import time
 
+import numpy as np
 import torch
-from torch.nn import functional as F
 
 from bench.common import free_port, machine, realistic_chunks
 from common.bus import Bus
 from common.config import TrainConfig
 from common.networks import QNetwork
+from learner.gdqn import GDQNLearner
 from learner.service import LearnerService
 
 LISTENER = r"""
@@ -52,31 +54,29 @@ bus.close()
 """
 
 
+def bench_config() -> TrainConfig:
+    return TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=False,
+                       checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12).resolve()
+
+
 def bare_updates_per_second(seconds: float) -> float:
+    """The service's own update (GDQNLearner.update) on one batch already in memory."""
     torch.manual_seed(0)
-    online = QNetwork((64, 64), 3, True, pool=4)
-    target = QNetwork((64, 64), 3, True, pool=4)
-    target.load_state_dict(online.state_dict())
-    opt = torch.optim.Adam(online.parameters(), lr=5e-4)
-    g = torch.Generator().manual_seed(0)
-    obs, nxt, goal = (torch.randint(0, 256, (32, 64, 64), generator=g, dtype=torch.uint8) for _ in range(3))
-    action, reward, discount = torch.randint(0, 3, (32,), generator=g), torch.rand(32), torch.full((32,), 0.97)
+    learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), bench_config(), torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 2, (32, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames
+    batch = {"obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:4], "goal_index": rng.integers(0, 4, 32),
+             "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.random(32, np.float32),
+             "discounts": np.full(32, 0.97, np.float32)}
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        q = online(obs, goal).gather(1, action[:, None]).squeeze(1)
-        with torch.no_grad():
-            y = reward + discount * target(nxt, goal).max(1).values
-        loss = F.smooth_l1_loss(q, y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        learner.update(batch)
         n += 1
     return n / (time.perf_counter() - start)
 
 
 def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, list[float]]:
-    config = TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=False,
-                         checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12).resolve()
+    config = bench_config()
     bus = Bus("bench", connect=[endpoint])
     listener = subprocess.Popen([sys.executable, "-c", LISTENER.format(endpoint=endpoint, seconds=seconds + 4)],
                                 stdout=subprocess.PIPE, text=True)
@@ -89,6 +89,7 @@ def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, li
     threading.Timer(1.0 + seconds, lambda: (marks.update(end=(service.learner.updates, time.perf_counter())), stop.set())).start()
     service.run(stop)
     (u0, t0), (u1, t1) = marks["start"], marks["end"]
+    print(f"  waited {service.wait_seconds:.1f} s for batches", flush=True)
     out = listener.communicate(timeout=60)[0]
     latencies = [float(x) for x in out.split()[1:]]
     bus.close()

@@ -10,6 +10,8 @@ frames are grid-aligned, so pooling before or inside the network gives the same 
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch import nn
@@ -88,16 +90,23 @@ class QNetwork(nn.Module):
 def pool_frames(images: np.ndarray, pool: int) -> np.ndarray:
     """uint8 images (..., H, W) averaged over pool x pool squares, rounded back to uint8.
 
-    Exact for grid-aligned frames (every square one value), which the stacking frames are.
+    Exact for grid-aligned frames (every square one value), which the stacking frames are;
+    otherwise within half a grey level. Two small matrix products: numpy's strided
+    reductions over the same squares are ~5x slower.
     """
     if pool == 1:
         return images
-    *lead, height, width = images.shape
+    *_, height, width = images.shape
     if height % pool or width % pool:
         raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
-    squares = images.reshape(*lead, height // pool, pool, width // pool, pool)
-    sums = squares.sum(axis=(-3, -1), dtype=np.uint32)
-    return ((sums + pool * pool // 2) // (pool * pool)).astype(np.uint8)
+    sums = _summing_matrix(height, pool).T @ images.astype(np.float32) @ _summing_matrix(width, pool)
+    return np.rint(sums / (pool * pool)).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def _summing_matrix(size: int, pool: int) -> np.ndarray:
+    """(size, size // pool): column j sums the pixels pool * j .. pool * j + pool - 1."""
+    return np.kron(np.eye(size // pool, dtype=np.float32), np.ones((pool, 1), np.float32))
 
 
 def replay_pool(config) -> int:
@@ -130,8 +139,12 @@ def load_weights(net: QNetwork, message: dict) -> None:
 
 
 def greedy_q(net: QNetwork, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """Q-values of one state (numpy in, numpy out), for acting."""
+    """Q-values of one state (numpy in, numpy out), for acting.
+
+    The MLP's pooling is done in numpy first (cheaper than torch's for one image).
+    """
+    pool = net.pool if net.kind == "mlp" else 1
     with torch.inference_mode():
-        o = torch.from_numpy(obs).unsqueeze(0)
-        g = torch.from_numpy(goal).unsqueeze(0) if net.goal_conditioned else None
+        o = torch.from_numpy(pool_frames(obs, pool)).unsqueeze(0)
+        g = torch.from_numpy(pool_frames(goal, pool)).unsqueeze(0) if net.goal_conditioned else None
         return net(o, g)[0].numpy()

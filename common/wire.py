@@ -11,7 +11,8 @@ Kinds and their fields (``A[dtype, rank]`` is an array):
 transitions  actor -> replay. One chunk of an episode's n-step transitions. Frames (the
              observations) travel once: ``frames`` are the episode's frames numbered from
              ``frame_start``; ``obs_index``/``next_index`` point at episode frame numbers.
-             The goal image travels once per episode, in chunk 0.
+             The goal image travels once per episode, in chunk 0. Frames and goals are
+             at the network's input resolution (pooled by the actor; 16x16 by default).
              actor str, episode int, chunk int, frame_start int, frames A[u1,3],
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
              rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,
