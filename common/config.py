@@ -39,8 +39,11 @@ class TrainConfig:
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
         1 for the grid world.
     image_size: side of the stacking observation in pixels.
-    gamma: discount factor (default 0.99 stacking; 0.9 grid world, where the success measure
-        is the shortest path and a steeper discount separates it from detours).
+    gamma: discount factor (the paper does not give one). Default 0.95 for stacking: at 0.99
+        a step spent moving sideways at the top costs 1% of the value, less than the
+        network's error, and greedy agents looped left/right until the step limit
+        (docs/RESULTS.md); 0.9 for the grid world, where the success measure is the shortest
+        path and a steeper discount separates it from detours.
     n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
     double_dqn: pick the bootstrap action with the online network, value it with the target.
     her: hindsight relabelling (stacking): the actors also store each block's moves with the
@@ -49,7 +52,10 @@ class TrainConfig:
         transitions count as inserts for the rate limiter.
     lr: Adam learning rate.
     batch_size: transitions per learner update.
-    target_update_every: learner updates between target-network syncs.
+    target_update_every: learner updates between target-network syncs (default 2,000 for
+        stacking, 8,000 environment steps, close to Nature DQN's 10,000; 500 was less stable
+        in our runs, docs/RESULTS.md;
+        500 for the grid world, whose runs are 20-60k steps).
     grad_clip: gradient norm clip.
     samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
         (batch 32 at 8 per insert = one update every 4 environment steps).
@@ -90,7 +96,7 @@ class TrainConfig:
     her: bool = False
     lr: float = 5e-4
     batch_size: int = 32
-    target_update_every: int = 500
+    target_update_every: int | None = None
     grad_clip: float = 10.0
     samples_per_insert: float = 8.0
     min_replay: int = 1000
@@ -200,7 +206,9 @@ class TrainConfig:
             raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
         fast = c.preset == "fast"
         if c.gamma is None:
-            c.gamma = 0.9 if c.is_grid else 0.99
+            c.gamma = 0.9 if c.is_grid else 0.95
+        if c.target_update_every is None:
+            c.target_update_every = 500 if c.is_grid else 2000
         if c.eval_epsilon is None:
             c.eval_epsilon = 0.0 if c.is_grid else 0.05
         if c.n_step is None:

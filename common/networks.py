@@ -138,13 +138,28 @@ def load_weights(net: QNetwork, message: dict) -> None:
     net.load_state_dict(state)
 
 
-def greedy_q(net: QNetwork, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """Q-values of one state (numpy in, numpy out), for acting.
+def q_function(net: QNetwork):
+    """Q-values of one state for acting, ``q(obs, goal) -> (n_actions,)``, numpy in and out.
 
-    The MLP's pooling is done in numpy first (cheaper than torch's for one image).
+    Uses ``net``'s weights as they are now: take a new one after loading weights. The MLP
+    runs as numpy matrix products on a copy of its weights (for a single state torch's
+    per-call overhead is many times the arithmetic); the CNN runs in torch.
     """
-    pool = net.pool if net.kind == "mlp" else 1
-    with torch.inference_mode():
-        o = torch.from_numpy(pool_frames(obs, pool)).unsqueeze(0)
-        g = torch.from_numpy(pool_frames(goal, pool)).unsqueeze(0) if net.goal_conditioned else None
-        return net(o, g)[0].numpy()
+    if net.kind != "mlp":
+        def torch_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                o = torch.from_numpy(obs).unsqueeze(0)
+                g = torch.from_numpy(goal).unsqueeze(0) if net.goal_conditioned else None
+                return net(o, g)[0].numpy()
+        return torch_q
+    layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
+              for m in net.body if isinstance(m, nn.Linear)]
+
+    def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        images = [obs, goal] if net.goal_conditioned else [obs]
+        x = np.concatenate([pool_frames(i, net.pool).reshape(-1) for i in images]).astype(np.float32) / 255.0
+        for weight, bias in layers[:-1]:
+            x = np.maximum(x @ weight + bias, 0.0)
+        weight, bias = layers[-1]
+        return x @ weight + bias
+    return mlp_q

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from common.bus import Bus
-from common.networks import greedy_q, load_weights, network_for_env
+from common.networks import load_weights, network_for_env, q_function
 
 log = logging.getLogger(__name__)
 
@@ -21,6 +21,7 @@ log = logging.getLogger(__name__)
 class Policy:
     def __init__(self, config, env, bus: Bus):
         self.net = network_for_env(config, env).eval()
+        self.q = q_function(self.net)
         self.n_actions = env.action_space.n
         self.bus = bus
         self.version = 0
@@ -33,6 +34,7 @@ class Policy:
             return False
         try:
             load_weights(self.net, message)
+            self.q = q_function(self.net)
         except ValueError as error:
             self.bus.dropped["bad_weights"] += 1
             log.warning("ignored weights version %d: %s", message["version"], error)
@@ -53,7 +55,7 @@ class Policy:
 
     def act(self, obs: np.ndarray, goal: np.ndarray, epsilon: float, rng: np.random.Generator):
         """(action, Q-values): random with probability epsilon, else greedy (ties: lowest)."""
-        q = greedy_q(self.net, obs, goal)
+        q = self.q(obs, goal)
         if rng.random() < epsilon:
             return int(rng.integers(self.n_actions)), q
         return int(np.argmax(q)), q

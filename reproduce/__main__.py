@@ -16,7 +16,8 @@ Profiles:
          epsilon annealed over the first 20, replay = the annealing length, test epochs of
          1,000 / 100 steps, MLP 2x64, 1-step targets (preset paper).
   quick  the fast preset (3-step double DQN), shorter: grid 20 epochs of the paper's size,
-         stacking 10 (2 blocks) or 15 (3, 4 blocks) epochs of 10,000 steps; one actor each.
+         stacking 10 (2 blocks) or 20 (3, 4 blocks) epochs of 10,000 steps; one actor each.
+Runs start longest first, so the sweep does not end on one long run beside an idle core.
 """
 from __future__ import annotations
 
@@ -54,6 +55,10 @@ class Cell:
     column: str
     flags: list
 
+    @property
+    def total_steps(self) -> int:
+        return int(self.flags[self.flags.index("--total-steps") + 1])
+
     def run_dir(self, root: str, seed: int) -> str:
         return os.path.join(root, f"{self.name}-s{seed}")
 
@@ -66,7 +71,7 @@ def cells(profile: str) -> list[Cell]:
             flags = ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
             out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
     for n in (2, 3, 4):
-        epochs = 100 if profile == "paper" else (10 if n == 2 else 15)
+        epochs = 100 if profile == "paper" else (10 if n == 2 else 20)
         for column, (agent, reward) in VARIANTS.items():
             flags = ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
@@ -135,7 +140,7 @@ def main(argv=None) -> int:
     if args.jobs < 1:
         raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
     actors = args.actors or (1 if args.profile == "quick" else 2)
-    jobs = [(c, s) for c in all_cells for s in seeds]
+    jobs = sorted(((c, s) for c in all_cells for s in seeds), key=lambda job: -job[0].total_steps)
     print(f"{len(jobs)} runs ({len(all_cells)} cells x {len(seeds)} seeds), {args.jobs} at a time, into {root}", flush=True)
     failed = []
     pool = ThreadPoolExecutor(args.jobs)

@@ -5,7 +5,7 @@ import torch
 from common import checkpoint, wire
 from common.config import TrainConfig
 from actors.adder import NStepAdder
-from common.networks import QNetwork, export_weights, load_weights, pool_frames
+from common.networks import QNetwork, export_weights, load_weights, pool_frames, q_function
 from learner.gdqn import GDQNLearner
 
 
@@ -56,7 +56,7 @@ def test_dqn_ignores_the_goal_and_gdqn_uses_it():
 
 
 def test_checkpoint_round_trip_is_weights_only(tmp_path):
-    config = TrainConfig()
+    config = TrainConfig().resolve()
     learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
     learner.update(fixed_batch(np.random.default_rng(2)))
     state = learner.state()
@@ -142,3 +142,19 @@ def test_adder_publishes_pooled_frames_and_goals():
     assert chunk["frames"].shape == (2, 4, 4) and chunk["goal"].shape == (4, 4)
     np.testing.assert_array_equal(chunk["frames"][0], np.eye(4, dtype=np.uint8) * 255)
     assert chunk["hindsight_goals"].shape == (0, 4, 4)
+
+
+@pytest.mark.parametrize("kind, goal_conditioned, size, pool", [("mlp", True, 64, 4), ("mlp", False, 64, 4), ("mlp", True, 7, 1), ("cnn", True, 40, 1)])
+def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool):
+    torch.manual_seed(0)
+    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool).eval()
+    rng = np.random.default_rng(1)
+    obs, goal = (rng.integers(0, 256, (size, size), dtype=np.uint8) for _ in range(2))
+    with torch.no_grad():
+        expected = net(torch.from_numpy(obs)[None], torch.from_numpy(goal)[None])[0].numpy()
+    # Off-grid random images: pooling rounds to whole grey levels, so allow for that.
+    np.testing.assert_allclose(q_function(net)(obs, goal), expected, atol=2e-3)
+    aligned = np.kron(rng.integers(0, 2, (size // pool, size // pool), dtype=np.uint8) * 255, np.ones((pool, pool), np.uint8))
+    with torch.no_grad():
+        expected = net(torch.from_numpy(aligned)[None], torch.from_numpy(aligned.T.copy())[None])[0].numpy()
+    np.testing.assert_allclose(q_function(net)(aligned, aligned.T.copy()), expected, rtol=1e-5, atol=1e-6)
