@@ -233,5 +233,15 @@ def read_index(path: str) -> list[dict]:
     return entries
 
 
+def unused_path(path: str) -> str:
+    """``path``, or ``<stem>-2<ext>``, ``-3``, ... if it is taken."""
+    stem, ext = os.path.splitext(path)
+    k = 1
+    while os.path.exists(path):
+        k += 1
+        path = f"{stem}-{k}{ext}"
+    return path
+
+
 def new_mcap_path(directory: str) -> str:
     return os.path.join(directory, f"episodes-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.mcap")

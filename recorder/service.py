@@ -16,7 +16,7 @@ import time
 
 from common.bus import Bus
 from common.config import TrainConfig
-from recorder.episode_files import McapEpisodeWriter, append_index, new_mcap_path, save_blueprint, write_rrd
+from recorder.episode_files import McapEpisodeWriter, append_index, new_mcap_path, save_blueprint, unused_path, write_rrd
 
 log = logging.getLogger(__name__)
 STACKING_ACTIONS = ("left", "right", "down")
@@ -61,8 +61,10 @@ class Recorder:
         writer.write(meta, message, self.action_names)
         rrd = None
         if message["episode"] % self.rrd_every == 0:
-            rrd = os.path.join(directory, "rrd", f"ep{message['episode']:06d}.rrd")
-            write_rrd(rrd, f"{self.run_name}-{source}-ep{message['episode']}", meta, message["frames"], message["goal"],
+            # A restarted actor or evaluator numbers its episodes from 0 again: never overwrite.
+            rrd = unused_path(os.path.join(directory, "rrd", f"ep{message['episode']:06d}.rrd"))
+            stem = os.path.splitext(os.path.basename(rrd))[0]
+            write_rrd(rrd, f"{self.run_name}-{source}-{stem}", meta, message["frames"], message["goal"],
                       message["actions"], message["rewards"], message["q"], self.action_names)
         append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
                                            rrd=os.path.relpath(rrd, self.root) if rrd else None))
