@@ -16,7 +16,7 @@ Profiles:
          epsilon annealed over the first 20, replay = the annealing length, test epochs of
          1,000 / 100 steps, MLP 2x64, 1-step targets (preset paper).
   quick  the fast preset (3-step double DQN), shorter: grid 20 epochs of the paper's size,
-         stacking 10 (2 blocks) or 20 (3, 4 blocks) epochs of 10,000 steps; one actor each.
+         stacking 15 (2 blocks) or 25 (3, 4 blocks) epochs of 10,000 steps; one actor each.
 Runs start longest first, so the sweep does not end on one long run beside an idle core.
 """
 from __future__ import annotations
@@ -27,8 +27,10 @@ import json
 import os
 import shutil
 import socket
+import signal
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
@@ -71,7 +73,7 @@ def cells(profile: str) -> list[Cell]:
             flags = ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
             out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
     for n in (2, 3, 4):
-        epochs = 100 if profile == "paper" else (10 if n == 2 else 20)
+        epochs = 100 if profile == "paper" else (15 if n == 2 else 25)
         for column, (agent, reward) in VARIANTS.items():
             flags = ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
@@ -94,9 +96,44 @@ def finished(run_dir: str) -> bool:
     return not summary.get("failed") and not summary.get("interrupted") and summary.get("final_evaluation") is not None
 
 
+class Runs:
+    """The launcher processes in flight, so that an interrupt reaches them too."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.processes: set[subprocess.Popen] = set()
+        self.stopping = False
+
+    def start(self, argv: list[str], log) -> subprocess.Popen | None:
+        with self.lock:
+            if self.stopping:
+                return None
+            process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+            self.processes.add(process)
+            return process
+
+    def finish(self, process: subprocess.Popen) -> int:
+        code = process.wait()
+        with self.lock:
+            self.processes.discard(process)
+        return code
+
+    def interrupt(self) -> None:
+        """No new runs; each running launcher gets SIGINT and stops itself cleanly."""
+        with self.lock:
+            self.stopping = True
+            for process in self.processes:
+                process.send_signal(signal.SIGINT)
+
+
+RUNS = Runs()
+
+
 def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:
     run_dir = cell.run_dir(root, seed)
     if finished(run_dir):
+        return {"cell": cell.name, "seed": seed, "skipped": True}
+    if RUNS.stopping:
         return {"cell": cell.name, "seed": seed, "skipped": True}
     shutil.rmtree(run_dir, ignore_errors=True)
     os.makedirs(run_dir)
@@ -105,7 +142,10 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
             "--run-dir", run_dir, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-episode-logs", *cell.flags, *extra]
     started = time.time()
     with open(os.path.join(run_dir, "launcher.log"), "wb") as log:
-        code = subprocess.call(argv, stdout=log, stderr=subprocess.STDOUT)
+        process = RUNS.start(argv, log)
+        if process is None:
+            return {"cell": cell.name, "seed": seed, "skipped": True}
+        code = RUNS.finish(process)
     elapsed = time.time() - started
     with open(os.path.join(run_dir, "cell.json"), "w") as f:
         json.dump({"cell": dataclasses.asdict(cell), "seed": seed, "command": argv, "exit_code": code,
@@ -124,6 +164,10 @@ def main(argv=None) -> int:
     parser.add_argument("--extra", default="", help="more launcher flags for every run, e.g. '--total-steps 600'")
     parser.add_argument("--publish", default=None, help="also copy results.md and plots here (e.g. docs)")
     args = parser.parse_args(argv)
+    # Ctrl-C, and SIGTERM alike, stop the sweep (even when started in the background, where
+    # the shell leaves SIGINT ignored).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     root = os.path.abspath(args.out or os.path.join("runs", f"reproduce-{args.profile}"))
     os.makedirs(root, exist_ok=True)
     try:
@@ -158,7 +202,8 @@ def main(argv=None) -> int:
                 else:
                     bar.write(f"{result['cell']} seed {result['seed']}: done in {result['wall_s']:.0f} s")
     except KeyboardInterrupt:
-        print("interrupted: the runs in progress stop themselves; run the same command again to resume", file=sys.stderr)
+        print("interrupted: stopping the runs in progress; run the same command again to resume", file=sys.stderr)
+        RUNS.interrupt()
         pool.shutdown(wait=True, cancel_futures=True)
         return 130
     pool.shutdown()

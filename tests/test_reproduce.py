@@ -1,9 +1,11 @@
 """One tiny cell through the reproduction command, end to end, and its resume."""
+import json
 import os
+import signal
 import subprocess
 import sys
 
-from tests.helpers import ROOT
+from tests.helpers import ROOT, wait_for
 
 TINY = "--total-steps 600 --epoch-steps 300 --test-steps 60 --min-replay 100"
 
@@ -27,3 +29,25 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "reproduce", "--only", "grid-9-gdqn", "--out", str(out)],
                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
     assert bad.returncode != 0 and "grid-9-gdqn" in bad.stderr
+
+
+def test_sigterm_stops_the_sweep_and_its_running_launcher_cleanly(tmp_path):
+    """Even started in the background (SIGINT ignored), the sweep stops its runs and exits."""
+    out = tmp_path / "sweep"
+    argv = [sys.executable, "-m", "reproduce", "--only", "grid-5-gdqn", "--seeds", "0", "--jobs", "1",
+            "--out", str(out), "--extra", "--total-steps 500000 --epoch-steps 300 --test-steps 60 --min-replay 100"]
+    env = dict(os.environ, HOME=str(tmp_path / "home"))
+    sweep = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        evaluations = out / "grid-5-gdqn-s0" / "evaluations.jsonl"
+        wait_for(lambda: evaluations.exists() and evaluations.stat().st_size > 0, 120, what="the run's first test epoch")
+        sweep.send_signal(signal.SIGTERM)
+        assert sweep.wait(timeout=90) == 130
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.wait()
+    summary = json.loads((out / "grid-5-gdqn-s0" / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    assert "interrupted" in sweep.stderr.read()
