@@ -36,6 +36,8 @@ def load_run(run_dir: str) -> dict | None:
         "last3_SR": statistics.mean(e["SR"] for e in last),
         "last3_OR": statistics.mean(e["OR"] for e in last) if last[0]["OR"] is not None else None,
         "wall_s": meta.get("wall_s"), "command": meta.get("command"), "env_steps": evals[-1]["env_steps"],
+        # How many test episodes ran into the step limit (greedy loops), over the whole run.
+        "truncated": sum(e["reasons"].get("truncated", 0) for e in evals) / max(1, sum(e["episodes"] for e in evals)),
     }
 
 
@@ -49,11 +51,17 @@ def _agg(values) -> str:
     return f"{mean:.2f} ({min(values):.2f}–{max(values):.2f})"
 
 
+def _percent(values) -> str:
+    values = list(values)
+    return f"{statistics.mean(values):.0%}" if values else "–"
+
+
 def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_stacking: dict, publish: str | None) -> dict:
     runs = {c.name: [r for s in seeds if (r := load_run(c.run_dir(root, s)))] for c in cells}
     lines = [f"# Results: profile `{profile}`, seeds {', '.join(map(str, seeds))}", "",
              "Each cell: mean over seeds, (min–max) beside it. *best* = the best test epoch of a run (the paper's",
-             "figure); *last 3* = mean of its last three test epochs.", ""]
+             "figure); *last 3* = mean of its last three test epochs; *step limit* = share of all test",
+             "episodes that ran into the step limit (greedy loops).", ""]
     lines += ["## Grid world: shortest-path success ratio", "",
               "| grid | paper DQN | ours DQN best | ours DQN last 3 | paper GDQN | ours GDQN best | ours GDQN last 3 |",
               "|---|---|---|---|---|---|---|"]
@@ -63,8 +71,8 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
                      f"{_agg(r['last3_SR'] for r in d)} | {paper_grid[size]['gdqn']:.2f} | {_agg(r['best_SR'] for r in g)} | "
                      f"{_agg(r['last3_SR'] for r in g)} |")
     lines += ["", "## Target stacking: overlap ratio (OR) and success rate (SR)", "",
-              "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best | ours OR last 3 | ours SR last 3 | steps | wall |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best | ours OR last 3 | ours SR last 3 | step limit | steps | wall |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for n in (2, 3, 4):
         for column, (p_or, p_sr) in paper_stacking[n].items():
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
@@ -72,7 +80,8 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
             steps = f"{rs[0]['env_steps']:,}" if rs else "–"
             wall = f"{statistics.mean(r['wall_s'] for r in rs if r['wall_s']) / 60:.1f} min" if rs and all(r["wall_s"] for r in rs) else "–"
             lines.append(f"| {n} | {column} | {p_or:.2f} | {p_sr:.2f} | {_agg(r['best_OR'] for r in rs)} | {_agg(r['best_SR'] for r in rs)} | "
-                         f"{_agg(r['last3_OR'] for r in rs)} | {_agg(r['last3_SR'] for r in rs)} | {steps} | {wall} |")
+                         f"{_agg(r['last3_OR'] for r in rs)} | {_agg(r['last3_SR'] for r in rs)} | "
+                         f"{_percent(r['truncated'] for r in rs)} | {steps} | {wall} |")
     lines += ["", "## Commands", ""]
     for c in cells:
         for s, r in zip(seeds, runs.get(c.name, [])):
