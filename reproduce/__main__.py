@@ -1,6 +1,6 @@
 """python -m reproduce: the paper's two result tables, through the real service.
 
-    python -m reproduce --profile quick            # every cell, ~60 min on 2 cores
+    python -m reproduce --profile quick            # every cell, ~50 min on 2 cores
     python -m reproduce --profile paper            # the paper's protocol (many hours)
     python -m reproduce --profile quick --only grid-5-gdqn --seeds 0
 
