@@ -62,9 +62,10 @@ class Recorder:
         rrd = None
         if message["episode"] % self.rrd_every == 0:
             # A restarted actor or evaluator numbers its episodes from 0 again: never overwrite.
-            rrd = unused_path(os.path.join(directory, "rrd", f"ep{message['episode']:06d}.rrd"))
-            stem = os.path.splitext(os.path.basename(rrd))[0]
-            write_rrd(rrd, f"{self.run_name}-{source}-{stem}", meta, message["frames"], message["goal"],
+            name = f"ep{message['episode']:06d}"
+            rrd = unused_path(os.path.join(directory, "rrd", f"{name}.rrd"))
+            renamed = os.path.splitext(os.path.basename(rrd))[0][len(name):]  # "" or "-2", "-3", ...
+            write_rrd(rrd, f"{self.run_name}-{source}-ep{message['episode']}{renamed}", meta, message["frames"], message["goal"],
                       message["actions"], message["rewards"], message["q"], self.action_names)
         append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
                                            rrd=os.path.relpath(rrd, self.root) if rrd else None))

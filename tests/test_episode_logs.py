@@ -184,4 +184,5 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
         writer.close()
     entries = read_index(str(tmp_path / "episodes" / "index.jsonl"))
     assert [e["rrd"] for e in entries] == ["actor-0/rrd/ep000000.rrd", "actor-0/rrd/ep000000-2.rrd"]
-    assert all(os.path.getsize(tmp_path / "episodes" / e["rrd"]) > 0 for e in entries)
+    ids = [RrdReader(str(tmp_path / "episodes" / e["rrd"])).recordings()[0].recording_id for e in entries]
+    assert ids == ["r-actor-0-ep0", "r-actor-0-ep0-2"]
