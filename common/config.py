@@ -52,10 +52,9 @@ class TrainConfig:
         transitions count as inserts for the rate limiter.
     lr: Adam learning rate.
     batch_size: transitions per learner update.
-    target_update_every: learner updates between target-network syncs (default 2,000 for
-        stacking, 8,000 environment steps, close to Nature DQN's 10,000; 500 was less stable
-        in our runs, docs/RESULTS.md;
-        500 for the grid world, whose runs are 20-60k steps).
+    target_update_every: learner updates between target-network syncs. Default 2,000 for
+        stacking (8,000 environment steps, near Nature DQN's 10,000; 500 was less stable
+        here, docs/RESULTS.md); 500 for the grid world, whose runs are 20-60k steps.
     grad_clip: gradient norm clip.
     samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
         (batch 32 at 8 per insert = one update every 4 environment steps).

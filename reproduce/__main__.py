@@ -131,9 +131,7 @@ RUNS = Runs()
 
 def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:
     run_dir = cell.run_dir(root, seed)
-    if finished(run_dir):
-        return {"cell": cell.name, "seed": seed, "skipped": True}
-    if RUNS.stopping:
+    if finished(run_dir) or RUNS.stopping:
         return {"cell": cell.name, "seed": seed, "skipped": True}
     shutil.rmtree(run_dir, ignore_errors=True)
     os.makedirs(run_dir)
