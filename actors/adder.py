@@ -38,6 +38,7 @@ class NStepAdder:
     def reset(self, first_obs: np.ndarray, goal: np.ndarray) -> None:
         self.episode += 1
         self.goal = goal
+        self.wire_goal = pool_frames(goal, self.pool)  # once per episode, not per chunk
         self.frames = [first_obs]
         self.actions: list[int] = []
         self.rewards: list[float] = []
@@ -100,14 +101,14 @@ class NStepAdder:
         hindsight, self.hindsight_goals = self.hindsight_goals, []
         new_frames = self.frames[self.frames_sent :]
         wire_images = lambda images: pool_frames(np.stack(images), self.pool)  # noqa: E731
-        empty = np.zeros((0,) + pool_frames(self.goal, self.pool).shape, np.uint8)
+        empty = np.zeros((0,) + self.wire_goal.shape, np.uint8)
         fields = {
             "actor": actor,
             "episode": self.episode,
             "chunk": self.chunks_sent,
             "frame_start": self.frames_sent,
             "frames": wire_images(new_frames) if new_frames else empty,
-            "goal": pool_frames(self.goal, self.pool) if self.chunks_sent == 0 else None,
+            "goal": self.wire_goal if self.chunks_sent == 0 else None,
             "obs_index": np.array([r[0] for r in ready], np.int32),
             "next_index": np.array([r[1] for r in ready], np.int32),
             "actions": np.array([r[2] for r in ready], np.uint8),
