@@ -214,6 +214,21 @@ def write_rrd(path: str, recording_id: str, meta: dict, frames: np.ndarray, goal
         rec.send_columns("actions", indexes=later, columns=rr.TextLog.columns(text=texts))
     rec.flush()
     rec.disconnect()
+    del rec
+    _release_orphaned_recordings()
+
+
+def _release_orphaned_recordings() -> None:
+    """Free the native side of recordings nobody references any more.
+
+    Rerun 0.41 does not free a dropped ``RecordingStream`` by itself: each one keeps two
+    threads and ~0.45 MiB (a recorder writing an .rrd per episode grew by ~0.5 GB a minute).
+    Its own ``__del__`` only disconnects orphans; this binding also cleans them up, after
+    which threads and memory stay flat (tests/test_episode_logs.py).
+    """
+    release = getattr(rr.bindings, "flush_and_cleanup_orphaned_recordings", None)
+    if release is not None:
+        release()
 
 
 def append_index(path: str, entry: dict) -> None:

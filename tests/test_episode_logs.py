@@ -186,3 +186,26 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     assert [e["rrd"] for e in entries] == ["actor-0/rrd/ep000000.rrd", "actor-0/rrd/ep000000-2.rrd"]
     ids = [RrdReader(str(tmp_path / "episodes" / e["rrd"])).recordings()[0].recording_id for e in entries]
     assert ids == ["r-actor-0-ep0", "r-actor-0-ep0-2"]
+
+
+def test_writing_many_episode_recordings_does_not_keep_threads_or_memory(tmp_path):
+    """Each .rrd is its own Rerun recording; one left behind per episode grew the recorder
+    by ~0.5 GB a minute (two native threads and ~0.45 MiB each)."""
+    import psutil
+
+    from recorder.episode_files import write_rrd
+
+    frames = np.zeros((36, 64, 64), np.uint8)
+    args = (np.zeros((64, 64), np.uint8), np.zeros(35, np.uint8), np.zeros(35, np.float32), np.zeros((35, 3), np.float32))
+    me = psutil.Process()
+
+    def write(i):
+        write_rrd(str(tmp_path / f"ep{i % 3}.rrd"), f"leak-ep{i}", {"episode": i}, frames, *args, ("l", "r", "d"))
+
+    for i in range(20):  # warm up: the first calls start Rerun's shared threads
+        write(i)
+    threads, rss = me.num_threads(), me.memory_info().rss
+    for i in range(20, 220):
+        write(i)
+    assert me.num_threads() <= threads + 1, (threads, me.num_threads())
+    assert me.memory_info().rss - rss < 40 * 2**20  # was ~90 MiB for 200 episodes
