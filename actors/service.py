@@ -9,10 +9,11 @@ Flow control: the replay server's ``flow`` message says how many more transition
 (its rate limiter's credit). The actor takes its share (credit / actors) and pauses when it
 has used it, so a slow learner slows the actors instead of being outrun. Before the first
 flow message (no replay server yet) it waits rather than publish into the void. It stops when
-the replay server reports the run's ``total_steps`` inserted, on a control stop, or on SIGINT/SIGTERM.
+the replay server reports the run's ``total_steps`` environment steps stored, on a control
+stop, or on SIGINT/SIGTERM. A restarted actor starts a fresh episode.
 
-Epsilon follows the paper's schedule on the global step count (replay's insert count), or is
-fixed per actor with ``apex_epsilons``.
+Epsilon follows the paper's schedule on the global step count (the environment steps replay
+has stored, from ``flow``), or is fixed per actor with ``apex_epsilons``.
 """
 from __future__ import annotations
 
@@ -22,13 +23,13 @@ import time
 import numpy as np
 
 from actors.adder import NStepAdder
-from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
+from common.contract import DataContract, frame_pool
 from common.envs import shaping
 from common.episode_buffer import EpisodeBuffer
-from common.networks import replay_pool
 from common.policy import Policy
+from common.service import Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,8 @@ class ActorService:
         relabel = None
         if config.her:
             relabel = lambda prev, nxt, goal: shaping.shaped_reward(config.reward, prev, nxt, goal)  # noqa: E731
-        self.adder = NStepAdder(config.n_step, config.gamma, relabel, pool=replay_pool(config))
+        self.adder = NStepAdder(config.n_step, config.gamma, relabel, pool=frame_pool(config))
+        self.contract_tag = DataContract.from_config(config).tag
         self.rng = np.random.default_rng(config.actor_seed(index))
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.episode_log = EpisodeBuffer() if log_episodes else None
@@ -53,6 +55,7 @@ class ActorService:
         self.steps = 0
         self.episodes = 0
         self.throttled_s = 0.0
+        self.heartbeat = Heartbeat(bus, role, self.ident)
 
     # -- flow control ---------------------------------------------------------------------------
     def _take_flow(self) -> None:
@@ -62,10 +65,10 @@ class ActorService:
 
     @property
     def global_step(self) -> int:
-        return (self.flow["inserts"] if self.flow else 0) + self.steps_since_flow
+        return (self.flow["env_steps"] if self.flow else 0) + self.steps_since_flow
 
     def _budget_done(self) -> bool:
-        return self.flow["inserts"] >= self.config.total_steps
+        return self.flow["env_steps"] >= self.config.total_steps
 
     def _may_step(self) -> bool:
         """Within this actor's share of the replay's insert credit, and the budget not spent."""
@@ -79,6 +82,7 @@ class ActorService:
         warned = False
         while not stop.is_set() and not check_control():
             self._take_flow()
+            self.heartbeat.beat(self.stats)
             if self.flow is not None:
                 if self._budget_done():
                     return False  # the run's budget is in replay
@@ -96,7 +100,7 @@ class ActorService:
         return self.config.actor_epsilon(self.index, self.global_step)
 
     def _publish_chunk(self) -> None:
-        self.bus.send(self.bus.keys.transitions, "transitions", **self.adder.chunk(self.ident))
+        self.bus.send(self.bus.keys.transitions, "transitions", contract=self.contract_tag, **self.adder.chunk(self.ident))
 
     def run(self, stop, check_control=lambda: False) -> None:
         if not self._wait_for_credit(stop, check_control):
@@ -104,7 +108,6 @@ class ActorService:
         self.policy.fetch_latest()
         obs, info = self.env.reset(seed=self.config.actor_seed(self.index))
         self._begin_episode(obs, info)
-        last_stats = time.monotonic()
         while not stop.is_set() and not check_control():
             if not self._may_step() and not self._wait_for_credit(stop, check_control):
                 break
@@ -128,10 +131,7 @@ class ActorService:
                     self._publish_chunk()
                 obs = next_obs
             self._take_flow()
-            now = time.monotonic()
-            if now - last_stats >= 1.0:
-                self.bus.send(self.bus.keys.stats_of(self.role, self.ident), "stats", role=self.role, id=self.ident, fields=self.stats())
-                last_stats = now
+            self.heartbeat.beat(self.stats)
         self.close()
 
     def _begin_episode(self, obs: dict, info: dict) -> None:
@@ -160,15 +160,8 @@ class ActorService:
             "steps": self.steps, "episodes": self.episodes, "weight_version": self.policy.version,
             "weight_load_latency_ms": None if self.policy.load_latency is None else round(self.policy.load_latency * 1e3, 2),
             "epsilon": round(self.epsilon(), 4), "throttled_s": round(self.throttled_s, 1),
-            "dropped": dict(self.bus.dropped),
         }
 
     def close(self) -> None:
         self.env.close()
 
-
-def episode_key(bus: Bus, role: str, ident: str) -> str:
-    return bus.keys.episodes + f"/{role}/{ident}"
-
-
-__all__ = ["ActorService", "wire"]

@@ -46,7 +46,7 @@ class LocalBus:
         self.dropped = collections.Counter()
 
     def subscribe(self, key, kind, latest_only=False, capacity=256):
-        return _Inbox({"inserts": 0, "credit": 10**12, "actors": 1} if kind == "flow" else None)
+        return _Inbox({"inserts": 0, "env_steps": 0, "credit": 10**12, "actors": 1} if kind == "flow" else None)
 
     def send(self, key, kind, **fields):
         pass

@@ -8,9 +8,9 @@ import subprocess
 import numpy as np
 
 from actors.adder import NStepAdder
-from common.networks import replay_pool
 from common import wire
 from common.config import TrainConfig
+from common.contract import DataContract, frame_pool
 
 
 def machine() -> str:
@@ -31,23 +31,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0, pool: int | None = None) -> list[bytes]:
-    """Encoded ``transitions`` messages from real 2-block episodes with a random policy.
-
-    pool: frames pooled on the wire as the actors do (default: what they do now, 4).
-    """
+def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:
+    """Encoded ``transitions`` messages from real 2-block episodes with a random policy,
+    frames pooled on the wire as the actors do."""
     config = TrainConfig(task="stacking-2", reward="overlap").resolve()
     env = config.make_env()
     rng = np.random.default_rng(seed)
-    adder = NStepAdder(config.n_step, config.gamma, pool=replay_pool(config) if pool is None else pool)
+    adder = NStepAdder(config.n_step, config.gamma, pool=frame_pool(config))
     out: list[bytes] = []
+    tag = DataContract.from_config(config).tag
     obs, _ = env.reset(seed=seed)
     adder.reset(obs["observation"], obs["desired_goal"])
     while len(out) < n_chunks:
         obs, r, terminated, truncated, _ = env.step(int(rng.integers(3)))
         adder.add(0, r, obs["observation"], terminated, truncated)
         if terminated or truncated or adder.pending >= send_every:
-            out.append(wire.encode("transitions", **adder.chunk("bench")))
+            out.append(wire.encode("transitions", contract=tag, **adder.chunk("bench")))
         if terminated or truncated:
             obs, _ = env.reset()
             adder.reset(obs["observation"], obs["desired_goal"])

@@ -19,6 +19,7 @@ import argparse
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -82,7 +83,8 @@ def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, li
                                 stdout=subprocess.PIPE, text=True)
     while "listener/0" not in bus.alive(timeout=0.5):
         time.sleep(0.2)
-    service = LearnerService(config, bus, "/tmp/tgs-bench/learner-bench", torch.device("cpu"))
+    # A fresh run directory per round: resuming the previous round's checkpoint is not what is measured.
+    service = LearnerService(config, bus, tempfile.mkdtemp(prefix="tgs-bench-learner-"), torch.device("cpu"))
     stop = threading.Event()
     marks = {}
     threading.Timer(1.0, lambda: marks.update(start=(service.learner.updates, time.perf_counter()))).start()
@@ -104,8 +106,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     replay = subprocess.Popen(
-        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", "/tmp/tgs-bench",
-         "--task", "stacking-2", "--replay-capacity", "50000", "--min-replay", "100", "--samples-per-insert", "1e9",
+        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", tempfile.mkdtemp(prefix="tgs-bench-"),
+         "--replay-snapshot-every", "0", "--task", "stacking-2", "--replay-capacity", "50000", "--min-replay", "100", "--samples-per-insert", "1e9",
          "--rate-error-buffer", "1e12"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     bus = Bus("bench", connect=[endpoint])
     try:

@@ -13,8 +13,10 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import msgpack
@@ -62,9 +64,11 @@ def raw_round(chunks: list[bytes], transitions: int) -> float:
 
 def replay_round(chunks: list[bytes], transitions: int) -> float:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tempfile.mkdtemp(prefix="tgs-bench-")  # fresh: a snapshot of the last round must not be restored
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", "/tmp/tgs-bench",
-         "--replay-capacity", str(transitions + 10), "--min-replay", "10", "--rate-error-buffer", "1e12"],
+        [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", run_dir,
+         "--replay-capacity", str(transitions + 10), "--min-replay", "10", "--rate-error-buffer", "1e12",
+         "--replay-snapshot-every", "0"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     bus = Bus("bench", connect=[endpoint])
     flow = bus.subscribe(bus.keys.flow, "flow")  # the replay's insert count, every few ms
@@ -84,6 +88,7 @@ def replay_round(chunks: list[bytes], transitions: int) -> float:
     proc.send_signal(2)
     proc.wait(timeout=30)
     bus.close()
+    shutil.rmtree(run_dir, ignore_errors=True)
     return transitions / elapsed
 
 

@@ -82,11 +82,46 @@ class Bus:
 
     def __init__(self, run: str, connect: list[str] = (), listen: list[str] = (), mode: str = "peer"):
         self.keys = Keys(run)
+        self.connect = list(connect)
         self.session = zenoh.open(make_config(mode, connect, listen))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared = []
         self.dropped: collections.Counter = collections.Counter()
         self._closed = False
+
+    # -- what went wrong ------------------------------------------------------------------------
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count a rejected message; the first of each reason is logged, the rest only counted."""
+        self.dropped[reason] += 1
+        if self.dropped[reason] == 1:
+            log.warning("dropped a message (%s): %s; further ones are counted in stats", reason, detail or reason)
+
+    def connected(self) -> bool:
+        """Whether this session reaches anyone (a router or a peer) right now."""
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
+    def wait_connected(self, stop, first_warning: float = 2.0) -> bool:
+        """Block until the session reaches the hub; say so, with backoff, while it does not.
+
+        Zenoh keeps retrying the connect endpoints by itself; this only makes the wait
+        visible. True once connected, False if ``stop`` was set first. A session with no
+        connect endpoints (it is the hub) returns at once.
+        """
+        if not self.connect:
+            return True
+        started, next_warning = time.monotonic(), first_warning
+        while not stop.is_set():
+            if self.connected():
+                if time.monotonic() - started > first_warning:
+                    log.info("reached the router at %s after %.0f s", ", ".join(self.connect), time.monotonic() - started)
+                return True
+            waited = time.monotonic() - started
+            if waited >= next_warning:
+                log.warning("cannot reach the router at %s for %.0f s; retrying", ", ".join(self.connect), waited)
+                next_warning = min(next_warning * 2, waited + 60)
+            stop.wait(0.1)
+        return False
 
     # -- sending -------------------------------------------------------------------------------
     def put(self, key: str, payload: bytes) -> None:
@@ -136,6 +171,13 @@ class Bus:
         self._declared.append(token)
         return token
 
+    def watch_alive(self) -> "AliveWatcher":
+        """Who holds a liveliness token, kept up to date from the token events."""
+        subscriber = self.session.liveliness().declare_subscriber(
+            self.keys.alive + "/**", zenoh.handlers.FifoChannel(1024), history=True)
+        self._declared.append(subscriber)
+        return AliveWatcher(subscriber, self.keys.alive + "/")
+
     def alive(self, timeout: float = 1.0) -> list[str]:
         """Who holds a liveliness token now, as ``role/id`` strings."""
         prefix = self.keys.alive + "/"
@@ -173,7 +215,8 @@ class Inbox:
             return wire.decode(sample.payload.to_bytes(), self.kind)
         except wire.WireError as error:
             self.dropped[error.reason] += 1
-            log.debug("dropped a message on %s: %s", sample.key_expr, error)
+            if self.dropped[error.reason] == 1:
+                log.warning("dropped a message on %s (%s); further ones are counted in stats", sample.key_expr, error)
             return None
 
     def poll(self, limit: int = 1 << 30) -> Iterator[tuple[str, dict]]:
@@ -201,3 +244,20 @@ class Inbox:
                 return message
             time.sleep(0.002)
         return None
+
+
+class AliveWatcher:
+    """The set of ``role/id`` liveliness tokens, updated by ``poll()`` (never blocks)."""
+
+    def __init__(self, subscriber, prefix: str):
+        self.subscriber, self.prefix = subscriber, prefix
+        self.alive: set[str] = set()
+
+    def poll(self) -> set[str]:
+        while (sample := self.subscriber.try_recv()) is not None:
+            name = str(sample.key_expr)[len(self.prefix):]
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.alive.discard(name)
+            else:
+                self.alive.add(name)
+        return self.alive

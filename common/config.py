@@ -49,7 +49,8 @@ class TrainConfig:
     her: hindsight relabelling (stacking): the actors also store each block's moves with the
         structure as it stood after that block's placement as the goal, rewards recomputed
         and the placement terminal (HER's "future" strategy, at placements). Relabelled
-        transitions count as inserts for the rate limiter.
+        transitions count as inserts for the rate limiter, not as environment steps (the
+        budget, epoch boundaries and epsilon follow environment steps).
     lr: Adam learning rate.
     batch_size: transitions per learner update.
     target_update_every: learner updates between target-network syncs. Default 2,000 for
@@ -61,6 +62,9 @@ class TrainConfig:
     min_replay: transitions in replay before the learner may sample.
     replay_capacity: replay ring size; default the epsilon annealing length (the paper).
     rate_error_buffer: slack of the rate limiter, in samples (Reverb's ``error_buffer``).
+    replay_snapshot_every: seconds between replay snapshots (``<run-dir>/replay-snapshot.npz``;
+        one is also written at stop); a restarted replay server restores the newest and
+        loses at most this much. 0 = at stop only.
     epsilon_start, epsilon_end: epsilon-greedy exploration, annealed linearly ...
     epsilon_anneal_fraction: ... over this fraction of ``total_steps`` (paper: 0.2).
     apex_epsilons: give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
@@ -101,6 +105,7 @@ class TrainConfig:
     min_replay: int = 1000
     replay_capacity: int | None = None
     rate_error_buffer: float | None = None
+    replay_snapshot_every: float = 30.0
     epsilon_start: float = 1.0
     epsilon_end: float = 0.1
     epsilon_anneal_fraction: float = 0.2
@@ -234,6 +239,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
         if not c.hidden or any(h < 1 for h in c.hidden):
             raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
+        if c.replay_snapshot_every < 0:
+            raise ValueError(f"replay_snapshot_every must be >= 0, got {c.replay_snapshot_every}")
         for name in ("lr", "samples_per_insert", "grad_clip", "rate_error_buffer"):
             if getattr(c, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")

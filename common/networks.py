@@ -109,11 +109,6 @@ def _summing_matrix(size: int, pool: int) -> np.ndarray:
     return np.kron(np.eye(size // pool, dtype=np.float32), np.ones((pool, 1), np.float32))
 
 
-def replay_pool(config) -> int:
-    """The pooling the actors apply before the wire: the MLP's, none for the CNN."""
-    return config.pool if config.network == "mlp" else 1
-
-
 def build_network(config, image_shape, n_actions: int) -> QNetwork:
     return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool)
 
@@ -132,10 +127,17 @@ def load_weights(net: QNetwork, message: dict) -> None:
     """Load a decoded ``weights`` message; raise ValueError when it does not fit ``net``."""
     if message["arch"] != net.arch:
         raise ValueError(f"weights are for {message['arch']}, this network is {net.arch}")
-    if wire.checksum(message["tensors"]) != message["checksum"]:
+    tensors, own = message["tensors"], net.state_dict()
+    if set(tensors) != set(own):
+        raise ValueError(f"weights hold tensors {sorted(tensors)[:6]}, the network {sorted(own)[:6]}")
+    for name, value in tensors.items():
+        if tuple(value.shape) != tuple(own[name].shape):
+            raise ValueError(f"tensor {name} is {tuple(value.shape)}, the network's {tuple(own[name].shape)}")
+        if not np.isfinite(value).all():
+            raise ValueError(f"tensor {name} holds NaN or inf")
+    if wire.checksum(tensors) != message["checksum"]:
         raise ValueError("weights checksum mismatch")
-    state = {k: torch.from_numpy(np.array(v)) for k, v in message["tensors"].items()}
-    net.load_state_dict(state)
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in tensors.items()})
 
 
 def q_function(net: QNetwork):

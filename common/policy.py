@@ -2,8 +2,10 @@
 
 ``Policy`` holds a local copy of the Q network, follows the ``weights`` broadcast (keeping
 only the newest message: a slow actor skips versions rather than queueing them), and acts
-epsilon-greedily. Weights that do not fit (another architecture, a bad checksum) are dropped
-and counted, and the policy keeps the weights it had.
+epsilon-greedily. Weights that do not fit (another architecture, tensors of other names or
+shapes, NaN or inf, a bad checksum) are dropped and counted, and the policy keeps the weights
+it had. Weights are ordered by (incarnation, version): a restarted learner's count starts
+again from its checkpoint, under a newer incarnation (see learner/service.py).
 """
 from __future__ import annotations
 
@@ -25,21 +27,21 @@ class Policy:
         self.n_actions = env.action_space.n
         self.bus = bus
         self.version = 0
+        self.incarnation = -1
         self.updates = 0
         self.load_latency: float | None = None
         self.inbox = bus.subscribe(bus.keys.weights, "weights", latest_only=True)
 
     def _load(self, message: dict) -> bool:
-        if message["version"] <= self.version:
+        if (message["incarnation"], message["version"]) <= (self.incarnation, self.version):
             return False
         try:
             load_weights(self.net, message)
             self.q = q_function(self.net)
         except ValueError as error:
-            self.bus.dropped["bad_weights"] += 1
-            log.warning("ignored weights version %d: %s", message["version"], error)
+            self.bus.drop("bad_weights", f"weights version {message['version']}: {error}")
             return False
-        self.version, self.updates = message["version"], message["updates"]
+        self.incarnation, self.version, self.updates = message["incarnation"], message["version"], message["updates"]
         self.load_latency = time.time() - message["sent_at"]
         return True
 

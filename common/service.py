@@ -11,6 +11,7 @@ import logging
 import os
 import signal
 import threading
+import time
 
 from common.bus import Bus, endpoints
 from common.config import add_config_arguments, config_from_args
@@ -76,6 +77,8 @@ def serve(args, run: str, role: str, ident: str, build) -> None:
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
+        if not bus.wait_connected(stop):
+            return
         service = build(bus)
         bus.declare_alive(role, ident)  # alive = ready: the launcher starts actors after the others
         service.run(stop, watch_control(bus, stop))
@@ -94,3 +97,25 @@ def watch_control(bus: Bus, stop: threading.Event):
         return stop.is_set()
 
     return check
+
+
+class Heartbeat:
+    """A service's ``stats``, published at most every ``every`` seconds.
+
+    Stats are also the service's heartbeat: the launcher restarts a service whose stats stop
+    for longer than its hang timeout, so call ``beat`` from every loop that can last,
+    waiting loops included. ``fields`` is called only when a message is due.
+    """
+
+    def __init__(self, bus: Bus, role: str, ident: str, every: float = 1.0):
+        self.bus, self.role, self.ident, self.every = bus, role, ident, every
+        self.key = bus.keys.stats_of(role, ident)
+        self._last = float("-inf")
+
+    def beat(self, fields) -> bool:
+        now = time.monotonic()
+        if now - self._last < self.every:
+            return False
+        self._last = now
+        self.bus.send(self.key, "stats", role=self.role, id=self.ident, fields=dict(fields(), dropped=dict(self.bus.dropped)))
+        return True

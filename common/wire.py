@@ -8,12 +8,12 @@ reason, and go on.
 
 Kinds and their fields (``A[dtype, rank]`` is an array):
 
-transitions  actor -> replay. One chunk of an episode's n-step transitions. Frames (the
-             observations) travel once: ``frames`` are the episode's frames numbered from
+transitions  actor -> replay. One chunk of an episode's n-step transitions, stamped with the
+             run's data contract (``common.contract``). Frames (the observations) travel once: ``frames`` are the episode's frames numbered from
              ``frame_start``; ``obs_index``/``next_index`` point at episode frame numbers.
              The goal image travels once per episode, in chunk 0. Frames and goals are
              at the network's input resolution (pooled by the actor; 16x16 by default).
-             actor str, episode int, chunk int, frame_start int, frames A[u1,3],
+             actor str, contract str, episode int, chunk int, frame_start int, frames A[u1,3],
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
              rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,
              hindsight_goals A[u1,3] (relabelled goals, often none), goal_ref A[i4,1] (per
@@ -23,18 +23,24 @@ batch        replay -> learner (reply). obs A[u1,3], next_obs A[u1,3], goals A[u
              goals of the batch), goal_index A[i8,1], actions A[u1,1], rewards A[f4,1],
              discounts A[f4,1]
 refused      replay -> learner (reply). reason str ("min_size" | "rate_limited"), size int
-flow         replay -> actors. The rate limiter's insert allowance: inserts int (total so far),
-             credit int (more inserts allowed now), actors int (actors seen recently)
-weights      learner -> actors, evaluator. version int, updates int, arch str, checksum str
+flow         replay -> actors, evaluator. The rate limiter's insert allowance and the run's
+             clock: inserts int (transitions inserted so far, relabelled ones included),
+             env_steps int (environment steps behind them: what budget, epochs and epsilon
+             count), credit int (more inserts allowed now), actors int (actors seen recently)
+weights      learner -> actors, evaluator. incarnation int (the learner process's start, ns:
+             a restarted learner's weights win over older ones), version int (per
+             incarnation), updates int, arch str, checksum str
              (sha256 of the tensors' bytes in name order), sent_at float (publisher's clock,
              for latency measurements), tensors map name -> A[f4,any]
 episode      actors, evaluator -> anyone. An episode's result: role str, actor str, episode
-             int, fields map (return, length, success, OR, reason, target, epsilon, ...)
+             int, fields EPISODE_FIELDS (return, length, success, OR, reason, target,
+             epsilon, weight_version; more keys may follow)
 episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
              fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], actions A[u1,1],
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
 stats        any service -> status/launcher. role str, id str, fields map
-evaluation   evaluator -> anyone. fields map (epoch, env_steps, SR, OR, ...)
+evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, OR, episodes,
+             weight_version, best_epoch, best_SR, best_OR; more keys may follow)
 control      launcher -> every service. command str ("stop")
 """
 from __future__ import annotations
@@ -46,7 +52,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _DTYPES = {"u1": np.uint8, "i4": np.int32, "i8": np.int64, "f4": np.float32}
 
@@ -66,10 +72,26 @@ class Array:
         self.dtype, self.rank, self.optional = dtype, rank, optional
 
 
+class Record:
+    """Schema of a map field: required keys and their types; other keys may follow.
+
+    Types: ``int``, ``float`` (an int is accepted), ``str``, ``bool``, ``dict``, and
+    ``(float, None)`` for a number that may be null.
+    """
+
+    def __init__(self, **types):
+        self.types = types
+
+
+EPISODE_FIELDS = Record(**{"return": float, "length": int, "success": bool, "OR": (float, None), "reason": str,
+                           "target": str, "epsilon": float, "weight_version": int})
+EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, OR=(float, None), episodes=int, weight_version=int,
+                           best_epoch=int, best_SR=float, best_OR=(float, None))
+
 A = Array
 SCHEMAS: dict[str, dict[str, Any]] = {
     "transitions": {
-        "actor": str, "episode": int, "chunk": int, "frame_start": int,
+        "actor": str, "contract": str, "episode": int, "chunk": int, "frame_start": int,
         "frames": A("u1", 3), "goal": A("u1", 2, optional=True),
         "obs_index": A("i4", 1), "next_index": A("i4", 1), "actions": A("u1", 1),
         "rewards": A("f4", 1), "discounts": A("f4", 1), "last": bool,
@@ -81,15 +103,15 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "actions": A("u1", 1), "rewards": A("f4", 1), "discounts": A("f4", 1),
     },
     "refused": {"reason": str, "size": int},
-    "flow": {"inserts": int, "credit": int, "actors": int},
-    "weights": {"version": int, "updates": int, "arch": str, "checksum": str, "sent_at": float, "tensors": dict},
-    "episode": {"role": str, "actor": str, "episode": int, "fields": dict},
+    "flow": {"inserts": int, "env_steps": int, "credit": int, "actors": int},
+    "weights": {"incarnation": int, "version": int, "updates": int, "arch": str, "checksum": str, "sent_at": float, "tensors": dict},
+    "episode": {"role": str, "actor": str, "episode": int, "fields": EPISODE_FIELDS},
     "episode_log": {
-        "role": str, "actor": str, "episode": int, "fields": dict, "frames": A("u1", 3), "goal": A("u1", 2),
+        "role": str, "actor": str, "episode": int, "fields": EPISODE_FIELDS, "frames": A("u1", 3), "goal": A("u1", 2),
         "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
     },
     "stats": {"role": str, "id": str, "fields": dict},
-    "evaluation": {"fields": dict},
+    "evaluation": {"fields": EVALUATION_FIELDS},
     "control": {"command": str},
 }
 
@@ -162,14 +184,47 @@ def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[
             if value is None and schema.optional:
                 continue
             message[name] = _unpack_array(value, name, schema)
-        elif schema is int:
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise WireError("bad_field", f"{name} is not an integer")
-        elif not isinstance(value, schema):
-            raise WireError("bad_field", f"{name} is not {schema.__name__}")
+        elif isinstance(schema, Record):
+            if not isinstance(value, dict):
+                raise WireError("bad_field", f"{name} is not a map")
+            for key, expected in schema.types.items():
+                if key not in value:
+                    raise WireError("missing_field", f"{name}.{key}")
+                _check_scalar(value[key], expected, f"{name}.{key}")
+        else:
+            _check_scalar(value, schema, name)
     if kind == "weights":
         message["tensors"] = {k: _unpack_array(v, f"tensors.{k}", Array("f4", None)) for k, v in message["tensors"].items()}
+    check = _VALUE_CHECKS.get(kind)
+    if check is not None and not check(message):
+        raise WireError("bad_value", f"a {kind} message whose values make no sense")
     return message
+
+
+MAX_BATCH = 4096
+# Well-typed messages that still make no sense; receivers would otherwise act on them.
+_VALUE_CHECKS = {
+    "flow": lambda m: min(m["inserts"], m["env_steps"], m["credit"]) >= 0 and m["actors"] >= 1,
+    "weights": lambda m: m["incarnation"] >= 0 and m["version"] >= 1 and m["updates"] >= 0,
+    "sample_request": lambda m: 1 <= m["batch_size"] <= MAX_BATCH,
+    "control": lambda m: m["command"] == "stop",
+    "refused": lambda m: m["size"] >= 0,
+}
+
+
+def _check_scalar(value: Any, expected, name: str) -> None:
+    if isinstance(expected, tuple):  # (float, None): a number or null
+        if value is None:
+            return
+        expected = expected[0]
+    if expected is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif expected is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    else:
+        ok = isinstance(value, expected)
+    if not ok:
+        raise WireError("bad_field", f"{name} is not {'a finite number' if expected is float else expected.__name__}")
 
 
 def checksum(tensors: dict[str, np.ndarray]) -> str:

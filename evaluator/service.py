@@ -1,7 +1,7 @@
 """The evaluator: test epochs with the current weights, and the run's best agent.
 
 A training epoch is ``epoch_steps`` environment steps counted over all actors (the replay
-server's insert count). At every epoch boundary, and at ``total_steps``, the evaluator runs a
+server's ``env_steps``, from ``flow``). At every epoch boundary, and at ``total_steps``, the evaluator runs a
 test epoch: ``test_steps`` environment steps with the newest weights at ``eval_epsilon``
 (0.05 by default, as DQN was tested; 0 is greedy). Only finished episodes count, as in the
 paper. It reports SR (success rate: exact reproduction, or the grid world's shortest path),
@@ -12,6 +12,10 @@ The best epoch (highest SR, then OR) keeps its weights in ``<run-dir>/best.pt``:
 reports its best agent. If training outruns evaluation, boundaries that passed during a test
 epoch are skipped (and logged); the next test epoch is for the newest boundary. After the
 final test epoch the evaluator publishes a control stop: the run is over.
+
+A restarted evaluator resumes: the epochs in ``evaluations.jsonl`` are done and the best of
+them is the best so far. One started after the final epoch publishes the stop again and ends
+(the launcher also ends the run by itself once it sees the final epoch).
 """
 from __future__ import annotations
 
@@ -28,6 +32,8 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.episode_buffer import EpisodeBuffer
 from common.policy import Policy
+from common.results import rank, read_evaluations
+from common.service import Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -45,25 +51,19 @@ class Evaluator:
         self.last: dict | None = None
         self.done_epochs: set[int] = set()
         self.episode_counter = 0
+        self.heartbeat = Heartbeat(bus, "evaluator", "0")
         self._resume()
 
     def _resume(self) -> None:
         """Pick up this evaluator's own results after a restart."""
-        if not os.path.exists(self.results_path):
-            return
-        with open(self.results_path) as f:
-            for line in f:
-                try:
-                    result = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut short by a crash
-                self.done_epochs.add(result["epoch"])
-                if self._better(result):
-                    self.best = result
+        for result in read_evaluations(self.results_path):
+            self.done_epochs.add(result["epoch"])
+            self.last = result
+            if self._better(result):
+                self.best = result
 
     def _better(self, result: dict) -> bool:
-        key = lambda r: (r["SR"], r["OR"] if r["OR"] is not None else 0.0)  # noqa: E731
-        return self.best is None or key(result) > key(self.best)
+        return self.best is None or rank(result) > rank(self.best)
 
     def boundary(self, env_steps: int) -> int:
         """The newest epoch boundary reached (the final one is at total_steps)."""
@@ -145,13 +145,25 @@ class Evaluator:
                  result["SR"], None if result["OR"] is None else round(result["OR"], 3), result["episodes"],
                  result["weight_version"])
 
+    @property
+    def final_epoch(self) -> int:
+        return -(-self.config.total_steps // self.config.epoch_steps)
+
+    def stats(self) -> dict:
+        return {"epochs": len(self.done_epochs), "best": self.best, "last": self.last,
+                "weight_version": self.policy.version}
+
     def run(self, stop, check_control=lambda: False) -> None:
-        final = -(-self.config.total_steps // self.config.epoch_steps)
-        last_stats = 0.0
+        final = self.final_epoch
+        if final in self.done_epochs:
+            log.info("the final test epoch (%d) is already in %s: the run is over", final, self.results_path)
+            self.bus.send(self.bus.keys.control, "control", command="stop")
+            self.env.close()
+            return
         while not stop.is_set() and not check_control():
             flow = self.flow_inbox.latest()
             if flow is not None:
-                steps = flow["inserts"]
+                steps = flow["env_steps"]
                 epoch = self.boundary(steps)
                 if epoch >= 1 and epoch not in self.done_epochs:
                     skipped = [e for e in range(max(self.done_epochs, default=0) + 1, epoch)]
@@ -162,12 +174,8 @@ class Evaluator:
                     if epoch >= final:
                         self.bus.send(self.bus.keys.control, "control", command="stop")
                         break
-            if time.monotonic() - last_stats > 1.0:
-                self.bus.send(self.bus.keys.stats_of("evaluator", "0"), "stats", role="evaluator", id="0",
-                              fields={"epochs": len(self.done_epochs), "best": self.best, "last": self.last,
-                                      "weight_version": self.policy.version,
-                                      "dropped": dict(self.bus.dropped)})
-                last_stats = time.monotonic()
+            self.heartbeat.beat(self.stats)
             time.sleep(0.02)
         self.env.close()
+
 

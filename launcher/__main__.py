@@ -3,12 +3,18 @@
 Starts the embedded Zenoh hub on loopback, then the replay server, the learner, the
 evaluator and N actors, each its own process (started fresh with subprocess, never forked
 from a process with a Zenoh session). Shows a progress bar (environment steps, learner
-updates, weight version, exploration, SR and OR of the last test epoch) and ends when the
-evaluator has run the final test epoch, or on Ctrl-C: actors stop first, then the
-evaluator, the learner (which saves a checkpoint) and the replay server, then the hub.
-Every child's output goes to <run-dir>/logs/.
+updates, weight version, exploration, SR and OR of the last test epoch, restarts) and ends
+when the final test epoch is in, or on Ctrl-C: actors stop first, then the evaluator, the
+learner (which saves a checkpoint) and the replay server (which saves a snapshot), then the
+hub. Every child's output goes to <run-dir>/logs/.
 
-With --connect ENDPOINT the services join a router elsewhere instead of the embedded hub.
+A service that dies or hangs is restarted (launcher/supervisor.py); the run gives up only
+when one role fails repeatedly within a short window. Restarts are in the progress line,
+in `make status`, in summary.json and in logs/launcher.log.
+
+With --connect ENDPOINT the services join a router elsewhere instead of the embedded hub;
+if that router cannot be reached within --connect-timeout seconds the launcher says so and
+ends.
 """
 from __future__ import annotations
 
@@ -26,9 +32,11 @@ from tqdm import tqdm
 
 from common.bus import Bus
 from common.config import add_config_arguments, config_from_args
-from common.service import PARENT_ENV
+from common.service import PARENT_ENV, Heartbeat
+from common.results import best_evaluation, read_evaluations
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
+from launcher.supervisor import Supervisor
 
 STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
 
@@ -43,12 +51,22 @@ def parse(argv):
     parser.add_argument("--rrd-every", type=int, default=1, help="a Rerun .rrd for every K-th episode of each actor (MCAP gets every one)")
     parser.add_argument("--rerun-connect", default=None, help="stream training curves to a Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
+    parser.add_argument("--connect-timeout", type=float, default=60.0,
+                        help="seconds to wait for the router (--connect) before giving up")
+    parser.add_argument("--hang-timeout", type=float, default=60.0,
+                        help="a service whose stats or liveliness token are missing this long is killed and restarted")
+    parser.add_argument("--max-failures", type=int, default=5,
+                        help="give up when one role fails this many times within --failure-window seconds")
+    parser.add_argument("--failure-window", type=float, default=300.0, help="see --max-failures")
     add_config_arguments(parser)
     args = parser.parse_args(argv)
     if args.rrd_every < 1:
         parser.error(f"--rrd-every must be >= 1, got {args.rrd_every}")
-    if args.stop_timeout <= 0:
-        parser.error(f"--stop-timeout must be > 0, got {args.stop_timeout}")
+    for name in ("stop_timeout", "connect_timeout", "hang_timeout", "failure_window"):
+        if getattr(args, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.max_failures < 1:
+        parser.error(f"--max-failures must be >= 1, got {args.max_failures}")
     return args
 
 
@@ -84,12 +102,21 @@ class Launcher:
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
         with open(os.path.join(self.run_dir, "config.json"), "w") as f:
             json.dump(json.loads(c.to_json()), f, indent=1, sort_keys=True)
-        self.children: list[tuple[str, str, subprocess.Popen]] = []
+        self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
+                                     failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
         self.interrupted = False
         self.failed: str | None = None
+        self.final_epoch = -(-c.total_steps // c.epoch_steps)
+        self.connect = ""
 
-    def spawn(self, role: str, name: str, argv: list[str]) -> subprocess.Popen:
+    def say(self, line: str) -> None:
+        """A line for the user (above the progress bar) and for logs/launcher.log."""
+        tqdm.write(line, file=sys.stderr)
+        with open(os.path.join(self.run_dir, "logs", "launcher.log"), "a") as f:
+            f.write(f"{datetime.datetime.now().isoformat(timespec='seconds')} {line}\n")
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = open(os.path.join(self.run_dir, "logs", f"{name}.log"), "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
         # Its own session: the terminal's Ctrl-C reaches only the launcher, which then stops
@@ -97,56 +124,84 @@ class Launcher:
         proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=log, stderr=subprocess.STDOUT,
                                 env=env, start_new_session=True, cwd=os.getcwd())
         log.close()
-        self.children.append((role, name, proc))
         return proc
 
-    def service_argv(self, module: str, connect: str, extra=()) -> list[str]:
-        argv = [module, "--connect", connect, "--run", self.run, "--run-dir", self.run_dir, "--config-json", self.config.to_json(), *extra]
+    def service_argv(self, module: str, extra=()) -> list[str]:
+        argv = [module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
+                "--config-json", self.config.to_json(), *extra]
         if self.args.no_episode_logs and module in ("actors", "evaluator"):
             argv.append("--no-episode-logs")
         return argv
 
-    def start(self, bus_factory) -> tuple[str, Bus]:
+    def start(self, bus_factory) -> Bus | None:
+        """Hub, bus, then the services; actors once the others are up. None if interrupted."""
         if self.args.connect:
-            connect = self.args.connect
+            self.connect = self.args.connect
         else:
             host, port = _host_port(self.args.listen)
-            hub = self.spawn("hub", "hub", ["launcher.hub", "--listen", self.args.listen])
+            hub = self.supervisor.add("hub", "hub", ["launcher.hub", "--listen", self.args.listen], None)
             local = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
-            _wait_for_port(local, port, 15, hub)
-            connect = f"tcp/{local}:{port}"
-        self.spawn("replay", "replay", self.service_argv("replay", connect))
-        self.spawn("learner", "learner", self.service_argv("learner", connect))
-        self.spawn("evaluator", "evaluator", self.service_argv("evaluator", connect))
+            _wait_for_port(local, port, 15, hub.proc)
+            self.connect = f"tcp/{local}:{port}"
+        bus = self.bus = bus_factory(self.connect)
+        if not self._wait_for_router(bus):
+            return None
+        self.alive = bus.watch_alive()
+        for role in ("replay", "learner", "evaluator"):
+            self.supervisor.add(role, role, self.service_argv(role), f"{role}/0")
         needed = {"replay/0", "learner/0", "evaluator/0"}
         if not self.args.no_episode_logs:
-            self.spawn("recorder", "recorder", self.service_argv("recorder", connect, ["--rrd-every", str(self.args.rrd_every)]))
+            self.supervisor.add("recorder", "recorder", self.service_argv("recorder", ["--rrd-every", str(self.args.rrd_every)]),
+                                "recorder/0")
             needed.add("recorder/0")
-        bus = self.bus = bus_factory(connect)
         # Actors start once the others are up, so that no early epoch boundary goes by
         # before the evaluator can see it.
         deadline = time.monotonic() + 120
-        while not needed <= set(bus.alive(timeout=0.5)):
-            if not self.check_children() or self.interrupted:
-                return connect, bus
+        while not needed <= self.alive.poll():
+            if self.interrupted or self.supervise({}):
+                return None
             if time.monotonic() > deadline:
-                raise SystemExit(f"error: {sorted(needed - set(bus.alive()))} did not come up within 120 s; see {self.run_dir}/logs")
+                raise SystemExit(f"error: {sorted(needed - self.alive.poll())} did not come up within 120 s; see {self.run_dir}/logs")
             time.sleep(0.2)
         for i in range(self.config.actors):
-            self.spawn("actor", f"actor-{i}", self.service_argv("actors", connect, ["--index", str(i)]))
-        return connect, bus
+            self.supervisor.add("actor", f"actor-{i}", self.service_argv("actors", ["--index", str(i)]), f"actor/actor-{i}")
+        return bus
 
-    def check_children(self) -> bool:
-        """False when the run is over (a service stopped after the final test epoch's
-        control stop) or a service failed. Actors end by themselves at the step budget."""
-        for role, name, proc in self.children:
-            code = proc.poll()
-            if code is None or (role == "actor" and code == 0):
-                continue
-            if code != 0:
-                self.failed = f"{name} exited with code {code}"
-            return False
+    def _wait_for_router(self, bus: Bus) -> bool:
+        started = time.monotonic()
+        next_note = 2.0
+        while not bus.connected():
+            waited = time.monotonic() - started
+            if self.interrupted:
+                return False
+            if waited > self.args.connect_timeout:
+                raise SystemExit(f"error: cannot reach the router at {self.connect} within {self.args.connect_timeout:.0f} s "
+                                 "(is it running, and is the address right?)")
+            if waited > next_note:
+                self.say(f"waiting for the router at {self.connect} ({waited:.0f} s; giving up after "
+                         f"{self.args.connect_timeout:.0f} s)")
+                next_note *= 2
+            time.sleep(0.1)
         return True
+
+    def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:
+        """One supervision round; True when the run must stop (a role failed too often)."""
+        finished = {"actor"} if budget_done else set()
+        failure = self.supervisor.check(self.alive.poll() if self.bus else set(), seen_at, finished)
+        if failure:
+            self.failed = failure
+        return failure is not None
+
+    def run_over(self, monitor: Monitor) -> bool:
+        """The final test epoch is in: seen on the bus, or in evaluations.jsonl (the
+        evaluator writes it before it publishes it, so a lost message does not matter)."""
+        if any(e["epoch"] >= self.final_epoch for e in monitor.evaluations):
+            return True
+        evaluator = next((c for c in self.supervisor.children if c.role == "evaluator"), None)
+        if evaluator is not None and evaluator.proc.poll() is not None:
+            results = read_evaluations(os.path.join(self.run_dir, "evaluations.jsonl"))
+            return any(r["epoch"] >= self.final_epoch for r in results)
+        return False
 
     def stop_all(self, bus: Bus | None) -> None:
         if bus is not None:
@@ -155,17 +210,17 @@ class Launcher:
             except Exception:
                 pass
         for role in STOP_ORDER:
-            group = [(n, p) for r, n, p in self.children if r == role and p.poll() is None]
-            for _, proc in group:
-                proc.send_signal(signal.SIGINT)
+            group = [c for c in self.supervisor.running() if c.role == role]
+            for child in group:
+                child.proc.send_signal(signal.SIGINT)
             deadline = time.monotonic() + self.args.stop_timeout
-            for name, proc in group:
+            for child in group:
                 try:
-                    proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                    child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    print(f"{name} did not stop within {self.args.stop_timeout:.0f} s: killed", file=sys.stderr)
-                    proc.kill()
-                    proc.wait()
+                    print(f"{child.name} did not stop within {self.args.stop_timeout:.0f} s: killed", file=sys.stderr)
+                    child.proc.kill()
+                    child.proc.wait()
 
     def tail(self, name: str, lines: int = 15) -> str:
         path = os.path.join(self.run_dir, "logs", f"{name}.log")
@@ -190,21 +245,35 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, interrupt)
     curves = monitor = bar = None
     try:
-        connect, bus = launcher.start(lambda endpoint: Bus(launcher.run, connect=[endpoint]))
-        curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
-        monitor = Monitor(bus, c.total_steps, curves)
-        # On a terminal the bar redraws in place; in a log file, a line every 15 s.
-        bar = tqdm(total=c.total_steps, unit="step", dynamic_ncols=True, smoothing=0.05,
-                   mininterval=0.5 if sys.stderr.isatty() else 15.0)
-        while not launcher.interrupted and launcher.check_children():
+        bus = launcher.start(lambda endpoint: Bus(launcher.run, connect=[endpoint]))
+        if bus is not None:
+            curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
+            monitor = Monitor(bus, c.total_steps, curves)
+            heartbeat = Heartbeat(bus, "launcher", "0")
+            # On a terminal the bar redraws in place; in a log file, a line every 15 s.
+            bar = tqdm(total=c.total_steps, unit="step", dynamic_ncols=True, smoothing=0.05,
+                       mininterval=0.5 if sys.stderr.isatty() else 15.0)
+            while not launcher.interrupted:
+                monitor.poll()
+                if launcher.run_over(monitor):
+                    break
+                if launcher.supervise(monitor.seen_at, budget_done=monitor.env_steps >= c.total_steps):
+                    break
+                restarts = launcher.supervisor.summary()
+                heartbeat.beat(lambda: {"restarts": len(restarts), "recent_restarts": restarts[-5:],
+                                        "children": len(launcher.supervisor.running())})
+                bar.n = min(monitor.env_steps, c.total_steps)
+                postfix = monitor.postfix()
+                if restarts:
+                    postfix["restarts"] = len(restarts)
+                if not bus.connected():
+                    postfix["bus"] = "down"
+                bar.set_postfix(postfix, refresh=False)
+                bar.update(0)
+                time.sleep(0.25)
             monitor.poll()
             bar.n = min(monitor.env_steps, c.total_steps)
-            bar.set_postfix(monitor.postfix(), refresh=False)
-            bar.update(0)
-            time.sleep(0.25)
-        monitor.poll()
-        bar.n = min(monitor.env_steps, c.total_steps)
-        bar.refresh()
+            bar.refresh()
     finally:
         if bar is not None:
             bar.close()
@@ -215,12 +284,15 @@ def main(argv=None) -> int:
             curves.close()
         if launcher.bus is not None:
             launcher.bus.close()
-    evaluations = monitor.evaluations if monitor else []
+    evaluations = read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl"))
+    restarts = launcher.supervisor.summary()
     summary = {
         "run": launcher.run, "run_dir": launcher.run_dir, "interrupted": launcher.interrupted,
         "failed": launcher.failed, "env_steps": monitor.env_steps if monitor else 0,
         "config": json.loads(c.to_json()), "final_evaluation": evaluations[-1] if evaluations else None,
-        "evaluations": len(evaluations),
+        "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
+        "skipped_epochs": sorted(set(range(1, launcher.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
+        "restarts": restarts, "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
     }
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
@@ -229,6 +301,9 @@ def main(argv=None) -> int:
         print(f"error: {launcher.failed}; the end of its log:\n{launcher.tail(name)}", file=sys.stderr)
         return 1
     _print_summary(launcher, evaluations)
+    if restarts:
+        print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
+              + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
     return 130 if launcher.interrupted else 0
 
 
@@ -239,7 +314,8 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
         orr = "" if last.get("OR") is None else f", OR {last['OR']:.3f}"
         print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}{orr} "
               f"over {last['episodes']} episodes (weights v{last['weight_version']})")
-        print(f"best epoch {last['best_epoch']}: SR {last['best_SR']:.3f}" + ("" if last.get("best_OR") is None else f", OR {last['best_OR']:.3f}"))
+        best = best_evaluation(evaluations)
+        print(f"best epoch {best['epoch']}: SR {best['SR']:.3f}" + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
     else:
         print("no test epoch finished")
     print(f"checkpoints:    {os.path.join(d, 'checkpoints')} (best agent: {os.path.join(d, 'best.pt')})")

@@ -7,6 +7,7 @@ size, weight version, training-episode success. A blueprint lays them out as a g
 """
 from __future__ import annotations
 
+import math
 import os
 
 import rerun as rr
@@ -34,14 +35,15 @@ class TrainingCurves:
         self.rec.set_sinks(*sinks)
         self.rec.send_blueprint(rrb.Blueprint(rrb.Grid(*[rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS])))
         self.steps = 0
-        self._successes: list[float] = []
+        self._successes: list[float] = []  # the last 100 training episodes
+        self._episodes = 0
 
     def _at(self, env_steps: int) -> None:
         self.steps = max(self.steps, int(env_steps))
         self.rec.set_time("env_steps", sequence=self.steps)
 
     def _scalar(self, path: str, value) -> None:
-        if value is not None:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             self.rec.log(path, rr.Scalars(float(value)))
 
     def stats(self, role: str, ident: str, fields: dict, env_steps: int) -> None:
@@ -64,10 +66,12 @@ class TrainingCurves:
         self._scalar("eval/best_SR", fields.get("best_SR"))
 
     def episode(self, fields: dict) -> None:
-        self._successes.append(float(fields["success"]))
-        if len(self._successes) % 20 == 0:
-            self._at(fields.get("global_step", self.steps))
-            self._scalar("train/success", sum(self._successes[-100:]) / len(self._successes[-100:]))
+        self._successes = self._successes[-99:] + [float(fields["success"])]
+        self._episodes += 1
+        if self._episodes % 20 == 0:
+            step = fields.get("global_step")
+            self._at(step if isinstance(step, int) and not isinstance(step, bool) else self.steps)
+            self._scalar("train/success", sum(self._successes) / len(self._successes))
 
     def close(self) -> None:
         self.rec.flush()

@@ -2,16 +2,24 @@
 
 ``Monitor`` subscribes to every service's ``stats``, to ``evaluation`` and to the actors'
 ``episodes``; the launcher polls it to draw its progress bar and to write the run-level
-training curves (``common.curves``). ``python -m launcher.monitor`` runs it on its own, which
+training curves (``launcher.curves``). ``python -m launcher.monitor`` runs it on its own, which
 is how a Docker deployment gets the same progress view and curves.
+
+It also keeps when each service's stats last arrived (``seen_at``): stats are the services'
+heartbeat, and the launcher's supervisor restarts a service whose heartbeat stops. Stats are
+free-form maps; one whose values do not make sense is dropped and counted, like any
+malformed message, and the monitor goes on.
 """
 from __future__ import annotations
 
 import collections
 import json
+import numbers
 import time
 
 from common.bus import Bus
+
+MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 
 
 class Monitor:
@@ -21,36 +29,60 @@ class Monitor:
         self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation")
         self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096)
         self.stats: dict[str, dict] = {}
+        self.seen_at: dict[str, float] = {}
         self.evaluations: list[dict] = []
         self.recent = collections.deque(maxlen=100)  # recent training episodes
         self.training_episodes = 0
 
     def poll(self) -> None:
         for _, m in self.stats_inbox.poll():
-            self.stats[f"{m['role']}/{m['id']}"] = m["fields"]
-            if self.curves is not None:
-                self.curves.stats(m["role"], m["id"], m["fields"], self.env_steps)
+            self._guarded("bad_stats", self._stats, m)
         for _, m in self.eval_inbox.poll():
-            self.evaluations.append(m["fields"])
-            if self.curves is not None:
-                self.curves.evaluation(m["fields"])
+            self._guarded("bad_evaluation", self._evaluation, m["fields"])
         for _, m in self.episode_inbox.poll():
-            self.recent.append(m["fields"])
-            self.training_episodes += 1
-            if self.curves is not None:
-                self.curves.episode(m["fields"])
+            self._guarded("bad_episode", self._episode, m["fields"])
+
+    def _guarded(self, reason: str, handle, value) -> None:
+        try:
+            handle(value)
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as error:
+            self.bus.drop(reason, f"{type(error).__name__}: {error}")
+
+    def _stats(self, m: dict) -> None:
+        key = f"{m['role']}/{m['id']}"
+        if key not in self.stats and len(self.stats) >= MAX_SOURCES:
+            raise ValueError(f"more than {MAX_SOURCES} stats sources")
+        fields = m["fields"]
+        for name in ("env_steps", "inserts", "size", "updates", "version", "epsilon"):
+            if name in fields and (not isinstance(fields[name], numbers.Real) or isinstance(fields[name], bool)):
+                raise ValueError(f"{key} stats field {name} is {type(fields[name]).__name__}")
+        self.stats[key] = fields
+        self.seen_at[key] = time.monotonic()
+        if self.curves is not None:
+            self.curves.stats(m["role"], m["id"], fields, self.env_steps)
+
+    def _evaluation(self, fields: dict) -> None:
+        self.evaluations.append(fields)
+        if self.curves is not None:
+            self.curves.evaluation(fields)
+
+    def _episode(self, fields: dict) -> None:
+        self.recent.append(fields)
+        self.training_episodes += 1
+        if self.curves is not None:
+            self.curves.episode(fields)
 
     @property
     def env_steps(self) -> int:
         evaluated = self.evaluations[-1]["env_steps"] if self.evaluations else 0
-        return max(int(self.stats.get("replay/0", {}).get("inserts", 0)), evaluated)
+        return max(int(self.stats.get("replay/0", {}).get("env_steps", 0)), evaluated)
 
     def postfix(self) -> dict:
         learner = self.stats.get("learner/0", {})
         replay = self.stats.get("replay/0", {})
         last = self.evaluations[-1] if self.evaluations else None
         recent = list(self.recent)
-        eps = [a.get("epsilon") for k, a in self.stats.items() if k.startswith("actor/")]
+        eps = [a["epsilon"] for k, a in self.stats.items() if k.startswith("actor/") and "epsilon" in a]
         out = {
             "upd": learner.get("updates", 0),
             "w": learner.get("version", 0),

@@ -29,28 +29,66 @@ def collect(bus: Bus, seconds: float) -> dict[str, dict]:
 
 def report(alive: list[str], stats: dict[str, dict]) -> str:
     lines = [f"alive ({len(alive)}): {', '.join(alive) if alive else 'nobody'}"]
+    for section in (_launcher, _replay, _learner, _actors, _evaluator):
+        try:
+            lines.extend(section(stats))
+        except (KeyError, TypeError, ValueError, AttributeError) as error:  # stats are free-form maps
+            lines.append(f"({section.__name__.strip('_')}: unreadable stats, {type(error).__name__}: {error})")
+    drops = {k: v["dropped"] for k, v in stats.items() if isinstance(v, dict) and v.get("dropped")}
+    lines.append(f"dropped messages: {json.dumps(drops) if drops else 'none'}")
+    return "\n".join(lines)
+
+
+def _launcher(stats: dict) -> list[str]:
+    launcher = stats.get("launcher/0")
+    if not launcher:
+        return []
+    recent = "; ".join(f"{r['name']} {r['reason']}" + (f", back after {r['back_after_s']} s" if r.get("back_after_s") else "")
+                       for r in launcher["recent_restarts"])
+    return [f"launcher: {launcher['children']} services running, {launcher['restarts']} restarts" + (f" (recent: {recent})" if recent else "")]
+
+
+def _replay(stats: dict) -> list[str]:
+    lines = []
     replay = stats.get("replay/0")
     if replay:
-        lines.append(f"replay: {replay['size']:,}/{replay['capacity']:,} transitions, {replay['inserts']:,} inserted "
+        lines.append(f"replay: {replay['size']:,}/{replay['capacity']:,} transitions, {replay['env_steps']:,} env steps, {replay['inserts']:,} inserted "
                      f"({replay['insert_rate']:.0f}/s), {replay['samples']:,} sampled ({replay['sample_rate']:.0f}/s), "
                      f"credit {replay['credit']}, {replay['memory_mb']} MB, refused {replay['refused']}")
+        snap = replay.get("snapshot") or {}
+        if snap.get("bytes"):
+            lines.append(f"replay snapshot: {snap['bytes'] / 2**20:.1f} MB at {snap['at_env_steps']:,} env steps, "
+                         f"written in {snap['seconds']} s" + (" (restored at start)" if snap.get("restored") else ""))
+    return lines
+
+
+def _learner(stats: dict) -> list[str]:
+    lines = []
     learner = stats.get("learner/0")
     if learner:
         lines.append(f"learner: {learner['updates']:,} updates ({learner['updates_per_s']}/s) on {learner['device']}, "
                      f"weights v{learner['version']}, loss {learner['loss']}, waited {learner['wait_s']} s for data")
+    return lines
+
+
+def _actors(stats: dict) -> list[str]:
+    lines = []
     for key in sorted(k for k in stats if k.startswith("actor/")):
         a = stats[key]
         lines.append(f"{key}: {a['steps']:,} steps, {a['episodes']:,} episodes, weights v{a['weight_version']} "
                      f"(load latency {a['weight_load_latency_ms']} ms), epsilon {a['epsilon']}, throttled {a['throttled_s']} s")
+    return lines
+
+
+def _evaluator(stats: dict) -> list[str]:
+    lines = []
     evaluator = stats.get("evaluator/0")
     if evaluator and evaluator.get("last"):
         last = evaluator["last"]
         lines.append(f"last test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}"
                      + ("" if last.get("OR") is None else f", OR {last['OR']:.3f}")
                      + f" (best epoch {evaluator['best']['epoch']}: SR {evaluator['best']['SR']:.3f})")
-    drops = {k: v["dropped"] for k, v in stats.items() if v.get("dropped")}
-    lines.append(f"dropped messages: {json.dumps(drops) if drops else 'none'}")
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv=None) -> int:

@@ -32,7 +32,7 @@ def main(argv=None) -> None:
     if "replay" in args.roles:
         from replay.server import ReplayServer
 
-        services.append(("replay", ReplayServer(config, bus)))
+        services.append(("replay", ReplayServer(config, bus, run_dir=run_dir)))
     if "learner" in args.roles:
         from learner.service import LearnerService, pick_device
 

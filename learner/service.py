@@ -6,6 +6,15 @@ broadcast the weights on ``weights`` as a new version (with the network's ``arch
 a checksum). Late joiners ask ``weights/latest``. Every ``checkpoint_every`` updates, and on
 stop, a checkpoint goes to ``<run-dir>/checkpoints``; on start the newest one there is loaded,
 so a restarted learner resumes where it stopped.
+
+Versions across restarts. A restarted learner resumes an older checkpoint than the weights it
+last broadcast, so its version numbers repeat ones the actors already hold. Each weights
+message therefore carries the learner's ``incarnation`` (its start time in ns, and always
+above the checkpoint's): receivers order weights by (incarnation, version), and a restarted
+learner's first broadcast replaces whatever they had.
+
+Batches are checked against the run's data contract before training on them; a bad one is
+dropped and counted, and the next is asked for.
 """
 from __future__ import annotations
 
@@ -20,8 +29,10 @@ import zenoh
 from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
-from common.networks import export_weights, network_for_env
+from common.contract import DataContract
+from common.networks import build_network, export_weights
 from common import checkpoint
+from common.service import Heartbeat
 from learner.gdqn import GDQNLearner
 
 log = logging.getLogger(__name__)
@@ -38,11 +49,11 @@ def pick_device(name: str) -> torch.device:
 class LearnerService:
     def __init__(self, config: TrainConfig, bus: Bus, run_dir: str, device: torch.device):
         self.config, self.bus, self.run_dir = config, bus, run_dir
-        env = config.make_env()
-        net = network_for_env(config, env)
-        env.close()
+        self.contract = DataContract.from_config(config)
+        net = build_network(config, self.contract.observation_shape, self.contract.n_actions)
         self.learner = GDQNLearner(net, config, device)
         self.version = 0
+        self.incarnation = time.time_ns()
         self.checkpoint_dir = os.path.join(run_dir, "checkpoints")
         newest = checkpoint.newest_checkpoint(self.checkpoint_dir)
         if newest:
@@ -51,24 +62,28 @@ class LearnerService:
                 raise SystemExit(f"error: checkpoint {newest} is for {state.get('arch')}, this run builds {net.arch}")
             self.learner.load_state(state)
             self.version = int(state["version"])
+            self.incarnation = max(self.incarnation, int(state.get("incarnation", 0)) + 1)
             log.info("resumed from %s (updates %d, weights version %d)", newest, self.learner.updates, self.version)
         self.weights_queries = bus.queryable(bus.keys.weights_latest)
         self._latest = b""
         self.metrics = collections.deque(maxlen=200)
         self.wait_seconds = 0.0
+        self.heartbeat = Heartbeat(bus, "learner", "0")
+        self._rate = _Rate()
 
     def publish_weights(self) -> None:
         self.version += 1
         tensors = export_weights(self.learner.online)
         self._latest = wire.encode(
-            "weights", version=self.version, updates=self.learner.updates, arch=self.learner.online.arch,
+            "weights", incarnation=self.incarnation, version=self.version, updates=self.learner.updates, arch=self.learner.online.arch,
             checksum=wire.checksum(tensors), sent_at=time.time(), tensors=tensors,
         )
         self.bus.put(self.bus.keys.weights, self._latest)
 
     def save(self) -> str:
         state = self.learner.state()
-        state.update(version=self.version, arch=self.learner.online.arch, config=self.config.to_json())
+        state.update(version=self.version, incarnation=self.incarnation, arch=self.learner.online.arch,
+                     config=self.config.to_json())
         return checkpoint.save_checkpoint(self.checkpoint_dir, self.learner.updates, state)
 
     def _request(self):
@@ -83,9 +98,14 @@ class LearnerService:
         if reply.ok is None:
             return None
         try:
-            return wire.decode(reply.ok.payload.to_bytes(), ("batch", "refused"))
+            answer = wire.decode(reply.ok.payload.to_bytes(), ("batch", "refused"))
+            if answer["kind"] == "batch":
+                if len(answer["actions"]) != self.config.batch_size:
+                    raise wire.WireError("bad_batch", f"{len(answer['actions'])} rows, asked for {self.config.batch_size}")
+                self.contract.check_batch(answer)
+            return answer
         except wire.WireError as error:
-            self.bus.dropped[error.reason] += 1
+            self.bus.drop(error.reason, f"a sample reply: {error}")
             return None
 
     def _answer_weight_queries(self) -> None:
@@ -94,22 +114,22 @@ class LearnerService:
                 query.reply(self.bus.keys.weights_latest, self._latest)
             del query
 
-    def stats(self, rate: float) -> dict:
+    def stats(self) -> dict:
         recent = list(self.metrics)
         mean = lambda key: round(sum(m[key] for m in recent) / len(recent), 5) if recent else None  # noqa: E731
         return {
-            "updates": self.learner.updates, "version": self.version, "loss": mean("loss"),
-            "q_mean": mean("q_mean"), "updates_per_s": round(rate, 1), "device": str(self.learner.device),
-            "wait_s": round(self.wait_seconds, 1), "dropped": dict(self.bus.dropped),
+            "updates": self.learner.updates, "version": self.version, "incarnation": self.incarnation,
+            "loss": mean("loss"), "q_mean": mean("q_mean"), "updates_per_s": self._rate.update(self.learner.updates),
+            "device": str(self.learner.device), "wait_s": round(self.wait_seconds, 1),
         }
 
     def run(self, stop, check_control=lambda: False) -> None:
         self.publish_weights()
         pending = self._request()
-        last_stats, last_updates = time.monotonic(), self.learner.updates
         try:
             while not stop.is_set() and not check_control():
                 self._answer_weight_queries()
+                self.heartbeat.beat(self.stats)
                 waited = time.monotonic()
                 answer = self._receive(pending)
                 if answer is None or answer["kind"] == "refused":
@@ -125,13 +145,21 @@ class LearnerService:
                     self.publish_weights()
                 if updates % self.config.checkpoint_every == 0:
                     self.save()
-                now = time.monotonic()
-                if now - last_stats >= 1.0:
-                    rate = (updates - last_updates) / (now - last_stats)
-                    self.bus.send(self.bus.keys.stats_of("learner", "0"), "stats", role="learner", id="0", fields=self.stats(rate))
-                    last_stats, last_updates = now, updates
         finally:
             if self.learner.updates:
                 path = self.save()
                 self.publish_weights()
                 log.info("stopped after %d updates; checkpoint %s", self.learner.updates, path)
+
+
+class _Rate:
+    """Updates per second since the previous call."""
+
+    def __init__(self):
+        self.last = (time.monotonic(), None)
+
+    def update(self, count: int) -> float:
+        now = time.monotonic()
+        then, before = self.last
+        self.last = (now, count)
+        return 0.0 if before is None or now <= then else round((count - before) / (now - then), 1)

@@ -7,20 +7,28 @@ Actors instead publish each finished episode once (``episode_log``, one message 
 and this process writes the files; a slow recorder throttles the actors through Zenoh's
 blocking congestion control rather than losing episodes. Files are described in
 ``recorder/episode_files.py``.
+
+Each episode is checked against the run's data contract first (lengths, image shapes, action
+ids, finite rewards): a bad one is dropped and counted, never written. At most
+``MAX_OPEN_FILES`` MCAP files are open at a time; the least recently written one is closed
+(finished, readable) when another source appears, and that source gets a new file if it
+comes back.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import os
-import time
 
+from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
+from common.contract import DataContract
+from common.service import Heartbeat
 from recorder.episode_files import McapEpisodeWriter, append_index, new_mcap_path, save_blueprint, unused_path, write_rrd
 
 log = logging.getLogger(__name__)
-STACKING_ACTIONS = ("left", "right", "down")
-GRID_ACTIONS = ("left", "right", "up", "down")
+MAX_OPEN_FILES = 64
 
 
 class Recorder:
@@ -32,31 +40,38 @@ class Recorder:
         os.makedirs(self.root, exist_ok=True)
         self.index_path = os.path.join(self.root, "index.jsonl")
         self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256)
-        self.writers: dict[str, McapEpisodeWriter] = {}
-        self.action_names = GRID_ACTIONS if config.is_grid else STACKING_ACTIONS
+        self.writers: collections.OrderedDict[str, McapEpisodeWriter] = collections.OrderedDict()
+        self.contract = DataContract.from_config(config)
+        self.action_names = self.contract.action_names
+        self.heartbeat = Heartbeat(bus, "recorder", "0")
         save_blueprint(os.path.join(self.root, "episode.rbl"), self.action_names)
         self.episodes = 0
         self.steps = 0
 
-    def write(self, message: dict) -> None:
-        source = message["actor"]
-        if not source or any(c in source for c in "/\\."):
-            self.bus.dropped["bad_source"] += 1
-            return
-        n = len(message["actions"])
-        if len(message["frames"]) != n + 1 or len(message["rewards"]) != n or len(message["q"]) != n or len(message["step_times"]) != n + 1:
-            self.bus.dropped["bad_episode_log"] += 1
-            return
-        directory = os.path.join(self.root, source)
-        writer = self.writers.get(source)
+    def _writer(self, source: str) -> McapEpisodeWriter:
+        writer = self.writers.pop(source, None)
         if writer is None:
-            writer = self.writers[source] = McapEpisodeWriter(new_mcap_path(directory), source)
+            writer = McapEpisodeWriter(new_mcap_path(os.path.join(self.root, source)), source)
+            while len(self.writers) >= MAX_OPEN_FILES:
+                self.writers.popitem(last=False)[1].close()
+        self.writers[source] = writer  # last = most recently written
+        return writer
+
+    def write(self, message: dict) -> None:
+        try:
+            self.contract.check_episode_log(message)
+        except wire.WireError as error:
+            self.bus.drop(error.reason, f"an episode log from {message['actor'][:40]!r}: {error}")
+            return
+        source, n = message["actor"], len(message["actions"])
+        directory = os.path.join(self.root, source)
+        writer = self._writer(source)
         f = message["fields"]
         meta = {"run": self.run_name, "source": source, "role": message["role"], "episode": message["episode"],
                 "task": self.config.task, "target": f.get("target", ""), "weight_version": f.get("weight_version", 0),
                 "epsilon": f.get("epsilon", 0.0), "reason": f.get("reason", ""), "OR": f.get("OR"),
                 "success": bool(f.get("success")), "return": float(f.get("return", 0.0)), "length": n}
-        if "epoch" in f:
+        if isinstance(f.get("epoch"), int):
             meta["epoch"] = f["epoch"]
         writer.write(meta, message, self.action_names)
         rrd = None
@@ -72,22 +87,28 @@ class Recorder:
         self.episodes += 1
         self.steps += n
 
+    def write_or_drop(self, message: dict) -> None:
+        """``write``, and if anything the checks did not foresee still fails, drop and count
+        the episode (the first failure of a kind is logged with its traceback) and go on."""
+        try:
+            self.write(message)
+        except Exception as error:  # a logging service must not end the run over one episode
+            self.bus.dropped["write_failed"] += 1
+            if self.bus.dropped["write_failed"] == 1:
+                log.exception("could not write an episode of %r: %s", message.get("actor"), error)
+
     def run(self, stop, check_control=lambda: False) -> None:
-        last_stats = 0.0
         try:
             while not stop.is_set() and not check_control():
                 busy = False
                 for _, message in self.inbox.poll(16):
-                    self.write(message)
+                    self.write_or_drop(message)
                     busy = True
-                if time.monotonic() - last_stats > 1.0:
-                    self.bus.send(self.bus.keys.stats_of("recorder", "0"), "stats", role="recorder", id="0",
-                                  fields={"episodes": self.episodes, "steps": self.steps, "dropped": dict(self.bus.dropped)})
-                    last_stats = time.monotonic()
+                self.heartbeat.beat(lambda: {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers)})
                 if not busy:
-                    time.sleep(0.005)
+                    stop.wait(0.005)
             for _, message in self.inbox.poll():  # what already arrived is written, not lost
-                self.write(message)
+                self.write_or_drop(message)
         finally:
             for writer in self.writers.values():
                 writer.close()

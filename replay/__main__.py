@@ -7,8 +7,8 @@ def main(argv=None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--id", default="0", help="this replay server's id")
     args = parser.parse_args(argv)
-    config, run, _ = setup(args, "replay")
-    serve(args, run, "replay", args.id, lambda bus: ReplayServer(config, bus, args.id))
+    config, run, run_dir = setup(args, "replay")
+    serve(args, run, "replay", args.id, lambda bus: ReplayServer(config, bus, args.id, run_dir))
 
 
 if __name__ == "__main__":

@@ -14,16 +14,38 @@ transitions stay. Memory is bounded by ``frame_capacity`` images plus the index 
 Sampling is uniform over the stored transitions, with replacement. A batch carries each
 distinct goal once plus an index per transition ("goals by reference").
 
-Malformed input (a chunk of an unknown episode, a frame gap, indices out of range,
-mismatched lengths or image sizes) raises ``ValueError``; nothing is inserted from it.
+Malformed input (a frame gap, indices out of range, mismatched lengths or image sizes)
+raises ``ValueError``; a chunk that continues an episode whose start this buffer never saw
+(its actor's earlier chunks were lost, or came before a restart) raises ``OrphanChunk``.
+Nothing is inserted from either. The values themselves (finite rewards, discounts, action
+ids, frame shapes) are the data contract's to check, before ``insert_chunk``
+(``common.contract``).
+
+Per-sender state. The buffer remembers the open episode of each actor (its goal and frame
+ids) until the episode's last chunk. At most ``max_open_episodes`` are kept; beyond that the
+least recently extended one is forgotten, so senders that vanish mid-episode (a killed actor,
+a stream of made-up actor names) cannot grow it. A restarted actor's first chunk replaces
+its predecessor's open episode; the transitions already inserted from it stay, since each
+is a complete n-step transition.
+
+Clock. ``env_steps`` counts the environment steps behind the stored data (new frames, less
+each episode's first): relabelled transitions add inserts but no steps.
 """
 from __future__ import annotations
 
 import numpy as np
 
 
+class OrphanChunk(ValueError):
+    """A chunk of an episode whose first chunk was not seen."""
+
+
 class ReplayBuffer:
-    def __init__(self, capacity: int, frame_capacity: int | None = None):
+    # Arrays and counters that make up the buffer's state (``state()`` / ``restore()``).
+    ROWS = ("_obs", "_next", "_goal", "_oldest", "_action", "_reward", "_discount")
+    COUNTERS = ("frames_written", "head", "tail", "episodes_completed", "env_steps")
+
+    def __init__(self, capacity: int, frame_capacity: int | None = None, max_open_episodes: int = 1024):
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
@@ -43,7 +65,9 @@ class ReplayBuffer:
         self.head = 0  # transitions ever inserted (global id of the next one)
         self.tail = 0  # global id of the oldest stored transition
         self._episodes: dict[str, tuple[int, list[int]]] = {}  # actor -> (episode, frame ids)
+        self.max_open_episodes = max_open_episodes
         self.episodes_completed = 0
+        self.env_steps = 0
 
     def __len__(self) -> int:
         return self.head - self.tail
@@ -86,7 +110,7 @@ class ReplayBuffer:
                 raise ValueError(f"goal of shape {chunk['goal'].shape}, frames {frames.shape[1:]}")
             local: list[int] = []  # global ids: the goal, then the episode's frames
         elif current is None or current[0] != episode:
-            raise ValueError(f"chunk {chunk['chunk']} of episode {episode} of {actor} whose start was not seen")
+            raise OrphanChunk(f"chunk {chunk['chunk']} of episode {episode} of {actor} whose start was not seen")
         else:
             local = current[1]
         seen = max(len(local) - 1, 0)
@@ -117,13 +141,52 @@ class ReplayBuffer:
         self._reward[slots] = chunk["rewards"]
         self._discount[slots] = chunk["discounts"]
         self.head += n
+        self.env_steps += len(frames) - (1 if chunk["chunk"] == 0 and len(frames) else 0)
+        self._episodes.pop(actor, None)  # re-inserted last: the dict's order is recency
         if chunk["last"]:
-            self._episodes.pop(actor, None)
             self.episodes_completed += 1
         else:
             self._episodes[actor] = (episode, local)
+            while len(self._episodes) > self.max_open_episodes:
+                self._episodes.pop(next(iter(self._episodes)))
         self._evict()
         return n
+
+    @property
+    def open_episodes(self) -> int:
+        return len(self._episodes)
+
+    # -- state, for snapshots ---------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray]:
+        """Plain arrays of everything stored (open episodes are not part of it)."""
+        state = {name.lstrip("_"): getattr(self, name) for name in self.ROWS}
+        state.update({name: np.int64(getattr(self, name)) for name in self.COUNTERS})
+        state["capacity"] = np.int64(self.capacity)
+        state["frame_capacity"] = np.int64(self.frame_capacity)
+        used = min(self.frames_written, self.frame_capacity)
+        state["frames"] = self.frames[:used] if self.frames is not None else np.zeros((0, 0, 0), np.uint8)
+        return state
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Take back a ``state()``; raises ValueError when it does not fit this buffer."""
+        for name in ("capacity", "frame_capacity"):
+            if int(state[name]) != getattr(self, name):
+                raise ValueError(f"the snapshot's {name} is {int(state[name])}, this buffer's {getattr(self, name)}")
+        for name in self.ROWS:
+            array = state[name.lstrip("_")]
+            if array.shape != getattr(self, name).shape or array.dtype != getattr(self, name).dtype:
+                raise ValueError(f"the snapshot's {name.lstrip('_')} is {array.dtype}{array.shape}")
+            getattr(self, name)[:] = array
+        for name in self.COUNTERS:
+            setattr(self, name, int(state[name]))
+        frames = state["frames"]
+        if len(frames) != min(self.frames_written, self.frame_capacity) or not 0 <= self.tail <= self.head:
+            raise ValueError("the snapshot's frames and counters disagree")
+        self.frames = None
+        if len(frames):
+            self.frames = np.empty((self.frame_capacity,) + frames.shape[1:], np.uint8)
+            self.frames[: len(frames)] = frames
+        self._episodes.clear()
 
     def _evict(self) -> None:
         self.tail = max(self.tail, self.head - self.capacity)

@@ -1,17 +1,22 @@
 """The replay server: transitions in from the actors, batches out to the learner.
 
-* subscribes to ``transitions`` and inserts each chunk into a ``ReplayBuffer``;
+* subscribes to ``transitions``; each chunk is checked against the run's data contract
+  (``common.contract``) and inserted into a ``ReplayBuffer``;
 * answers ``replay/sample`` queries with a ``batch`` when the ``SampleToInsertRatio``
   limiter allows it, else with ``refused`` (``min_size`` or ``rate_limited``); the learner
   retries;
-* publishes ``flow`` (the insert credit actors obey) whenever it changes, and ``stats``
-  every half second;
+* publishes ``flow`` (the insert credit actors obey, and the run's environment-step clock)
+  whenever it changes, and ``stats`` every half second;
+* snapshots buffer and counters to ``<run-dir>/replay-snapshot.npz`` every
+  ``replay_snapshot_every`` seconds and at stop, and restores the newest one at start
+  (``replay/snapshot.py``: what is kept, what can be lost);
 * drops and counts malformed messages; never crashes on them.
 """
 from __future__ import annotations
 
 import collections
 import logging
+import os
 import time
 
 import numpy as np
@@ -19,49 +24,93 @@ import numpy as np
 from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
-from replay.buffer import ReplayBuffer
+from common.contract import DataContract
+from common.service import Heartbeat
+from replay import snapshot
+from replay.buffer import OrphanChunk, ReplayBuffer
 from replay.rate_limiter import SampleToInsertRatio
 
 log = logging.getLogger(__name__)
-MAX_BATCH = 4096
+MAX_TRACKED_ACTORS = 1024
 
 
 class ReplayServer:
-    def __init__(self, config: TrainConfig, bus: Bus, ident: str = "0"):
+    def __init__(self, config: TrainConfig, bus: Bus, ident: str = "0", run_dir: str | None = None):
         self.config, self.bus, self.ident = config, bus, ident
+        self.contract = DataContract.from_config(config)
         self.buffer = ReplayBuffer(config.replay_capacity)
         self.limiter = SampleToInsertRatio(config.samples_per_insert, config.min_replay, config.rate_error_buffer)
         self.rng = np.random.default_rng(config.seed + 7)
+        self.snapshot_path = os.path.join(run_dir, snapshot.FILE) if run_dir else None
+        self.snapshot_info: dict = {}
+        self._restore()
         self.inbox = bus.subscribe(bus.keys.transitions, "transitions", capacity=512)
         self.queries = bus.queryable(bus.keys.sample)
         self.dropped = bus.dropped  # decode failures and rejected chunks share one counter
-        self.actor_seen: dict[str, float] = {}
+        self.actor_seen: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.refusals: collections.Counter = collections.Counter()
         self.batches_served = 0
         self._last_flow = None
         self._last_flow_time = 0.0
         self._rates = _Rates()
+        self.heartbeat = Heartbeat(bus, "replay", ident, every=0.5)
 
+    # -- snapshots ------------------------------------------------------------------------------
+    def _restore(self) -> None:
+        if self.snapshot_path is None:
+            return
+        try:
+            arrays = snapshot.load(self.snapshot_path, self.contract.tag)
+            if arrays is None:
+                return
+            self.buffer.restore(arrays)
+        except ValueError as error:
+            raise SystemExit(f"error: {error}; move it away to start this run's replay empty") from None
+        self.limiter.inserts, self.limiter.samples = int(arrays["limiter_inserts"]), int(arrays["limiter_samples"])
+        log.info("restored %s: %d transitions, %d environment steps, %d inserts, %d samples", self.snapshot_path,
+                 len(self.buffer), self.buffer.env_steps, self.limiter.inserts, self.limiter.samples)
+        self.snapshot_info = {"restored": True}
+
+    def save_snapshot(self) -> None:
+        if self.snapshot_path is None:
+            return
+        started = time.perf_counter()
+        arrays = dict(self.buffer.state(), limiter_inserts=np.int64(self.limiter.inserts),
+                      limiter_samples=np.int64(self.limiter.samples))
+        size = snapshot.save(self.snapshot_path, arrays, self.contract.tag)
+        self.snapshot_info = dict(self.snapshot_info, bytes=size, seconds=round(time.perf_counter() - started, 3),
+                                  at_env_steps=self.buffer.env_steps, time=time.time())
+
+    # -- transitions in -------------------------------------------------------------------------
     def insert(self, message: dict) -> None:
         try:
+            self.contract.check_transitions(message)
             n = self.buffer.insert_chunk(message)
+        except wire.WireError as error:
+            self.bus.drop(error.reason, f"a chunk from {message['actor'][:40]!r}: {error}")
+            return
+        except OrphanChunk as error:  # expected after a restart of either side: count, do not warn
+            self.dropped["orphan_chunk"] += 1
+            log.debug("%s", error)
+            return
         except ValueError as error:
-            self.dropped["bad_chunk"] += 1
-            log.warning("dropped a chunk from %s: %s", message.get("actor"), error)
+            self.bus.drop("bad_chunk", f"a chunk from {message['actor'][:40]!r}: {error}")
             return
         self.limiter.record_insert(n)
+        self.actor_seen.pop(message["actor"], None)
         self.actor_seen[message["actor"]] = time.monotonic()
+        while len(self.actor_seen) > MAX_TRACKED_ACTORS:
+            self.actor_seen.popitem(last=False)
 
+    # -- batches out ----------------------------------------------------------------------------
     def serve(self, query) -> None:
         try:
             request = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", "sample_request")
-            batch_size = request["batch_size"]
-            if not 1 <= batch_size <= MAX_BATCH:
-                raise wire.WireError("bad_field", f"batch_size {batch_size} outside 1..{MAX_BATCH}")
         except wire.WireError as error:
             self.dropped[error.reason] += 1
             query.reply(self.bus.keys.sample, wire.encode("refused", reason=f"bad_request:{error.reason}", size=len(self.buffer)))
             return
+        batch_size = request["batch_size"]
         ok, reason = self.limiter.can_sample(batch_size, len(self.buffer))
         if not ok:
             self.refusals[reason] += 1
@@ -77,10 +126,10 @@ class ReplayServer:
         return max(1, sum(1 for t in self.actor_seen.values() if now - t < 10.0))
 
     def publish_flow(self, force: bool = False) -> None:
-        flow = (self.limiter.inserts, self.limiter.insert_credit(), self.active_actors())
+        flow = (self.limiter.inserts, self.buffer.env_steps, self.limiter.insert_credit(), self.active_actors())
         now = time.monotonic()
         if force or (flow != self._last_flow and now - self._last_flow_time > 0.005) or now - self._last_flow_time > 0.25:
-            self.bus.send(self.bus.keys.flow, "flow", inserts=flow[0], credit=flow[1], actors=flow[2])
+            self.bus.send(self.bus.keys.flow, "flow", inserts=flow[0], env_steps=flow[1], credit=flow[2], actors=flow[3])
             self._last_flow, self._last_flow_time = flow, now
 
     def stats(self) -> dict:
@@ -88,34 +137,38 @@ class ReplayServer:
         insert_rate, sample_rate = self._rates.update(inserts, samples)
         return {
             "size": len(self.buffer), "capacity": self.buffer.capacity, "inserts": inserts,
-            "samples": samples, "batches": self.batches_served, "insert_rate": insert_rate,
-            "sample_rate": sample_rate, "episodes": self.buffer.episodes_completed,
-            "credit": self.limiter.insert_credit(), "actors": self.active_actors(),
-            "memory_mb": round(self.buffer.nbytes / 2**20, 1), "dropped": dict(self.dropped),
-            "refused": dict(self.refusals),
+            "env_steps": self.buffer.env_steps, "samples": samples, "batches": self.batches_served,
+            "insert_rate": insert_rate, "sample_rate": sample_rate, "episodes": self.buffer.episodes_completed,
+            "open_episodes": self.buffer.open_episodes, "credit": self.limiter.insert_credit(),
+            "actors": self.active_actors(), "memory_mb": round(self.buffer.nbytes / 2**20, 1),
+            "refused": dict(self.refusals), "snapshot": self.snapshot_info,
         }
 
     def run(self, stop, check_control=lambda: False) -> None:
-        last_stats = 0.0
-        while not stop.is_set() and not check_control():
-            busy = False
-            for _, message in self.inbox.poll(64):
-                self.insert(message)
-                busy = True
-            for _ in range(64):
-                query = self.queries.try_recv()
-                if query is None:
-                    break
-                self.serve(query)
-                del query  # the reply is final when the query object is released
-                busy = True
-            self.publish_flow()
-            now = time.monotonic()
-            if now - last_stats > 0.5:
-                self.bus.send(self.bus.keys.stats_of("replay", self.ident), "stats", role="replay", id=self.ident, fields=self.stats())
-                last_stats = now
-            if not busy:
-                time.sleep(0.0005)
+        every = self.config.replay_snapshot_every
+        last_snapshot = time.monotonic()
+        try:
+            while not stop.is_set() and not check_control():
+                busy = False
+                for _, message in self.inbox.poll(64):
+                    self.insert(message)
+                    busy = True
+                for _ in range(64):
+                    query = self.queries.try_recv()
+                    if query is None:
+                        break
+                    self.serve(query)
+                    del query  # the reply is final when the query object is released
+                    busy = True
+                self.publish_flow()
+                self.heartbeat.beat(self.stats)
+                if every > 0 and time.monotonic() - last_snapshot >= every:
+                    self.save_snapshot()
+                    last_snapshot = time.monotonic()
+                if not busy:
+                    time.sleep(0.0005)
+        finally:
+            self.save_snapshot()
 
 
 class _Rates:

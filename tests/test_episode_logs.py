@@ -154,27 +154,15 @@ def test_view_lists_and_saves_an_episode(run_dir, tmp_path):
     assert missing.returncode != 0 and "99999" in missing.stderr
 
 
-
-class _StubBus:
-    """Just enough of common.bus.Bus for a Recorder that is handed messages directly."""
-
-    class keys:
-        episode_logs = "tgs/test/episode_logs"
-
-    def __init__(self):
-        import collections
-        self.dropped = collections.Counter()
-
-    def subscribe(self, *args, **kwargs):
-        return None
-
-
 def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     """Episode numbers restart at 0 when an actor restarts; both recordings must survive."""
     from common.episode_buffer import EpisodeBuffer
     from recorder.service import Recorder
 
-    recorder = Recorder(TrainConfig(task="stacking-2").resolve(), _StubBus(), "r", str(tmp_path))
+    from common.bus import Bus
+
+    bus = Bus("restart-test")  # no endpoints: nothing to reach, nothing needed
+    recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
     for value in (10, 20):  # the same source and episode number twice
         log = EpisodeBuffer()
         log.begin(np.full((64, 64), value, np.uint8), np.zeros((64, 64), np.uint8))
@@ -182,6 +170,7 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
         recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0}, **log.message_fields()))
     for writer in recorder.writers.values():
         writer.close()
+    bus.close()
     entries = read_index(str(tmp_path / "episodes" / "index.jsonl"))
     assert [e["rrd"] for e in entries] == ["actor-0/rrd/ep000000.rrd", "actor-0/rrd/ep000000-2.rrd"]
     ids = [RrdReader(str(tmp_path / "episodes" / e["rrd"])).recordings()[0].recording_id for e in entries]

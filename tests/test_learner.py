@@ -77,7 +77,7 @@ def test_checkpoint_round_trip_is_weights_only(tmp_path):
 def test_weights_message_loads_only_into_the_same_architecture():
     net = QNetwork((16, 16), 3, True, pool=4)
     tensors = export_weights(net)
-    message = wire.decode(wire.encode("weights", version=1, updates=0, arch=net.arch, checksum=wire.checksum(tensors),
+    message = wire.decode(wire.encode("weights", incarnation=0, version=1, updates=0, arch=net.arch, checksum=wire.checksum(tensors),
                                       sent_at=0.0, tensors=tensors))
     other = QNetwork((16, 16), 3, True, pool=4)
     load_weights(other, message)

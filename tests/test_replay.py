@@ -18,7 +18,7 @@ def episode_chunks(actor, episode, length, n=1, gamma=0.5, send_every=4, value=N
         last = t == length - 1
         adder.add(t % 3, float(t), frame(t + 1), terminated and last, not terminated and last)
         if adder.pending >= send_every or last:
-            chunks.append(wire.decode(wire.encode("transitions", **adder.chunk(actor))))
+            chunks.append(wire.decode(wire.encode("transitions", contract="t", **adder.chunk(actor))))
     return chunks
 
 
@@ -169,7 +169,7 @@ def test_hindsight_relabelling_makes_each_placement_a_goal():
     np.testing.assert_allclose(discounts, [0.25, 0, 0, 0.25, 0, 0])
     # the replay stores the relabelled goals and serves them by reference
     buffer = ReplayBuffer(100)
-    buffer.insert_chunk(wire.decode(wire.encode("transitions", **chunk)))
+    buffer.insert_chunk(wire.decode(wire.encode("transitions", contract="t", **chunk)))
     assert len(buffer) == 12
     batch = buffer.sample(400, np.random.default_rng(0))
     assert len(batch["goals"]) == 3  # the real target and the two hindsight goals

@@ -5,9 +5,13 @@ import pytest
 from common import wire
 
 
+V = wire.SCHEMA_VERSION
+EVALUATION = dict(epoch=1, env_steps=10, SR=0.5, OR=None, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=None)
+
+
 def _chunk(**overrides):
     fields = dict(
-        actor="a", episode=0, chunk=0, frame_start=0, frames=np.zeros((3, 8, 8), np.uint8),
+        actor="a", contract="frames8x8-a3-gamma0.99-n1", episode=0, chunk=0, frame_start=0, frames=np.zeros((3, 8, 8), np.uint8),
         goal=np.ones((8, 8), np.uint8), obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
         actions=np.array([2, 0], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
         discounts=np.array([0.99, 0.0], np.float32), last=True,
@@ -30,7 +34,7 @@ def test_round_trip_keeps_arrays_and_values():
 
 def test_weights_round_trip_and_checksum():
     tensors = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.zeros(3, np.float32)}
-    payload = wire.encode("weights", version=3, updates=10, arch="x", checksum=wire.checksum(tensors), sent_at=1.5, tensors=tensors)
+    payload = wire.encode("weights", incarnation=1, version=3, updates=10, arch="x", checksum=wire.checksum(tensors), sent_at=1.5, tensors=tensors)
     message = wire.decode(payload, "weights")
     assert wire.checksum(message["tensors"]) == message["checksum"]
     np.testing.assert_array_equal(message["tensors"]["w"], tensors["w"])
@@ -41,10 +45,15 @@ def test_weights_round_trip_and_checksum():
     [
         (b"\xc1\xff\x00garbage", "garbage"),
         (msgpack.packb([1, 2, 3]), "garbage"),
-        (msgpack.packb({"v": 99, "kind": "flow", "inserts": 1, "credit": 1, "actors": 1}), "wrong_version"),
-        (msgpack.packb({"v": 1, "kind": "nope"}), "unknown_kind"),
-        (msgpack.packb({"v": 1, "kind": "flow", "inserts": 1}), "missing_field"),
-        (msgpack.packb({"v": 1, "kind": "flow", "inserts": "1", "credit": 1, "actors": 1}), "bad_field"),
+        (msgpack.packb({"v": 99, "kind": "flow", "inserts": 1, "env_steps": 1, "credit": 1, "actors": 1}), "wrong_version"),
+        (msgpack.packb({"v": V, "kind": "nope"}), "unknown_kind"),
+        (msgpack.packb({"v": V, "kind": "flow", "inserts": 1}), "missing_field"),
+        (msgpack.packb({"v": V, "kind": "flow", "inserts": "1", "env_steps": 1, "credit": 1, "actors": 1}), "bad_field"),
+        (msgpack.packb({"v": V, "kind": "evaluation", "fields": {"epoch": 1}}), "missing_field"),
+        (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, SR="high")}), "bad_field"),
+        (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, SR=float("nan"))}), "bad_field"),
+        (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, epoch=True)}), "bad_field"),
+        (msgpack.packb({"v": V, "kind": "episode", "role": "actor", "actor": "a", "episode": 0, "fields": [1]}), "bad_field"),
         (b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), "oversized"),
     ],
 )
@@ -77,3 +86,11 @@ def test_unexpected_kind_and_unencodable_values():
         wire.encode("control", command=np.zeros(2, np.float16))
     with pytest.raises(ValueError, match="lacks fields"):
         wire.encode("flow", inserts=1)
+
+
+def test_typed_records_accept_what_the_services_send():
+    message = wire.decode(wire.encode("evaluation", fields=dict(EVALUATION, extra={"a": 1})), "evaluation")
+    assert message["fields"]["SR"] == 0.5 and message["fields"]["extra"] == {"a": 1}
+    episode = {"return": 1, "length": 3, "success": True, "OR": 0.5, "reason": "complete", "target": "t",
+               "epsilon": 0.1, "weight_version": 0}
+    assert wire.decode(wire.encode("episode", role="actor", actor="a", episode=0, fields=episode))["fields"]["return"] == 1

@@ -1,0 +1,144 @@
+"""Recovery: SIGKILL each role of a live `make run` in turn; seconds until it is back at work.
+
+    python -m bench.recovery [--total-steps 200000] [--roles learner,replay,...]
+
+Starts the launcher (defaults plus the flags given), waits for the first test epoch, then
+for each role: SIGKILL its process, and time until the restarted one holds its liveliness
+token again (declared once it is built and about to serve: checkpoint, snapshot or
+evaluations already loaded). For the hub: until its port accepts connections again. The run
+must then still end by itself with exit 0. Prints one table row per role and the run's
+restarts from summary.json. The test suite uses ``kill_and_wait`` on a small budget
+(tests/test_service_faults.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import psutil
+
+from bench.common import free_port, machine
+from common.bus import Bus
+
+# How to recognise each role's process among the launcher's children.
+ROLES = {
+    "learner": ["-m", "learner"], "replay": ["-m", "replay"], "evaluator": ["-m", "evaluator"],
+    "recorder": ["-m", "recorder"], "actor-0": ["-m", "actors", "--index", "0"], "hub": ["-m", "launcher.hub"],
+}
+TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/0", "recorder": "recorder/0",
+          "actor-0": "actor/actor-0", "hub": None}
+
+
+def find_child(launcher_pid: int, role: str) -> psutil.Process | None:
+    """The launcher's child process of ``role`` (None between a death and its restart)."""
+    pattern = ROLES[role]
+    for child in psutil.Process(launcher_pid).children():
+        try:
+            cmdline = child.cmdline()
+        except psutil.Error:
+            continue
+        if any(cmdline[i:i + len(pattern)] == pattern for i in range(len(cmdline))):
+            if child.status() != psutil.STATUS_ZOMBIE:
+                return child
+    return None
+
+
+def _port_open(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int, timeout: float = 90.0) -> float:
+    """SIGKILL ``role``'s process; seconds until its successor is back (see the module doc)."""
+    victim = find_child(launcher.pid, role)
+    assert victim is not None, f"no {role} process to kill"
+    watcher = bus.watch_alive()
+    token = TOKENS[role]
+    deadline = time.monotonic() + timeout
+    while token is not None and token not in watcher.poll():  # its token, before the kill
+        assert time.monotonic() < deadline, f"{role} holds no liveliness token"
+        time.sleep(0.05)
+    started = time.monotonic()
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=10)
+    gone = token is None
+    while time.monotonic() < deadline:
+        assert launcher.poll() is None, f"the launcher ended (code {launcher.returncode}) after {role} was killed"
+        successor = find_child(launcher.pid, role)
+        if token is None:
+            if successor is not None and successor.pid != victim.pid and _port_open(hub_port):
+                return time.monotonic() - started
+        else:
+            alive = watcher.poll()
+            gone = gone or token not in alive
+            if gone and token in alive and successor is not None and successor.pid != victim.pid:
+                return time.monotonic() - started
+        time.sleep(0.02)
+    raise AssertionError(f"{role} was not back within {timeout:.0f} s of its SIGKILL")
+
+
+def start_launcher(run_dir: str, port: int, flags: list[str], log_path: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=os.environ.get("TGS_TEST_HOME", tempfile.gettempdir()))
+    with open(log_path, "wb") as log:
+        return subprocess.Popen([sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{port}", "--run-dir", run_dir,
+                                 *flags], stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def wait_for_first_epoch(launcher: subprocess.Popen, run_dir: str, timeout: float) -> None:
+    path = os.path.join(run_dir, "evaluations.jsonl")
+    deadline = time.monotonic() + timeout
+    while not (os.path.exists(path) and os.path.getsize(path) > 0):
+        assert launcher.poll() is None, f"the launcher ended early (code {launcher.returncode})"
+        assert time.monotonic() < deadline, "no test epoch within the time allowed"
+        time.sleep(0.2)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--roles", default=",".join(ROLES), help="roles to kill, in order")
+    parser.add_argument("--total-steps", type=int, default=200_000)
+    args, flags = parser.parse_known_args(argv)
+    roles = args.roles.split(",")
+    for role in roles:
+        if role not in ROLES:
+            parser.error(f"unknown role {role!r}; allowed: {', '.join(ROLES)}")
+    run_dir = tempfile.mkdtemp(prefix="tgs-recovery-")
+    port = free_port()
+    launcher = start_launcher(run_dir, port, ["--total-steps", str(args.total_steps), *flags], os.path.join(run_dir, "launcher.out"))
+    print(machine())
+    print(f"run directory {run_dir}; flags: --total-steps {args.total_steps} {' '.join(flags)}")
+    bus = Bus(os.path.basename(run_dir), connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        wait_for_first_epoch(launcher, run_dir, 300)
+        rows = []
+        for role in roles:
+            seconds = kill_and_wait(launcher, role, bus, port)
+            rows.append((role, seconds))
+            print(f"  {role}: back after {seconds:.1f} s", flush=True)
+            time.sleep(2.0)
+        code = launcher.wait(timeout=3600)
+    finally:
+        bus.close()
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=120)
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    print("| role | SIGKILL -> back at work |\n|---|---|")
+    for role, seconds in rows:
+        print(f"| {role} | {seconds:.1f} s |")
+    print(f"launcher exit code {code}; epochs {summary['epochs']}, skipped {summary['skipped_epochs']}; "
+          f"restarts: {json.dumps(summary['restarts'])}")
+
+
+if __name__ == "__main__":
+    main()

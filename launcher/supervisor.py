@@ -1,0 +1,140 @@
+"""Supervision: the launcher's services are restarted when they die or hang.
+
+A lost actor is lost throughput, not a lost run (as in Ape-X, Acme or RLlib's restart of
+failed workers); a lost stateful service comes back from what it saved: the learner from its
+newest checkpoint, replay from its snapshot, the evaluator from ``evaluations.jsonl``.
+
+Semantics, per supervised child:
+
+* **Dead**: the process exited while the run still needs it. Any non-zero exit is a failure;
+  exit 0 is a failure too unless the child's role is in ``finished`` (actors end by
+  themselves at the step budget; everyone ends once the run is over).
+* **Hung**: the process runs but its heartbeat (``stats``, at least once a second from every
+  service) or its liveliness token has been missing for ``hang_timeout`` seconds, counted
+  from its start at the earliest. It is SIGKILLed and counts as a failure. Children without
+  a heartbeat (the hub) are only watched for dying.
+* **Restart** after a backoff of ``backoff_start * 2^(k-1)`` seconds (capped at
+  ``backoff_max``) for the k-th failure of that role within ``failure_window``; same command
+  line, same log file (appended).
+* **Give up** when a role fails ``max_failures`` times within ``failure_window`` seconds:
+  ``check`` then returns a message that names the role and its log, and the launcher stops
+  the run.
+
+Every restart is recorded (time, role, name, reason, and once its heartbeat is back, how many
+seconds the role was away) in ``restarts``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+
+@dataclasses.dataclass
+class Child:
+    role: str
+    name: str
+    argv: list[str]
+    heartbeat: str | None  # the role/id of its stats and liveliness token; None: not watched
+    proc: object = None
+    started: float = 0.0
+    restart_at: float | None = None  # waiting to be restarted
+    missing_since: float | None = None  # liveliness token not seen since
+    done: bool = False  # ended as expected; not restarted
+
+
+class Supervisor:
+    def __init__(self, spawn: Callable[[str, list[str]], object], *, hang_timeout: float = 60.0,
+                 max_failures: int = 5, failure_window: float = 300.0, backoff_start: float = 1.0,
+                 backoff_max: float = 30.0, clock: Callable[[], float] = time.monotonic,
+                 report: Callable[[str], None] = print):
+        if hang_timeout <= 0 or max_failures < 1 or failure_window <= 0 or backoff_start < 0:
+            raise ValueError("hang_timeout and failure_window must be > 0, max_failures >= 1, backoff_start >= 0")
+        self.spawn, self.clock, self.report = spawn, clock, report
+        self.hang_timeout, self.max_failures, self.failure_window = hang_timeout, max_failures, failure_window
+        self.backoff_start, self.backoff_max = backoff_start, backoff_max
+        self.children: list[Child] = []
+        self.restarts: list[dict] = []
+        self._failures: dict[str, list[float]] = {}
+
+    def add(self, role: str, name: str, argv: list[str], heartbeat: str | None) -> Child:
+        child = Child(role, name, argv, heartbeat)
+        self._start(child)
+        self.children.append(child)
+        return child
+
+    def _start(self, child: Child) -> None:
+        child.proc = self.spawn(child.name, child.argv)
+        child.started, child.restart_at, child.missing_since = self.clock(), None, None
+
+    def running(self) -> list[Child]:
+        return [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+
+    def check(self, alive: set[str], seen_at: dict[str, float], finished: set[str] = frozenset()) -> str | None:
+        """One round: notice dead and hung children, restart those whose backoff is over.
+        Returns a message when a role has failed too often (the run should stop)."""
+        now = self.clock()
+        for child in self.children:
+            if child.done or child.restart_at is not None:
+                continue
+            code = child.proc.poll()
+            if code is None:
+                reason = self._hung(child, alive, seen_at, now)
+                if reason is None:
+                    continue
+                child.proc.kill()
+                child.proc.wait()
+            elif code == 0 and (child.role in finished or "*" in finished):
+                child.done = True
+                continue
+            else:
+                reason = f"exited with code {code}" if code >= 0 else f"killed by signal {-code}"
+            gave_up = self._failed(child, reason, now)
+            if gave_up:
+                return gave_up
+        self._note_recoveries(seen_at)
+        for child in self.children:
+            if child.restart_at is not None and now >= child.restart_at and "*" not in finished:
+                self._start(child)
+        return None
+
+    def _hung(self, child: Child, alive: set[str], seen_at: dict[str, float], now: float) -> str | None:
+        if child.heartbeat is None:
+            return None
+        last = max(child.started, seen_at.get(child.heartbeat, float("-inf")))
+        if now - last > self.hang_timeout:
+            return f"hung: no stats for {now - last:.0f} s"
+        if child.heartbeat in alive:
+            child.missing_since = None
+        elif child.missing_since is None:
+            child.missing_since = now
+        elif now - max(child.started, child.missing_since) > self.hang_timeout:
+            return f"hung: no liveliness token for {now - max(child.started, child.missing_since):.0f} s"
+        return None
+
+    def _failed(self, child: Child, reason: str, now: float) -> str | None:
+        recent = [t for t in self._failures.get(child.role, []) if now - t <= self.failure_window] + [now]
+        self._failures[child.role] = recent
+        if len(recent) >= self.max_failures:
+            return (f"{child.name} failed {len(recent)} times within {self.failure_window:.0f} s (last: {reason}); "
+                    f"giving up; see logs/{child.name}.log")
+        delay = min(self.backoff_max, self.backoff_start * 2 ** (len(recent) - 1))
+        child.restart_at = now + delay
+        self.restarts.append({"time": time.time(), "role": child.role, "name": child.name, "reason": reason,
+                              "restart_in_s": round(delay, 1), "back_after_s": None, "_at": now})
+        self.report(f"{child.name} {reason}; restarting it in {delay:.0f} s (failure {len(recent)} of "
+                    f"{self.max_failures} allowed within {self.failure_window:.0f} s)")
+        return None
+
+    def _note_recoveries(self, seen_at: dict[str, float]) -> None:
+        """Fill in how long each restarted role was away, once its heartbeat is back."""
+        by_name = {c.name: c for c in self.children}
+        for entry in self.restarts:
+            child = by_name[entry["name"]]
+            if entry["back_after_s"] is None and child.heartbeat and child.restart_at is None:
+                back = seen_at.get(child.heartbeat, float("-inf"))
+                if back > child.started:
+                    entry["back_after_s"] = round(back - entry["_at"], 2)
+
+    def summary(self) -> list[dict]:
+        return [{k: v for k, v in entry.items() if not k.startswith("_")} for entry in self.restarts]

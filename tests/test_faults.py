@@ -1,0 +1,281 @@
+"""Fault tolerance, piece by piece: the data contract at ingest, replay snapshots, weight
+versions across learner restarts, the supervisor's rules, bounded per-sender state."""
+import numpy as np
+import pytest
+import torch
+
+from common import wire
+from common.bus import Bus
+from common.config import TrainConfig
+from common.contract import DataContract
+from common.networks import build_network, export_weights
+from launcher.supervisor import Supervisor
+from replay.buffer import ReplayBuffer
+from replay.server import ReplayServer
+from tests.test_replay import episode_chunks
+
+
+@pytest.fixture
+def offline_bus():
+    bus = Bus("faults-test")  # no endpoints: nothing to reach, nothing needed
+    yield bus
+    bus.close()
+
+
+@pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
+def test_the_contract_matches_what_the_environment_produces(task):
+    config = TrainConfig(task=task).resolve()
+    contract = DataContract.from_config(config)
+    env = config.make_env()
+    try:
+        assert env.observation_space["observation"].shape == contract.observation_shape
+        assert env.action_space.n == contract.n_actions
+        from common.envs import gridworld, stacking
+
+        assert (gridworld if config.is_grid else stacking).ACTIONS == contract.action_names
+    finally:
+        env.close()
+
+
+def grid_chunks(config, episodes=3, length=6):
+    """Real wire chunks for a grid-5 run (frames 5x5), stamped with its contract."""
+    tag = DataContract.from_config(config).tag
+    out = []
+    for e in range(episodes):
+        for chunk in episode_chunks(f"actor-{e % 2}", e, length, n=config.n_step, gamma=config.gamma):
+            fields = {k: v for k, v in chunk.items() if k not in ("v", "kind")}
+            fields.update(frames=np.zeros((len(fields["frames"]), 5, 5), np.uint8),
+                          goal=None if fields["goal"] is None else np.zeros((5, 5), np.uint8))
+            fields["contract"] = tag
+            out.append(wire.decode(wire.encode("transitions", **fields)))
+    return out
+
+
+def test_replay_rejects_what_would_poison_training_and_keeps_ingesting(offline_bus, tmp_path):
+    config = TrainConfig(task="grid-5", min_replay=10).resolve()
+    server = ReplayServer(config, offline_bus, run_dir=str(tmp_path))
+    good = grid_chunks(config)
+    first = good[0]
+    poisoned = {
+        "not_finite": dict(first, rewards=np.where(np.arange(len(first["rewards"])) == 0, np.nan, first["rewards"]).astype(np.float32)),
+        "bad_action": dict(first, actions=np.full_like(first["actions"], 9)),
+        "bad_discount": dict(first, discounts=np.full_like(first["discounts"], 7.0)),
+        "wrong_contract": dict(first, contract="frames5x5-a4-gamma0.5-n1"),
+        "wrong_shape": dict(first, frames=np.zeros((len(first["frames"]), 6, 6), np.uint8), goal=np.zeros((6, 6), np.uint8)),
+        "bad_name": dict(first, actor="../../etc"),
+    }
+    for reason, chunk in poisoned.items():
+        server.insert(chunk)
+        assert server.dropped[reason] == 1, (reason, dict(server.dropped))
+    assert len(server.buffer) == 0
+    for chunk in good:
+        server.insert(chunk)
+    assert len(server.buffer) == 18 and server.buffer.env_steps == 18
+    batch = server.buffer.sample(256, np.random.default_rng(0))
+    assert np.isfinite(batch["rewards"]).all() and batch["actions"].max() < 4
+
+
+def test_replay_snapshot_round_trip_keeps_contents_and_the_run_clock(offline_bus, tmp_path):
+    config = TrainConfig(task="grid-5", min_replay=5).resolve()
+    first = ReplayServer(config, offline_bus, run_dir=str(tmp_path))
+    for chunk in grid_chunks(config, episodes=4):
+        first.insert(chunk)
+    first.limiter.record_sample(64)
+    first.save_snapshot()
+    assert first.snapshot_info["bytes"] > 0
+    restored = ReplayServer(config, offline_bus, run_dir=str(tmp_path))
+    assert len(restored.buffer) == len(first.buffer) == 24
+    assert restored.buffer.env_steps == first.buffer.env_steps == 24
+    assert (restored.limiter.inserts, restored.limiter.samples) == (first.limiter.inserts, 64)
+    assert restored.limiter.insert_credit() == first.limiter.insert_credit()
+    a, b = (s.buffer.sample(100, np.random.default_rng(3)) for s in (first, restored))
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    # Another data contract (here gamma) must not mix its transitions in.
+    other = TrainConfig(task="grid-5", min_replay=5, gamma=0.5).resolve()
+    with pytest.raises(SystemExit, match="contract"):
+        ReplayServer(other, offline_bus, run_dir=str(tmp_path))
+
+
+def test_snapshot_of_a_wrapped_ring_restores_the_same_samples():
+    buffer = ReplayBuffer(20, frame_capacity=30)
+    for episode in range(8):
+        for chunk in episode_chunks("a", episode, 7, value=episode):
+            buffer.insert_chunk(chunk)
+    state = buffer.state()
+    again = ReplayBuffer(20, frame_capacity=30)
+    again.restore(state)
+    assert (len(again), again.head, again.tail, again.frames_written) == (len(buffer), buffer.head, buffer.tail, buffer.frames_written)
+    for key, value in buffer.sample(200, np.random.default_rng(1)).items():
+        np.testing.assert_array_equal(again.sample(200, np.random.default_rng(1))[key], value)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(21, frame_capacity=30).restore(state)
+
+
+def test_open_episodes_per_sender_are_bounded():
+    buffer = ReplayBuffer(10_000, max_open_episodes=8)
+    for i in range(50):  # 50 senders that vanish mid-episode
+        buffer.insert_chunk(episode_chunks(f"ghost-{i}", 0, 12, send_every=4)[0])
+    assert buffer.open_episodes == 8
+    # a restarted actor's new episode replaces its predecessor's open one
+    buffer.insert_chunk(episode_chunks("ghost-49", 0, 12, send_every=4)[0])
+    assert buffer.open_episodes == 8
+
+
+def _weights(net, incarnation, version, tensors=None):
+    tensors = export_weights(net) if tensors is None else tensors
+    return wire.decode(wire.encode("weights", incarnation=incarnation, version=version, updates=version, arch=net.arch,
+                                   checksum=wire.checksum(tensors), sent_at=0.0, tensors=tensors))
+
+
+def test_policy_orders_weights_by_incarnation_and_refuses_what_does_not_fit(offline_bus):
+    from common.policy import Policy
+
+    config = TrainConfig(task="grid-5").resolve()
+    env = config.make_env()
+    policy = Policy(config, env, offline_bus)
+    net = build_network(config, (5, 5), 4)
+    assert policy._load(_weights(net, incarnation=100, version=40))
+    assert not policy._load(_weights(net, incarnation=100, version=39))  # older
+    assert policy._load(_weights(net, incarnation=200, version=3))  # a restarted learner, behind in versions
+    assert (policy.incarnation, policy.version) == (200, 3)
+    wrong_shape = {k: np.zeros((2, 2), np.float32) for k in export_weights(net)}
+    nan = {k: np.full_like(v, np.nan) for k, v in export_weights(net).items()}
+    assert not policy._load(_weights(net, 300, 1, wrong_shape))
+    assert not policy._load(_weights(net, 300, 1, nan))
+    assert offline_bus.dropped["bad_weights"] == 2 and policy.incarnation == 200
+    env.close()
+
+
+def test_a_restarted_learner_broadcasts_weights_the_actors_take(offline_bus, tmp_path):
+    from common.policy import Policy
+    from learner.service import LearnerService
+
+    config = TrainConfig(task="grid-5").resolve()
+    first = LearnerService(config, offline_bus, str(tmp_path), torch.device("cpu"))
+    first.save()  # the checkpoint a crash would leave: version 0
+    for _ in range(30):
+        first.publish_weights()
+    env = config.make_env()
+    policy = Policy(config, env, offline_bus)
+    assert policy._load(wire.decode(first._latest)) and policy.version == 30
+    restarted = LearnerService(config, offline_bus, str(tmp_path), torch.device("cpu"))
+    assert restarted.incarnation > first.incarnation
+    restarted.publish_weights()
+    assert restarted.version == 1 < 30
+    assert policy._load(wire.decode(restarted._latest)), "the actors must take the restarted learner's weights"
+    env.close()
+
+
+def test_recorder_drops_an_episode_with_an_action_out_of_range(offline_bus, tmp_path):
+    from recorder.service import Recorder
+
+    config = TrainConfig(task="grid-5").resolve()
+    recorder = Recorder(config, offline_bus, "r", str(tmp_path))
+    fields = {"return": 0.0, "length": 2, "success": False, "OR": None, "reason": "x", "target": "t", "epsilon": 0.1,
+              "weight_version": 0}
+    log = dict(role="actor", actor="actor-0", episode=0, fields=fields, frames=np.zeros((3, 5, 5), np.uint8),
+               goal=np.zeros((5, 5), np.uint8), actions=np.array([1, 7], np.uint8), rewards=np.zeros(2, np.float32),
+               q=np.zeros((2, 4), np.float32), step_times=np.arange(3, dtype=np.int64))
+    recorder.write_or_drop(wire.decode(wire.encode("episode_log", **log)))
+    assert offline_bus.dropped["bad_action"] == 1 and recorder.episodes == 0
+    recorder.write_or_drop(wire.decode(wire.encode("episode_log", **dict(log, actions=np.array([1, 3], np.uint8)))))
+    assert recorder.episodes == 1
+    for writer in recorder.writers.values():
+        writer.close()
+
+
+class FakeProc:
+    def __init__(self):
+        self.code = None
+        self.killed = False
+
+    def poll(self):
+        return self.code
+
+    def kill(self):
+        self.killed, self.code = True, -9
+
+    def wait(self, timeout=None):
+        return self.code
+
+
+class Clock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+
+def make_supervisor(**kwargs):
+    clock, spawned, lines = Clock(), [], []
+
+    def spawn(name, argv):
+        spawned.append(name)
+        return FakeProc()
+
+    supervisor = Supervisor(spawn, clock=clock, report=lines.append, **kwargs)
+    return supervisor, clock, spawned, lines
+
+
+def test_supervisor_restarts_a_dead_service_with_backoff_and_gives_up_on_a_failing_one():
+    supervisor, clock, spawned, lines = make_supervisor(max_failures=3, failure_window=100, backoff_start=1, backoff_max=30)
+    learner = supervisor.add("learner", "learner", ["learner"], "learner/0")
+    alive, seen = {"learner/0"}, {"learner/0": clock.now}
+    learner.proc.code = -9
+    assert supervisor.check(alive, seen) is None
+    assert spawned == ["learner"] and "killed by signal 9" in lines[0]
+    clock.now += 0.5
+    supervisor.check(alive, seen)
+    assert spawned == ["learner"]  # still in its 1 s backoff
+    clock.now += 0.6
+    supervisor.check(alive, seen)
+    assert spawned == ["learner", "learner"]
+    seen["learner/0"] = clock.now + 0.1
+    clock.now += 0.2
+    supervisor.check(alive, seen)
+    assert supervisor.summary()[0]["back_after_s"] == pytest.approx(1.2, abs=0.01)
+    learner.proc.code = 1
+    supervisor.check(alive, seen)
+    assert supervisor.restarts[-1]["restart_in_s"] == 2  # second failure: 2 s
+    clock.now += 2.1
+    supervisor.check(alive, seen)
+    learner.proc.code = 1
+    message = supervisor.check(alive, seen)
+    assert message and "learner failed 3 times" in message and "logs/learner.log" in message
+
+
+def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
+    supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
+    actor = supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")
+    replay = supervisor.add("replay", "replay", ["replay"], "replay/0")
+    hub = supervisor.add("hub", "hub", ["launcher.hub"], None)
+    seen = {"actor/actor-0": clock.now, "replay/0": clock.now}
+    clock.now += 5
+    seen["actor/actor-0"] = clock.now
+    assert supervisor.check({"actor/actor-0", "replay/0"}, seen) is None and not replay.proc.killed
+    clock.now += 6  # replay's stats are 11 s old
+    seen["actor/actor-0"] = clock.now
+    old_replay = replay.proc
+    supervisor.check({"actor/actor-0", "replay/0"}, seen)
+    assert old_replay.killed and "hung: no stats" in lines[-1]
+    supervisor.check({"actor/actor-0", "replay/0"}, seen)
+    assert spawned.count("replay") == 2
+    # a token that disappears counts too, even while stats still come
+    clock.now += 1
+    seen.update({"actor/actor-0": clock.now, "replay/0": clock.now})
+    supervisor.check({"replay/0"}, seen)
+    for _ in range(11):
+        clock.now += 1
+        seen.update({"actor/actor-0": clock.now, "replay/0": clock.now})
+        supervisor.check({"replay/0"}, seen)
+    assert "no liveliness token" in lines[-1]
+    # the hub has no heartbeat: only its death counts
+    clock.now += 100
+    assert not hub.proc.killed
+    # an actor that ends at the budget is done, not restarted
+    actor.proc.code = 0
+    seen.update({"replay/0": clock.now})
+    supervisor.check({"replay/0"}, seen, finished={"actor"})
+    assert actor.done and spawned.count("actor-0") == 2

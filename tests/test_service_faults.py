@@ -1,0 +1,165 @@
+"""The service survives its own processes and hostile input: live runs with tiny budgets."""
+import json
+import os
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+
+from bench.recovery import ROLES, kill_and_wait, start_launcher, wait_for_first_epoch
+from common import wire
+from common.bus import Bus
+from common.checkpoint import newest_checkpoint
+from tests.conftest import free_port
+from tests.helpers import ROOT, tail, wait_for
+
+
+def finish(launcher, tmp_path, timeout):
+    try:
+        code = launcher.wait(timeout=timeout)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    log = tail(str(tmp_path / "launcher.out"), 40)
+    assert code == 0, log
+    return json.loads((tmp_path / "run" / "summary.json").read_text()), log
+
+
+def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path, port):
+    run_dir = str(tmp_path / "run")
+    launcher = start_launcher(run_dir, port, [
+        "--task", "stacking-2", "--total-steps", "80000", "--epoch-steps", "10000", "--test-steps", "200",
+        "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "500", "--hang-timeout", "30",
+    ], str(tmp_path / "launcher.out"))
+    bus = Bus("run", connect=[f"tcp/127.0.0.1:{port}"])
+    back = {}
+    try:
+        wait_for_first_epoch(launcher, run_dir, 180)
+        for role in ROLES:  # learner, replay, evaluator, recorder, actor-0, hub
+            back[role] = kill_and_wait(launcher, role, bus, port)
+            time.sleep(1.0)
+    finally:
+        bus.close()
+    summary, log = finish(launcher, tmp_path, 300)
+    restarted = {r["name"] for r in summary["restarts"]}
+    assert restarted == {"learner", "replay", "evaluator", "recorder", "actor-0", "hub"}, summary["restarts"]
+    assert all("killed by signal 9" in r["reason"] for r in summary["restarts"])
+    assert summary["epochs"] == list(range(1, 9)) and summary["skipped_epochs"] == [], summary["epochs"]
+    assert summary["failed"] is None and summary["env_steps"] >= 80000
+    assert "restarts:       6" in log
+    run = tmp_path / "run"
+    assert (run / "best.pt").exists() and (run / "replay-snapshot.npz").exists() and newest_checkpoint(str(run / "checkpoints"))
+    assert "restored" in (run / "logs" / "replay.log").read_text()  # the restarted replay took its snapshot back
+    assert "resumed from" in (run / "logs" / "learner.log").read_text()
+    assert max(back.values()) < 60, back
+
+
+def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
+    """Malformed and hostile payloads for every key of a run (none is a valid stop)."""
+    k = run_bus.keys
+    good_tensors = {"body.0.weight": np.zeros((64, 512), np.float32)}
+    frames = np.zeros((3, 16, 16), np.uint8)
+    chunk = dict(actor="actor-0", contract="frames16x16-a3-gamma0.95-n3", episode=0, chunk=0, frame_start=0, frames=frames,
+                 goal=frames[0], obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
+                 actions=np.array([1, 2], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
+                 discounts=np.array([0.9, 0.0], np.float32), last=True, hindsight_goals=np.zeros((0, 16, 16), np.uint8),
+                 goal_ref=np.array([-1, -1], np.int32))
+    episode_fields = {"return": 1.0, "length": 2, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
+                      "weight_version": 1}
+    log = dict(role="actor", actor="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
+               goal=np.zeros((64, 64), np.uint8), actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
+               q=np.zeros((2, 3), np.float32), step_times=np.arange(3, dtype=np.int64))
+    evaluation = dict(epoch=1, env_steps=10, SR=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
+    well_formed = [
+        (k.transitions, wire.encode("transitions", **dict(chunk, rewards=np.array([np.nan, np.inf], np.float32)))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, actions=np.array([9, 200], np.uint8)))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, discounts=np.array([5.0, -1.0], np.float32)))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, contract="frames16x16-a3-gamma0.5-n1"))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, frames=np.zeros((3, 32, 32), np.uint8), goal=np.zeros((32, 32), np.uint8)))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, actor="x" * 5000))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, actor=f"ghost-{rng.integers(1e9)}", last=False))),
+        (k.weights, wire.encode("weights", incarnation=1, version=10**9, updates=0, arch="mlp-evil", checksum="0", sent_at=0.0,
+                                tensors=good_tensors)),
+        (k.flow, wire.encode("flow", inserts=-5, env_steps=-1, credit=-10, actors=0)),
+        (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, actions=np.array([7, 250], np.uint8)))),
+        (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, frames=np.zeros((3, 8, 8), np.uint8)))),
+        (k.episode_logs + "/actor/evil", wire.encode("episode_log", **dict(log, actor="../../../tmp/evil"))),
+        (k.episodes + "/actor/actor-0", msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "episode", "role": "actor", "actor": "a",
+                                                        "episode": 1, "fields": {"success": "yes"}})),
+        (k.evaluation, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "evaluation", "fields": {"epoch": 1}})),
+        (k.evaluation, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "evaluation", "fields": dict(evaluation, SR="high")})),
+        (k.stats_of("replay", "0"), wire.encode("stats", role="replay", id="0", fields={"env_steps": "many", "size": [1]})),
+        (k.stats_of("evil", "x"), wire.encode("stats", role="actor", id="evil", fields={"epsilon": {"a": 1}})),
+        (k.control, wire.encode("stats", role="x", id="y", fields={})),
+        (k.control, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "control", "command": "explode"})),
+    ]
+    out = []
+    keys = [k.transitions, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
+            k.stats_of("learner", "0"), k.control]
+    for key, payload in well_formed:
+        out.append((key, payload))
+        out.append((key, payload[: len(payload) // 2]))  # truncated
+        flipped = bytearray(payload)
+        flipped[int(rng.integers(len(flipped)))] ^= 0xFF
+        out.append((key, bytes(flipped)))  # bit-flipped
+    for key in keys:
+        out.append((key, rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()))  # random bytes
+        out.append((key, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions", "actor": 1})))  # wrong shape
+    return out
+
+
+def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_completes(tmp_path, port):
+    run_dir = str(tmp_path / "run")
+    launcher = start_launcher(run_dir, port, [
+        "--task", "stacking-2", "--total-steps", "16000", "--epoch-steps", "4000", "--test-steps", "200", "--min-replay", "300",
+    ], str(tmp_path / "launcher.out"))
+    bus = Bus("run", connect=[f"tcp/127.0.0.1:{port}"])
+    rng = np.random.default_rng(0)
+    sent = 0
+    try:
+        wait_for_first_epoch(launcher, run_dir, 180)
+        alive_before = set(bus.alive())
+        assert {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"} <= alive_before
+        for _ in range(40):
+            for key, payload in hostile_messages(bus, rng):
+                bus.put(key, payload)
+                sent += 1
+        for _ in range(50):  # garbage sample requests and weight queries
+            for reply in bus.request(bus.keys.sample, rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), timeout=2.0):
+                pass
+        assert alive_before <= set(bus.alive()), "a service lost its liveliness token"
+    finally:
+        bus.close()
+    summary, _ = finish(launcher, tmp_path, 300)
+    assert summary["restarts"] == [], summary["restarts"]  # nothing died
+    assert summary["epochs"][-1] == 4 and summary["failed"] is None
+    dropped = summary["dropped"]
+    assert sent > 3000
+    for role in ("replay/0", "recorder/0", "launcher/0", "actor/actor-0", "evaluator/0"):
+        assert sum(dropped.get(role, {}).values()) > 0, (role, dropped)
+    for reason in ("not_finite", "bad_action", "bad_discount", "wrong_contract", "wrong_shape", "bad_name"):
+        assert dropped["replay/0"].get(reason), (reason, dropped["replay/0"])
+    assert dropped["actor/actor-0"].get("bad_weights") or dropped["actor/actor-0"].get("bad_value")
+
+
+def test_an_unreachable_router_is_reported_by_name_and_the_launcher_gives_up(tmp_path):
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "launcher", "--connect", nobody, "--connect-timeout", "4",
+                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT, timeout=120,
+                            env=dict(os.environ, HOME=str(tmp_path)))
+    assert result.returncode != 0 and f"cannot reach the router at {nobody}" in result.stderr, result.stderr[-2000:]
+    assert time.monotonic() - started < 60
+    # A service on its own keeps retrying, and says so within seconds.
+    log = tmp_path / "replay.log"
+    from tests.helpers import start, stop
+
+    replay = start(["replay", "--connect", nobody, "--run", "lonely", "--run-dir", str(tmp_path / "lonely")], str(log))
+    try:
+        wait_for(lambda: f"cannot reach the router at {nobody}" in log.read_text(), 30, what="the replay's warning")
+        assert replay.poll() is None
+    finally:
+        assert stop(replay) == 0, tail(str(log))
