@@ -29,8 +29,8 @@ from common.bus import Bus
 
 # How to recognise each role's process among the launcher's children.
 ROLES = {
-    "learner": ["-m", "learner"], "replay": ["-m", "replay"], "evaluator": ["-m", "evaluator"],
-    "recorder": ["-m", "recorder"], "actor-0": ["-m", "actors", "--index", "0"], "hub": ["-m", "launcher.hub"],
+    "learner": (["-m", "learner"],), "replay": (["-m", "replay"],), "evaluator": (["-m", "evaluator"],),
+    "recorder": (["-m", "recorder"],), "actor-0": (["-m", "actors"], ["--index", "0"]), "hub": (["-m", "launcher.hub"],),
 }
 TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/0", "recorder": "recorder/0",
           "actor-0": "actor/actor-0", "hub": None}
@@ -38,13 +38,15 @@ TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/
 
 def find_child(launcher_pid: int, role: str) -> psutil.Process | None:
     """The launcher's child process of ``role`` (None between a death and its restart)."""
-    pattern = ROLES[role]
+    def has(cmdline, part):
+        return any(cmdline[i:i + len(part)] == part for i in range(len(cmdline)))
+
     for child in psutil.Process(launcher_pid).children():
         try:
             cmdline = child.cmdline()
         except psutil.Error:
             continue
-        if any(cmdline[i:i + len(pattern)] == pattern for i in range(len(cmdline))):
+        if all(has(cmdline, part) for part in ROLES[role]):
             if child.status() != psutil.STATUS_ZOMBIE:
                 return child
     return None

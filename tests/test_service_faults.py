@@ -123,7 +123,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
         wait_for_first_epoch(launcher, run_dir, 180)
         alive_before = set(bus.alive())
         assert {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"} <= alive_before
-        for _ in range(40):
+        for _ in range(70):
             for key, payload in hostile_messages(bus, rng):
                 bus.put(key, payload)
                 sent += 1
@@ -137,7 +137,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     assert summary["restarts"] == [], summary["restarts"]  # nothing died
     assert summary["epochs"][-1] == 4 and summary["failed"] is None
     dropped = summary["dropped"]
-    assert sent > 3000
+    assert sent > 5000
     for role in ("replay/0", "recorder/0", "launcher/0", "actor/actor-0", "evaluator/0"):
         assert sum(dropped.get(role, {}).values()) > 0, (role, dropped)
     for reason in ("not_finite", "bad_action", "bad_discount", "wrong_contract", "wrong_shape", "bad_name"):
