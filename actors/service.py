@@ -56,6 +56,7 @@ class ActorService:
         self.episodes = 0
         self.throttled_s = 0.0
         self.heartbeat = Heartbeat(bus, role, self.ident)
+        self.started_ns = time.time_ns()  # tells this process's episodes from a predecessor's
 
     # -- flow control ---------------------------------------------------------------------------
     def _take_flow(self) -> None:
@@ -147,12 +148,13 @@ class ActorService:
             "success": bool(info.get("success")), "OR": float(info.get("OR", float(info.get("success", 0)))),
             "reason": info.get("reason", ""), "target": str(info.get("target", "")),
             "epsilon": epsilon, "weight_version": self.policy.version, "global_step": self.global_step,
+            "source_start": self.started_ns,
         }
         ident = dict(role=self.role, actor=self.ident, episode=self.adder.episode, fields=fields)
         self.bus.send(f"{self.bus.keys.episodes}/{self.role}/{self.ident}", "episode", **ident)
         if self.episode_log is not None:
-            self.bus.send(f"{self.bus.keys.episode_logs}/{self.role}/{self.ident}", "episode_log", **ident,
-                          **self.episode_log.message_fields())
+            self.bus.send_cached(f"{self.bus.keys.episode_logs}/{self.role}/{self.ident}", "episode_log",
+                                 self.config.episode_log_cache, **ident, **self.episode_log.message_fields())
         self.episodes += 1
 
     def stats(self) -> dict:

@@ -18,6 +18,7 @@ import time
 from typing import Iterator
 
 import zenoh
+import zenoh.ext
 
 from common import wire
 
@@ -70,6 +71,8 @@ def make_config(mode: str, connect: list[str] = (), listen: list[str] = (), leas
     config.insert_json5("scouting/gossip/enabled", "true")
     # A smaller lease notices a frozen peer in ~lease instead of ~9 s.
     config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    # Advanced publishers (a cache that a restarted subscriber can query) need timestamps.
+    config.insert_json5("timestamping/enabled", "true")
     if connect:
         config.insert_json5("connect/endpoints", str(list(connect)).replace("'", '"'))
     if listen:
@@ -138,11 +141,34 @@ class Bus:
     def send(self, key: str, kind: str, **fields) -> None:
         self.put(key, wire.encode(kind, **fields))
 
+    def send_cached(self, key: str, kind: str, cache: int, **fields) -> None:
+        """``send`` through a Zenoh advanced publisher that keeps the last ``cache`` messages
+        of ``key``: a subscriber that (re)starts later and asks for history gets them."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = zenoh.ext.declare_advanced_publisher(
+                self.session, key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                cache=zenoh.ext.CacheConfig(cache, replies_config=zenoh.ext.RepliesConfig(
+                    congestion_control=zenoh.CongestionControl.BLOCK)),
+                publisher_detection=True,
+            )
+            self._publishers[key] = publisher
+        publisher.put(wire.encode(kind, **fields))
+
     # -- receiving -----------------------------------------------------------------------------
-    def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256) -> "Inbox":
-        """A pull inbox of decoded messages. ``latest_only`` keeps just the newest one."""
+    def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256, history: int = 0) -> "Inbox":
+        """A pull inbox of decoded messages. ``latest_only`` keeps just the newest one.
+        ``history``: also ask every ``send_cached`` publisher of ``key``, now and whenever
+        one appears, for up to that many of its cached messages (they may repeat ones seen)."""
         handler = zenoh.handlers.RingChannel(1) if latest_only else zenoh.handlers.FifoChannel(capacity)
-        subscriber = self.session.declare_subscriber(key, handler)
+        if history:
+            subscriber = zenoh.ext.declare_advanced_subscriber(
+                self.session, key, handler,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history))
+        else:
+            subscriber = self.session.declare_subscriber(key, handler)
         self._declared.append(subscriber)
         return Inbox(subscriber, kind, self.dropped)
 

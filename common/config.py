@@ -79,6 +79,9 @@ class TrainConfig:
     test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world).
     actors: number of actor processes the launcher starts.
     send_every: an actor publishes its transitions in chunks of this many.
+    episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
+        recorder's logs, so that a restarted recorder still writes the ones that finished
+        while it was down (Zenoh advanced publisher cache; ~5-20 MB an actor at 64).
     publish_every: learner updates between weight broadcasts.
     checkpoint_every: learner updates between checkpoints.
     device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
@@ -116,6 +119,7 @@ class TrainConfig:
     test_steps: int | None = None
     actors: int = 2
     send_every: int = 32
+    episode_log_cache: int = 64
     publish_every: int = 50
     checkpoint_every: int = 2000
     device: str = "auto"
@@ -234,7 +238,7 @@ class TrainConfig:
             c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
         for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
                      "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
-                     "send_every", "publish_every", "checkpoint_every", "pool"):
+                     "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
         if not c.hidden or any(h < 1 for h in c.hidden):

@@ -52,6 +52,7 @@ class Evaluator:
         self.done_epochs: set[int] = set()
         self.episode_counter = 0
         self.heartbeat = Heartbeat(bus, "evaluator", "0")
+        self.started_ns = time.time_ns()  # tells this process's episodes from a predecessor's
         self._resume()
 
     def _resume(self) -> None:
@@ -91,7 +92,8 @@ class Evaluator:
             if terminated or truncated:
                 episode = {"return": ret, "length": length, "success": bool(info["success"]), "OR": info.get("OR"),
                            "reason": info["reason"], "target": str(info.get("target", "")),
-                           "epsilon": c.eval_epsilon, "weight_version": self.policy.version, "epoch": epoch}
+                           "epsilon": c.eval_epsilon, "weight_version": self.policy.version, "epoch": epoch,
+                           "source_start": self.started_ns}
                 finished.append(episode)
                 self._end(episode)
                 obs, info = env.reset()
@@ -122,8 +124,8 @@ class Evaluator:
         ident = dict(role="evaluator", actor="evaluator", episode=self.episode_counter, fields=episode)
         self.bus.send(f"{self.bus.keys.episodes}/evaluator/0", "episode", **ident)
         if self.episode_log is not None:
-            self.bus.send(f"{self.bus.keys.episode_logs}/evaluator/0", "episode_log", **ident,
-                          **self.episode_log.message_fields())
+            self.bus.send_cached(f"{self.bus.keys.episode_logs}/evaluator/0", "episode_log", self.config.episode_log_cache,
+                                 **ident, **self.episode_log.message_fields())
         self.episode_counter += 1
 
     def record(self, result: dict) -> None:

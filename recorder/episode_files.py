@@ -50,6 +50,7 @@ EPISODE_SCHEMA = {
         "task": {"type": "string"}, "target": {"type": "string"}, "weight_version": {"type": "integer"},
         "epsilon": {"type": "number"}, "reason": {"type": "string"}, "OR": {"type": ["number", "null"]},
         "success": {"type": "boolean"}, "return": {"type": "number"}, "length": {"type": "integer"},
+        "source_start": {"type": ["integer", "null"], "description": "start of the source's process, ns since the epoch"},
     },
 }
 

@@ -8,6 +8,15 @@ and this process writes the files; a slow recorder throttles the actors through 
 blocking congestion control rather than losing episodes. Files are described in
 ``recorder/episode_files.py``.
 
+A restarted recorder loses no episode that finished while it was down, within limits: actors
+and the evaluator publish episode logs through Zenoh advanced publishers that keep their last
+``episode_log_cache`` episodes, and the recorder's subscriber asks each of them for that
+history when it starts (and when a publisher appears). History repeats episodes already
+written before the restart; ``(source, source_start, episode)`` identifies an episode
+(``source_start``: its process's start time, since a restarted actor counts from 0 again),
+and those already in ``index.jsonl`` are skipped. An episode older than the cache's last
+``episode_log_cache`` of its source is lost.
+
 Each episode is checked against the run's data contract first (lengths, image shapes, action
 ids, finite rewards): a bad one is dropped and counted, never written. At most
 ``MAX_OPEN_FILES`` MCAP files are open at a time; the least recently written one is closed
@@ -25,10 +34,12 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
 from common.service import Heartbeat
-from recorder.episode_files import McapEpisodeWriter, append_index, new_mcap_path, save_blueprint, unused_path, write_rrd
+from recorder.episode_files import (McapEpisodeWriter, append_index, new_mcap_path, read_index, save_blueprint, unused_path,
+                                    write_rrd)
 
 log = logging.getLogger(__name__)
 MAX_OPEN_FILES = 64
+MAX_REMEMBERED = 100_000  # episode ids kept for telling repeats from new episodes
 
 
 class Recorder:
@@ -39,7 +50,11 @@ class Recorder:
         self.root = os.path.join(run_dir, "episodes")
         os.makedirs(self.root, exist_ok=True)
         self.index_path = os.path.join(self.root, "index.jsonl")
-        self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256)
+        self.written: collections.OrderedDict[tuple, None] = collections.OrderedDict(
+            (_episode_id(e), None) for e in read_index(self.index_path)[-MAX_REMEMBERED:])
+        self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256,
+                                   history=config.episode_log_cache)
+        self.repeats = 0
         self.writers: collections.OrderedDict[str, McapEpisodeWriter] = collections.OrderedDict()
         self.contract = DataContract.from_config(config)
         self.action_names = self.contract.action_names
@@ -64,13 +79,19 @@ class Recorder:
             self.bus.drop(error.reason, f"an episode log from {message['actor'][:40]!r}: {error}")
             return
         source, n = message["actor"], len(message["actions"])
+        f = message["fields"]
+        start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
+        key = (source, start, message["episode"])
+        if key in self.written:
+            self.repeats += 1  # history a restarted recorder asked for: written before
+            return
         directory = os.path.join(self.root, source)
         writer = self._writer(source)
-        f = message["fields"]
         meta = {"run": self.run_name, "source": source, "role": message["role"], "episode": message["episode"],
                 "task": self.config.task, "target": f.get("target", ""), "weight_version": f.get("weight_version", 0),
                 "epsilon": f.get("epsilon", 0.0), "reason": f.get("reason", ""), "OR": f.get("OR"),
-                "success": bool(f.get("success")), "return": float(f.get("return", 0.0)), "length": n}
+                "success": bool(f.get("success")), "return": float(f.get("return", 0.0)), "length": n,
+                "source_start": start}
         if isinstance(f.get("epoch"), int):
             meta["epoch"] = f["epoch"]
         writer.write(meta, message, self.action_names)
@@ -84,6 +105,9 @@ class Recorder:
                       message["actions"], message["rewards"], message["q"], self.action_names)
         append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
                                            rrd=os.path.relpath(rrd, self.root) if rrd else None))
+        self.written[key] = None
+        while len(self.written) > MAX_REMEMBERED:
+            self.written.popitem(last=False)
         self.episodes += 1
         self.steps += n
 
@@ -104,7 +128,8 @@ class Recorder:
                 for _, message in self.inbox.poll(16):
                     self.write_or_drop(message)
                     busy = True
-                self.heartbeat.beat(lambda: {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers)})
+                self.heartbeat.beat(lambda: {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers),
+                                             "repeats_skipped": self.repeats})
                 if not busy:
                     stop.wait(0.005)
             for _, message in self.inbox.poll():  # what already arrived is written, not lost
@@ -112,3 +137,7 @@ class Recorder:
         finally:
             for writer in self.writers.values():
                 writer.close()
+
+
+def _episode_id(entry: dict) -> tuple:
+    return entry.get("source"), entry.get("source_start"), entry.get("episode")

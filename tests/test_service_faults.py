@@ -12,6 +12,7 @@ from bench.recovery import ROLES, kill_and_wait, start_launcher, wait_for_first_
 from common import wire
 from common.bus import Bus
 from common.checkpoint import newest_checkpoint
+from recorder.episode_files import read_index
 from tests.conftest import free_port
 from tests.helpers import ROOT, tail, wait_for
 
@@ -55,6 +56,14 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert "restored" in (run / "logs" / "replay.log").read_text()  # the restarted replay took its snapshot back
     assert "resumed from" in (run / "logs" / "learner.log").read_text()
     assert max(back.values()) < 60, back
+    # No finished episode is missing from the logs, the recorder's own downtime included: per
+    # source process, episode numbers run 0, 1, 2, ... without a gap and without a repeat.
+    by_process = {}
+    for entry in read_index(str(run / "episodes" / "index.jsonl")):
+        by_process.setdefault((entry["source"], entry["source_start"]), []).append(entry["episode"])
+    assert len(by_process) >= 4  # actor-0 twice, actor-1, the evaluator twice
+    for process, episodes in by_process.items():
+        assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
 
 
 def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
