@@ -2,6 +2,9 @@
 # Run flags go in TGS_ARGS (the same flags as `make run`), e.g.
 #   TGS_ARGS="--task stacking-3 --reward distance" docker compose up --scale actor=4
 # Every service takes the same run flags; the run's files land in the `runs` volume.
+# Supervision: a service that exits with an error (or, hung, ends itself: see --hang-timeout)
+# is restarted by Docker with backoff; exit 0 means the run is over and it stays down. The
+# healthcheck asks the bus whether the service holds its liveliness token.
 x-service: &service
   build: .
   image: target-stacking:latest
@@ -12,6 +15,7 @@ x-service: &service
     - runs:/app/runs
   stop_signal: SIGINT
   stop_grace_period: 30s
+  restart: on-failure
 
 services:
   zenoh:
@@ -25,21 +29,45 @@ services:
     <<: *service
     command: sh -c 'exec python -m replay --run compose --run-dir runs/compose $${TGS_ARGS:-}'
     environment: {TGS_CONNECT: "tcp/zenoh:7447", TGS_ARGS: "${TGS_ARGS:-}"}
+    healthcheck:
+      test: ["CMD", "python", "-m", "launcher.status", "--run", "compose", "--alive", "replay/0", "--seconds", "5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
 
   learner:
     <<: *service
     command: sh -c 'exec python -m learner --run compose --run-dir runs/compose $${TGS_ARGS:-}'
     environment: {TGS_CONNECT: "tcp/zenoh:7447", TGS_ARGS: "${TGS_ARGS:-}"}
+    healthcheck:
+      test: ["CMD", "python", "-m", "launcher.status", "--run", "compose", "--alive", "learner/0", "--seconds", "5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
 
   evaluator:
     <<: *service
     command: sh -c 'exec python -m evaluator --run compose --run-dir runs/compose $${TGS_ARGS:-}'
     environment: {TGS_CONNECT: "tcp/zenoh:7447", TGS_ARGS: "${TGS_ARGS:-}"}
+    healthcheck:
+      test: ["CMD", "python", "-m", "launcher.status", "--run", "compose", "--alive", "evaluator/0", "--seconds", "5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
 
   recorder:
     <<: *service
     command: sh -c 'exec python -m recorder --run compose --run-dir runs/compose $${TGS_ARGS:-}'
     environment: {TGS_CONNECT: "tcp/zenoh:7447", TGS_ARGS: "${TGS_ARGS:-}"}
+    healthcheck:
+      test: ["CMD", "python", "-m", "launcher.status", "--run", "compose", "--alive", "recorder/0", "--seconds", "5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
 
   monitor:
     <<: *service
@@ -51,6 +79,12 @@ services:
     # Each replica names itself after its container; its seed follows the name.
     command: sh -c 'exec python -m actors --run compose --run-dir runs/compose --id "actor-$$HOSTNAME" $${TGS_ARGS:-}'
     environment: {TGS_CONNECT: "tcp/zenoh:7447", TGS_ARGS: "${TGS_ARGS:-}"}
+    healthcheck:
+      test: ["CMD-SHELL", "python -m launcher.status --run compose --alive actor/actor-$$HOSTNAME --seconds 5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
     deploy:
       replicas: 2
 

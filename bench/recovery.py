@@ -31,9 +31,11 @@ from common.bus import Bus
 ROLES = {
     "learner": (["-m", "learner"],), "replay": (["-m", "replay"],), "evaluator": (["-m", "evaluator"],),
     "recorder": (["-m", "recorder"],), "actor-0": (["-m", "actors"], ["--index", "0"]), "hub": (["-m", "launcher.hub"],),
+    "actor-1": (["-m", "actors"], ["--index", "1"]),
 }
 TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/0", "recorder": "recorder/0",
-          "actor-0": "actor/actor-0", "hub": None}
+          "actor-0": "actor/actor-0", "hub": None, "actor-1": "actor/actor-1"}
+KILLED_IN_TURN = ("learner", "replay", "evaluator", "recorder", "actor-0", "hub")
 
 
 def find_child(launcher_pid: int, role: str) -> psutil.Process | None:
@@ -60,8 +62,10 @@ def _port_open(port: int) -> bool:
         return False
 
 
-def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int, timeout: float = 90.0) -> float:
-    """SIGKILL ``role``'s process; seconds until its successor is back (see the module doc)."""
+def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int, timeout: float = 90.0,
+                  how: int = signal.SIGKILL) -> float:
+    """SIGKILL ``role``'s process (or freeze it: ``how=SIGSTOP``, for the supervisor to find it
+    hung); seconds until its successor is back (see the module doc)."""
     victim = find_child(launcher.pid, role)
     assert victim is not None, f"no {role} process to kill"
     watcher = bus.watch_alive()
@@ -71,8 +75,9 @@ def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int
         assert time.monotonic() < deadline, f"{role} holds no liveliness token"
         time.sleep(0.05)
     started = time.monotonic()
-    victim.send_signal(signal.SIGKILL)
-    victim.wait(timeout=10)
+    victim.send_signal(how)
+    if how == signal.SIGKILL:
+        victim.wait(timeout=10)
     gone = token is None
     while time.monotonic() < deadline:
         assert launcher.poll() is None, f"the launcher ended (code {launcher.returncode}) after {role} was killed"
@@ -107,7 +112,7 @@ def wait_for_first_epoch(launcher: subprocess.Popen, run_dir: str, timeout: floa
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--roles", default=",".join(ROLES), help="roles to kill, in order")
+    parser.add_argument("--roles", default=",".join(KILLED_IN_TURN), help="roles to kill, in order")
     parser.add_argument("--total-steps", type=int, default=200_000)
     args, flags = parser.parse_known_args(argv)
     roles = args.roles.split(",")

@@ -25,6 +25,9 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     net.add_argument("--listen", default=None, help="also listen on these endpoints (comma-separated)")
     net.add_argument("--run", default=None, help="run name: the bus namespace (default: the run directory's name)")
     net.add_argument("--run-dir", default=None, help="directory for this service's files (checkpoints, logs)")
+    net.add_argument("--hang-timeout", type=float, default=120.0,
+                     help="exit (code 70) when this service's own loop has not reported for this many seconds, so "
+                          "that a supervisor (the launcher, Docker's restart policy) restarts it; 0 = never")
     add_config_arguments(parser)
     return parser
 
@@ -81,6 +84,8 @@ def serve(args, run: str, role: str, ident: str, build) -> None:
             return
         service = build(bus)
         bus.declare_alive(role, ident)  # alive = ready: the launcher starts actors after the others
+        if args.hang_timeout > 0:
+            start_watchdog(args.hang_timeout, stop)
         service.run(stop, watch_control(bus, stop))
     finally:
         bus.close()
@@ -99,6 +104,29 @@ def watch_control(bus: Bus, stop: threading.Event):
     return check
 
 
+HUNG_EXIT_CODE = 70
+
+
+def start_watchdog(timeout: float, stop: threading.Event) -> None:
+    """Exit the process when its service loop stops beating for ``timeout`` seconds.
+
+    A hung loop (a deadlock, a wait that never returns) cannot stop itself, and Docker's
+    restart policy only acts on an exit: so a thread checks ``Heartbeat.last_beat`` and ends
+    the process with ``HUNG_EXIT_CODE`` for the supervisor to restart it.
+    """
+    Heartbeat.last_beat = time.monotonic()
+
+    def watch():
+        while not stop.wait(1.0):
+            silent = time.monotonic() - Heartbeat.last_beat
+            if silent > timeout:
+                logging.getLogger("watchdog").error("no progress for %.0f s: exiting for a restart", silent)
+                logging.shutdown()
+                os._exit(HUNG_EXIT_CODE)
+
+    threading.Thread(target=watch, name="watchdog", daemon=True).start()
+
+
 class Heartbeat:
     """A service's ``stats``, published at most every ``every`` seconds.
 
@@ -112,8 +140,11 @@ class Heartbeat:
         self.key = bus.keys.stats_of(role, ident)
         self._last = float("-inf")
 
+    last_beat = 0.0  # the process's newest call to beat(), for the watchdog
+
     def beat(self, fields) -> bool:
         now = time.monotonic()
+        Heartbeat.last_beat = now
         if now - self._last < self.every:
             return False
         self._last = now

@@ -100,7 +100,11 @@ class Launcher:
         self.run_dir = os.path.abspath(args.run_dir or os.path.join("runs", f"{stamp}-{c.task.replace(':', '-')}-{c.agent}-{c.reward}"))
         self.run = os.path.basename(self.run_dir)
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
-        with open(os.path.join(self.run_dir, "config.json"), "w") as f:
+        config_path = os.path.join(self.run_dir, "config.json")
+        self.continued = os.path.exists(config_path)
+        if self.continued:
+            self.changed = _changed_fields(config_path, json.loads(c.to_json()))
+        with open(config_path, "w") as f:
             json.dump(json.loads(c.to_json()), f, indent=1, sort_keys=True)
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
                                      failure_window=args.failure_window, report=self.say)
@@ -237,6 +241,9 @@ def main(argv=None) -> int:
     c = launcher.config
     print(f"run {launcher.run}: {c.task}, {c.agent}, reward {c.reward}, preset {c.preset}, {c.actors} actors, "
           f"{c.total_steps:,} steps\nrun directory {launcher.run_dir}", flush=True)
+    if launcher.continued:
+        print("continuing the run in this directory: its learner checkpoint, replay snapshot and test epochs are picked up"
+              + (f" (changed since: {', '.join(launcher.changed)})" if launcher.changed else ""), flush=True)
 
     def interrupt(signum, frame):
         launcher.interrupted = True
@@ -250,9 +257,15 @@ def main(argv=None) -> int:
             curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
             monitor = Monitor(bus, c.total_steps, curves)
             heartbeat = Heartbeat(bus, "launcher", "0")
+            # A continued run starts where its replay snapshot is: wait briefly for replay's
+            # first stats so the bar's rate counts only this session's steps.
+            deadline = time.monotonic() + 10
+            while launcher.continued and "replay/0" not in monitor.stats and time.monotonic() < deadline:
+                monitor.poll()
+                time.sleep(0.1)
             # On a terminal the bar redraws in place; in a log file, a line every 15 s.
-            bar = tqdm(total=c.total_steps, unit="step", dynamic_ncols=True, smoothing=0.05,
-                       mininterval=0.5 if sys.stderr.isatty() else 15.0)
+            bar = tqdm(total=c.total_steps, initial=min(monitor.env_steps, c.total_steps), unit="step", dynamic_ncols=True,
+                       smoothing=0.05, mininterval=0.5 if sys.stderr.isatty() else 15.0)
             while not launcher.interrupted:
                 monitor.poll()
                 if launcher.run_over(monitor):
@@ -273,6 +286,7 @@ def main(argv=None) -> int:
                 time.sleep(0.25)
             monitor.poll()
             bar.n = min(monitor.env_steps, c.total_steps)
+            bar.set_postfix(monitor.postfix(), refresh=False)
             bar.refresh()
     finally:
         if bar is not None:
@@ -305,6 +319,15 @@ def main(argv=None) -> int:
         print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
               + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
     return 130 if launcher.interrupted else 0
+
+
+def _changed_fields(path: str, new: dict) -> list[str]:
+    try:
+        with open(path) as f:
+            old = json.load(f)
+    except (OSError, json.JSONDecodeError):
+        return []
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
 def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:

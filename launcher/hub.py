@@ -6,21 +6,18 @@ which cannot be installed here; in Docker the router image plays this role.
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 
 import zenoh
 
 from common.bus import make_config
+from common.service import stop_on_signals
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint(s) to listen on, comma-separated")
     args = parser.parse_args(argv)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals()  # also set when the launcher that started it is gone
     listen = [e for e in args.listen.split(",") if e]
     try:
         session = zenoh.open(make_config("router", listen=listen))

@@ -118,9 +118,10 @@ def main(argv=None) -> None:
 
         curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
     monitor = Monitor(bus, args.total_steps, curves)
+    control = bus.subscribe(bus.keys.control, "control")
     bar = tqdm(total=args.total_steps or None, unit="step", dynamic_ncols=True)
     try:
-        while True:
+        while not any(True for _ in control.poll()):  # the run's end (a stop) ends the monitor too
             monitor.poll()
             bar.n = monitor.env_steps
             bar.set_postfix(monitor.postfix(), refresh=True)

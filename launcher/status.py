@@ -97,12 +97,25 @@ def main(argv=None) -> int:
     parser.add_argument("--connect", default=None, help="hub endpoint(s) (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
     parser.add_argument("--seconds", type=float, default=2.0, help="how long to listen for stats")
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
+    parser.add_argument("--alive", metavar="ROLE/ID", default=None,
+                        help="only check that this service holds its liveliness token (exit 0) or not (exit 2): "
+                             "a container healthcheck")
     args = parser.parse_args(argv)
     try:
         bus = Bus(args.run, connect=endpoints(args.connect))
     except Exception as error:
         print(f"error: cannot reach the bus: {error}", file=sys.stderr)
         return 1
+    if args.alive:
+        try:
+            deadline = time.monotonic() + args.seconds
+            while time.monotonic() < deadline:
+                if args.alive in bus.alive(timeout=0.5):
+                    return 0
+        finally:
+            bus.close()
+        print(f"{args.alive} holds no liveliness token in run {args.run}", file=sys.stderr)
+        return 2
     try:
         stats = collect(bus, args.seconds)  # also gives the session time to reach the hub
         alive = bus.alive()

@@ -279,3 +279,16 @@ def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
     seen.update({"replay/0": clock.now})
     supervisor.check({"replay/0"}, seen, finished={"actor"})
     assert actor.done and spawned.count("actor-0") == 2
+
+
+def test_a_service_whose_loop_stops_beating_exits_for_a_restart():
+    import subprocess
+    import sys
+
+    from common.service import HUNG_EXIT_CODE
+    from tests.helpers import ROOT
+
+    program = ("import threading, time\nfrom common.service import Heartbeat, start_watchdog\n"
+               "start_watchdog(1.0, threading.Event())\ntime.sleep(30)\n")
+    result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == HUNG_EXIT_CODE and "no progress" in result.stderr

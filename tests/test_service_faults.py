@@ -1,6 +1,7 @@
 """The service survives its own processes and hostile input: live runs with tiny budgets."""
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -8,7 +9,7 @@ import time
 import msgpack
 import numpy as np
 
-from bench.recovery import ROLES, kill_and_wait, start_launcher, wait_for_first_epoch
+from bench.recovery import KILLED_IN_TURN, kill_and_wait, start_launcher, wait_for_first_epoch
 from common import wire
 from common.bus import Bus
 from common.checkpoint import newest_checkpoint
@@ -33,29 +34,34 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
         "--task", "stacking-2", "--total-steps", "80000", "--epoch-steps", "10000", "--test-steps", "200",
-        "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "500", "--hang-timeout", "30",
+        "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "500", "--hang-timeout", "15",
     ], str(tmp_path / "launcher.out"))
     bus = Bus("run", connect=[f"tcp/127.0.0.1:{port}"])
     back = {}
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
-        for role in ROLES:  # learner, replay, evaluator, recorder, actor-0, hub
+        for role in KILLED_IN_TURN:  # learner, replay, evaluator, recorder, actor-0, hub
             back[role] = kill_and_wait(launcher, role, bus, port)
             time.sleep(1.0)
+        # Frozen, not dead: found hung (no stats, then no token) and replaced.
+        back["actor-1 (SIGSTOP)"] = kill_and_wait(launcher, "actor-1", bus, port, how=signal.SIGSTOP)
     finally:
         bus.close()
     summary, log = finish(launcher, tmp_path, 300)
     restarted = {r["name"] for r in summary["restarts"]}
-    assert restarted == {"learner", "replay", "evaluator", "recorder", "actor-0", "hub"}, summary["restarts"]
-    assert all("killed by signal 9" in r["reason"] for r in summary["restarts"])
+    assert restarted == {"learner", "replay", "evaluator", "recorder", "actor-0", "hub", "actor-1"}, summary["restarts"]
+    reasons = {r["name"]: r["reason"] for r in summary["restarts"]}
+    assert reasons.pop("actor-1").startswith("hung: no"), summary["restarts"]
+    assert all("killed by signal 9" in reason for reason in reasons.values()), reasons
     assert summary["epochs"] == list(range(1, 9)) and summary["skipped_epochs"] == [], summary["epochs"]
     assert summary["failed"] is None and summary["env_steps"] >= 80000
-    assert "restarts:       6" in log
+    assert "restarts:       7" in log
     run = tmp_path / "run"
     assert (run / "best.pt").exists() and (run / "replay-snapshot.npz").exists() and newest_checkpoint(str(run / "checkpoints"))
     assert "restored" in (run / "logs" / "replay.log").read_text()  # the restarted replay took its snapshot back
     assert "resumed from" in (run / "logs" / "learner.log").read_text()
     assert max(back.values()) < 60, back
+    assert back["actor-1 (SIGSTOP)"] > 15  # not before the hang timeout
     # No finished episode is missing from the logs, the recorder's own downtime included: per
     # source process, episode numbers run 0, 1, 2, ... without a gap and without a repeat.
     by_process = {}
