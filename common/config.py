@@ -257,8 +257,16 @@ class TrainConfig:
             raise ValueError(
                 f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
             )
-        if not c.is_grid and c.image_size % c.pool:
-            raise ValueError(f"image_size {c.image_size} is not a multiple of pool {c.pool}")
+        if not c.is_grid and c.network == "mlp":
+            from common.envs.targets import GRID_HEIGHT, GRID_WIDTH
+
+            # Actors pool frames before the wire; that is exact (the same input the network
+            # would compute itself) only when every pool x pool square lies in one grid cell.
+            cells = GRID_WIDTH * c.pool
+            if GRID_WIDTH != GRID_HEIGHT or c.image_size % cells:
+                raise ValueError(f"image_size {c.image_size} with pool {c.pool}: pooling is exact only when each "
+                                 f"{c.pool}x{c.pool} square lies in one of the {GRID_WIDTH} grid cells across, i.e. "
+                                 f"image_size a multiple of {cells}")
         return c
 
     # -- (de)serialisation ---------------------------------------------------------------------

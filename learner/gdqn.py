@@ -47,19 +47,24 @@ class GDQNLearner:
                                           fused=device.type in ("cpu", "cuda"))
         self.updates = 0
 
+    @torch.no_grad()
+    def td_target(self, x_next: torch.Tensor, reward: torch.Tensor, discount: torch.Tensor) -> torch.Tensor:
+        """y = R + γ_n · Q(s', g, a*; θ⁻), with a* = argmax_a Q(s', g, a; θ) under double DQN,
+        else argmax_a Q(s', g, a; θ⁻). ``x_next`` is the prepared input of (s', g)."""
+        next_target = self.target.body(x_next)
+        if self.config.double_dqn:
+            best = self.online.body(x_next).argmax(1, keepdim=True)
+            next_value = next_target.gather(1, best).squeeze(1)
+        else:
+            next_value = next_target.max(1).values
+        return reward + discount * next_value
+
     def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         # Inputs are prepared (scaled, pooled) once and shared by both networks: pooling
         # 64x64 images is a good part of an update's cost on a CPU.
         x, x_next = self.online.prepare(b["obs"], b["goal"]), self.online.prepare(b["next_obs"], b["goal"])
         q = self.online.body(x).gather(1, b["action"].unsqueeze(1)).squeeze(1)
-        with torch.no_grad():
-            next_target = self.target.body(x_next)
-            if self.config.double_dqn:
-                best = self.online.body(x_next).argmax(1, keepdim=True)
-                next_value = next_target.gather(1, best).squeeze(1)
-            else:
-                next_value = next_target.max(1).values
-            y = b["reward"] + b["discount"] * next_value
+        y = self.td_target(x_next, b["reward"], b["discount"])
         return F.smooth_l1_loss(q, y), q
 
     def update(self, batch: dict) -> dict[str, float]:

@@ -13,23 +13,21 @@ import statistics
 
 import matplotlib
 
+from common.results import best_evaluation, read_evaluations
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
 def load_run(run_dir: str) -> dict | None:
-    path = os.path.join(run_dir, "evaluations.jsonl")
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        evals = [json.loads(line) for line in f if line.strip()]
+    evals = read_evaluations(os.path.join(run_dir, "evaluations.jsonl"))
     if not evals:
         return None
     meta = {}
     if os.path.exists(os.path.join(run_dir, "cell.json")):
         with open(os.path.join(run_dir, "cell.json")) as f:
             meta = json.load(f)
-    best = max(evals, key=lambda e: (e["SR"], e["OR"] or 0.0))
+    best = best_evaluation(evals)  # the evaluator's choice: highest SR, then OR; ties to the earlier
     last = evals[-3:]
     return {
         "evals": evals, "best_SR": best["SR"], "best_OR": best["OR"], "best_epoch": best["epoch"],
