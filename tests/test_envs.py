@@ -283,5 +283,7 @@ def test_gridworld_rules():
     env.step(away)
     obs, r, terminated, truncated, info = _walk_to_goal(env)
     assert info["reached"] and not info["shortest"]
-    batch = env.compute_reward(np.stack([obs["achieved_goal"]] * 2), np.stack([obs["desired_goal"], obs["observation"]]), None)
-    assert batch.tolist() == [1.0, 1.0]
+    elsewhere = np.zeros_like(obs["desired_goal"])
+    elsewhere[(gr + 1) % env.size, gc] = 255  # a goal the agent is not on
+    batch = env.compute_reward(np.stack([obs["achieved_goal"]] * 2), np.stack([obs["desired_goal"], elsewhere]), None)
+    assert batch.tolist() == [1.0, 0.0]

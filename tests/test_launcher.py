@@ -10,6 +10,7 @@ import psutil
 import pytest
 
 from common import checkpoint
+from common.results import best_evaluation
 from tests.helpers import ROOT, tail, wait_for
 
 
@@ -31,14 +32,15 @@ def check_run_dir(run):
     state = checkpoint.load(newest)
     assert state["updates"] > 0 and "online" in state
     best = checkpoint.load(str(run / "best.pt"))
-    assert best["epoch"] in [e["epoch"] for e in evaluations]
+    assert best["epoch"] == best_evaluation(evaluations)["epoch"]  # the best, not just one of them
     return evaluations
 
 
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
 def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, task):
+    # A small rate-limiter slack (in samples), so that its effect is visible at this budget.
     proc = launch(tmp_path, port, "--task", task, "--total-steps", "3000", "--epoch-steps", "1000",
-                  "--test-steps", "200", "--min-replay", "300", "--no-episode-logs")
+                  "--test-steps", "200", "--min-replay", "300", "--no-episode-logs", "--rate-error-buffer", "640")
     try:
         code = proc.wait(timeout=240)
     finally:
@@ -46,7 +48,7 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
             proc.kill()
     log = tail(str(tmp_path / "launcher.log"), 40)
     assert code == 0, log
-    assert "final test epoch 3" in log and "best epoch" in log
+    assert "final test epoch 3" in log and "best epoch" in log and "did not stop within" not in log
     evaluations = check_run_dir(tmp_path / "run")
     epochs = [e["epoch"] for e in evaluations]
     # Every boundary gets a test epoch unless training outruns the evaluator (the grid world
@@ -54,6 +56,13 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     assert epochs[-1] == 3 and epochs == sorted(set(epochs)) and len(epochs) >= 2
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
+    assert summary["restarts"] == []
+    # The rate limiter held the learner to samples_per_insert / batch = 8 / 32 updates per
+    # environment step beyond min_replay, within its slack (640 samples = 20 updates) plus
+    # the weights in flight (publish_every = 50 updates) and the chunks in flight.
+    for e in evaluations:
+        expected = (e["env_steps"] - 300) * 8 / 32
+        assert abs(e["learner_updates"] - expected) <= 20 + 50 + 2 * 32 * 8 / 32, (e["env_steps"], e["learner_updates"], expected)
 
 
 def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
@@ -63,13 +72,14 @@ def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
     try:
         wait_for(lambda: (tmp_path / "run" / "evaluations.jsonl").exists(), 180, what="a first test epoch")
         children = psutil.Process(proc.pid).children()
-        assert len(children) >= 6  # hub, replay, learner, evaluator, 2 actors
+        assert len(children) == 7  # hub, replay, learner, evaluator, recorder, 2 actors
         proc.send_signal(signal.SIGINT)
         code = proc.wait(timeout=90)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert code == 130, tail(str(tmp_path / "launcher.log"))
+    assert "did not stop within" not in (tmp_path / "launcher.log").read_text()  # each stopped by itself, none killed
     time.sleep(0.5)
     assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     check_run_dir(tmp_path / "run")  # the learner checkpointed on the way out

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 
+from common.results import best_evaluation, read_evaluations
 from tests.helpers import ROOT, wait_for
 
 TINY = "--total-steps 600 --epoch-steps 300 --test-steps 60 --min-replay 100"
@@ -20,7 +21,12 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     results = (out / "results.md").read_text()
     row = next(line for line in results.splitlines() if line.startswith("| 5x5 "))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[4] == "0.97" and cells[5] != "–" and cells[6] != "–"  # paper GDQN, ours best, ours last 3
+    # Our cells are this run's figures: its best epoch's SR and the mean of its last three.
+    evaluations = read_evaluations(str(out / "grid-5-gdqn-s0" / "evaluations.jsonl"))
+    assert len(evaluations) >= 2
+    assert cells[5] == f"{best_evaluation(evaluations)['SR']:.2f}"
+    assert cells[6] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
+    assert cells[4] == "0.97"  # the paper's GDQN, beside them
     assert (out / "curves-grid.png").stat().st_size > 10_000
     assert (out / "grid-5-gdqn-s0" / "evaluations.jsonl").exists()
     assert "python -m launcher --task grid-5 --agent gdqn" in results
