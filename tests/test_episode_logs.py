@@ -167,7 +167,13 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
         log = EpisodeBuffer()
         log.begin(np.full((64, 64), value, np.uint8), np.zeros((64, 64), np.uint8))
         log.step(np.full((64, 64), value + 1, np.uint8), 2, 0.0, np.zeros(3, np.float32))
-        recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0}, **log.message_fields()))
+        # a restarted actor: same id and episode number, another process (source_start)
+        recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0, "source_start": value},
+                            **log.message_fields()))
+    # the same episode again (history a restarted recorder asks for) is not written twice
+    recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0, "source_start": 20},
+                        **log.message_fields()))
+    assert recorder.repeats == 1
     for writer in recorder.writers.values():
         writer.close()
     bus.close()
