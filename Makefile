@@ -34,13 +34,16 @@ targets: $(STAMP)
 frames: $(STAMP)
 	$(PY) -m tools.builder_frames --out docs/builder.png
 
-# Every benchmark in turn (a few minutes); figures go to docs/BENCHMARKS.md by hand.
+# The short benchmarks in turn (a few minutes); figures go to docs/BENCHMARKS.md by hand.
+# Long ones, run by hand: bench.soak (20+ min), bench.recovery, bench.run_speed --baseline C.
 bench: $(STAMP)
 	$(PY) -m bench.env_speed
 	$(PY) -m bench.replay_ingest
 	$(PY) -m bench.actor_publish
+	$(PY) -m bench.learner_update
 	$(PY) -m bench.learner_speed
 	$(PY) -m bench.episode_logs
+	$(PY) -m bench.replay_snapshot
 
 status: $(STAMP)
 	$(PY) -m launcher.status $(ARGS)

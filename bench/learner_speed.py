@@ -7,8 +7,8 @@ bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a 
          Huber TD loss, fused Adam) on one batch of 32 already in memory, at the resolution
          replay serves (16x16, pooled by the actors).
 service  the real LearnerService pulling batches from a real replay server process (filled
-         with real 2-block transitions, rate limiter wide open; plain DQN targets like the bare
-         loop), publishing weights every 50
+         with real 2-block transitions, rate limiter wide open; double-DQN targets like the
+         bare loop and make run), publishing weights every 50
          updates. A third process holds a Policy, as an actor does, and reports how long
          each broadcast took from publish to loaded weights.
 Goal: service >= 80% of bare.
@@ -56,7 +56,8 @@ bus.close()
 
 
 def bench_config() -> TrainConfig:
-    return TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=False,
+    # make run's update (double DQN, 3-step returns), on both sides
+    return TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=True,
                        checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12).resolve()
 
 
