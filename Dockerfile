@@ -7,6 +7,7 @@ COPY requirements.txt requirements.lock ./
 RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu \
       -r requirements.txt -c requirements.lock
 COPY common common
+COPY envs envs
 COPY actors actors
 COPY replay replay
 COPY learner learner

@@ -1,7 +1,11 @@
 """python -m actors: one actor process (see actors/service.py).
 
 Run several with distinct --index values; on another machine, point --connect at the hub:
-    python -m actors --connect tcp/HUB:7447 --run RUN --index 3 [same run flags as the learner]
+    python -m actors --connect tcp/HUB:7447 --run RUN --index 3
+With no run flags the actor takes the run's whole configuration from the bus (its replay
+server serves it), so it cannot drift from the run's task, gamma, n-step or schedule. Run
+flags (or --config-json) are used as given instead; transitions that break the run's data
+contract are then refused by replay, counted and logged there.
 """
 import argparse
 import zlib
@@ -9,6 +13,7 @@ import zlib
 import torch
 
 from actors.service import ActorService
+from common.config import config_given
 from common.service import base_parser, serve, setup
 
 
@@ -21,6 +26,8 @@ def main(argv=None) -> None:
     parser.add_argument("--no-episode-logs", action="store_true", help="do not publish episodes for the MCAP/Rerun logs")
     args = parser.parse_args(argv)
     config, run, _ = setup(args, "actor")
+    if not config_given(args):
+        config = None  # take the run's own from the bus
     if args.index is None:
         # Replicas started from one command (docker compose) differ only by --id.
         args.index = zlib.crc32(args.id.encode()) % 100_000 if args.id else 0
@@ -28,7 +35,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)
     ident = args.id or f"actor-{args.index}"
-    serve(args, run, "actor", ident, lambda bus: ActorService(config, bus, args.index, ident, not args.no_episode_logs))
+    serve(args, run, "actor", ident, lambda bus, c: ActorService(c, bus, args.index, ident, not args.no_episode_logs), config)
 
 
 if __name__ == "__main__":

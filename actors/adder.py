@@ -11,9 +11,12 @@ the goal in the episode's first chunk.
 
 Hindsight relabelling (``relabel``, stacking only). At episode end, each block's moves are
 also stored with a second goal: the structure as it stood right after that block was placed
-(HER's "future" strategy, restricted to placements). Under that goal the rewards are
-recomputed (``relabel(prev_frames, next_frames, goal)``) and the placement is terminal. A
-placement that completed the real target is not relabelled (it would repeat itself).
+(HER's "future" strategy, restricted to placements). The adder reads placements and goals
+from the environment's ``achieved_goal`` (a placement is a step after which the achieved
+structure has grown) and gets the rewards under the new goal from the environment's own
+``compute_reward(achieved_goal, desired_goal, infos)``, so it knows nothing of how the
+environment draws its images. The placement is terminal under its goal. A placement that
+completed the real target is not relabelled (it would repeat itself).
 
 Frames and goals go on the wire pooled by ``pool`` (``common.networks.pool_frames``: replay
 stores them at the network's input resolution); the adder itself keeps full-size frames, so
@@ -26,6 +29,11 @@ import numpy as np
 from common.networks import pool_frames
 
 
+def nstep_return(rewards, gamma: float) -> float:
+    """R = Σ_i γ^i r_i over the rewards of the (at most n) steps a transition spans."""
+    return float(sum(gamma**i * float(r) for i, r in enumerate(rewards)))
+
+
 class NStepAdder:
     def __init__(self, n: int, gamma: float, relabel=None, pool: int = 1):
         if n < 1:
@@ -35,9 +43,11 @@ class NStepAdder:
         self.n, self.gamma, self.relabel, self.pool = n, gamma, relabel, pool
         self.episode = -1
 
-    def reset(self, first_obs: np.ndarray, goal: np.ndarray) -> None:
+    def reset(self, first_obs: np.ndarray, goal: np.ndarray, achieved_goal: np.ndarray | None = None) -> None:
         self.episode += 1
         self.goal = goal
+        self.achieved = [achieved_goal]  # what the structure was after each step (HER)
+        self.infos: list[dict] = []
         self.wire_goal = pool_frames(goal, self.pool)  # once per episode, not per chunk
         self.frames = [first_obs]
         self.actions: list[int] = []
@@ -49,36 +59,44 @@ class NStepAdder:
         self.chunks_sent = 0
         self.done = False
 
+    def _transition(self, t: int, last: int, rewards, terminal: bool, goal_ref: int) -> tuple:
+        """Step t's n-step transition within steps t..last-1 (``rewards`` indexed from t)."""
+        end = min(t + self.n, last)
+        discount = 0.0 if terminal and end == last else self.gamma ** (end - t)
+        return (int(t), int(end), self.actions[t], nstep_return(rewards[: end - t], self.gamma), discount, goal_ref)
+
     def _emit(self, t: int, terminal: bool) -> None:
-        end = min(t + self.n, len(self.rewards))
-        k = end - t
-        ret = sum(self.gamma**i * self.rewards[t + i] for i in range(k))
-        discount = 0.0 if terminal and end == len(self.rewards) else self.gamma**k
-        self.ready.append((t, end, self.actions[t], ret, discount, -1))
+        self.ready.append(self._transition(t, len(self.rewards), self.rewards[t:], terminal, -1))
 
     def _relabel_episode(self) -> None:
-        frames = np.stack(self.frames)
-        built = (frames == 255).reshape(len(frames), -1).sum(axis=1)
+        achieved = np.stack(self.achieved)
+        built = (achieved > 0).reshape(len(achieved), -1).sum(axis=1)
         placements = np.flatnonzero(built[1:] > built[:-1])  # step p placed a block
         start = 0
         for p in placements:
-            goal = np.where(frames[p + 1] == 255, 255, 0).astype(np.uint8)
+            goal = achieved[p + 1]
             if not np.array_equal(goal > 0, self.goal > 0):
                 ref = len(self.hindsight_goals)
                 self.hindsight_goals.append(goal)
                 steps = np.arange(start, p + 1)
-                rewards = self.relabel(frames[steps], frames[steps + 1], np.broadcast_to(goal, frames[steps].shape))
+                rewards = self.relabel(achieved[steps + 1], np.broadcast_to(goal, achieved[steps + 1].shape),
+                                       [self.infos[t] for t in steps])
                 for t in steps:
-                    end = min(t + self.n, p + 1)
-                    ret = sum(self.gamma**i * float(rewards[t + i - start]) for i in range(end - t))
-                    discount = 0.0 if end == p + 1 else self.gamma ** (end - t)
-                    self.ready.append((int(t), int(end), self.actions[t], ret, discount, ref))
+                    self.ready.append(self._transition(t, p + 1, rewards[t - start:], True, ref))
             start = p + 1
 
-    def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+    def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool,
+            achieved_goal: np.ndarray | None = None, info: dict | None = None) -> None:
+        """One step. With relabelling on, ``achieved_goal`` and ``info`` (as the environment
+        returned them) are needed for ``compute_reward``."""
         self.actions.append(action)
         self.rewards.append(float(reward))
         self.frames.append(next_obs)
+        if self.relabel is not None:
+            if achieved_goal is None or info is None or self.achieved[0] is None:
+                raise ValueError("hindsight relabelling needs each step's achieved_goal and info")
+            self.achieved.append(achieved_goal)
+            self.infos.append(info)
         if terminated or truncated:
             for t in range(self.emitted, len(self.rewards)):
                 self._emit(t, terminated)

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import argparse
 import collections
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -51,6 +53,12 @@ class LocalBus:
     def send(self, key, kind, **fields):
         pass
 
+    def send_cached(self, key, kind, cache, **fields):
+        pass
+
+    def drop(self, reason, detail=""):
+        self.dropped[reason] += 1
+
     def ask(self, *args, **kwargs):
         return None
 
@@ -79,7 +87,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     config = TrainConfig(task=args.task, reward="overlap", total_steps=10**9, min_replay=200000, replay_capacity=200000, rate_error_buffer=1e12).resolve()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    flags = ["--run", "bench", "--run-dir", "/tmp/tgs-bench", "--task", args.task, "--reward", "overlap",
+    run_dir = tempfile.mkdtemp(prefix="tgs-bench-")  # fresh: no snapshot or episode files of an earlier run
+    flags = ["--run", "bench", "--run-dir", run_dir, "--task", args.task, "--reward", "overlap", "--replay-snapshot-every", "0",
              "--replay-capacity", "200000", "--min-replay", "200000", "--rate-error-buffer", "1e12"]
     replay = subprocess.Popen([sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, *flags],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -106,6 +115,7 @@ def main(argv=None) -> None:
         for proc in (recorder, replay):
             proc.send_signal(2)
             proc.wait(timeout=30)
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,10 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import common.envs  # noqa: F401
-from common.envs.builder import builder_action
+import envs
+from envs.builder import builder_action
+
+envs.register()  # the Gymnasium ids used below
 
 
 def measure(target_set: str, reward: str, policy: str, seconds: float, image_size: int) -> tuple[float, float]:

@@ -16,6 +16,7 @@ import numpy as np
 
 from bench.common import machine
 from common.config import TrainConfig
+from common.environment_loop import Step
 from common.episode_buffer import EpisodeBuffer
 from recorder.episode_files import McapEpisodeWriter, write_rrd
 
@@ -28,15 +29,15 @@ def episodes(n: int) -> list[dict]:
     rng = np.random.default_rng(0)
     out, buf = [], EpisodeBuffer()
     obs, _ = env.reset(seed=0)
-    buf.begin(obs["observation"], obs["desired_goal"])
+    buf.begin(obs)
     while len(out) < n:
         a = int(rng.integers(3))
         obs, r, terminated, truncated, info = env.step(a)
-        buf.step(obs["observation"], a, r, rng.random(3).astype(np.float32))
+        buf.step(Step(a, r, obs, terminated, truncated, info, rng.random(3).astype(np.float32)))
         if terminated or truncated:
             out.append(dict(buf.message_fields(), meta={"episode": len(out), "reason": info["reason"], "length": len(buf.actions)}))
             obs, _ = env.reset()
-            buf.begin(obs["observation"], obs["desired_goal"])
+            buf.begin(obs)
     return out
 
 

@@ -40,9 +40,8 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.policy import Policy
 config = TrainConfig(task="stacking-2", reward="overlap").resolve()
-env = config.make_env()
 bus = Bus("bench", connect=[{endpoint!r}])
-policy = Policy(config, env, bus)
+policy = Policy(config, bus)
 bus.declare_alive("listener", "0")
 latencies, version, deadline = [], 0, time.monotonic() + {seconds}
 while time.monotonic() < deadline:

@@ -4,7 +4,7 @@ Keys of a run live under ``tgs/<run>/``. Each process opens one session in peer 
 connects to a hub (a router: the launcher's embedded one, or the official ``eclipse/zenoh``
 router in Docker). Multicast scouting is off: peers find each other through the hub only.
 
-Traps handled here (see shared/facts.md): every ``put`` uses congestion control BLOCK and
+Traps handled here (measured on Zenoh 1.10): every ``put`` uses congestion control BLOCK and
 reliable delivery (the default DROP lost 39% of messages at full speed); receiving uses pull
 handlers drained by the service's own loop (callbacks that block or publish can deadlock
 Zenoh); sessions are closed explicitly from the main thread.
@@ -46,6 +46,7 @@ class Keys:
         self.control = f"{p}/control"
         self.stats = f"{p}/stats"
         self.alive = f"{p}/alive"
+        self.config = f"{p}/config"
 
     def stats_of(self, role: str, ident: str) -> str:
         return f"{self.stats}/{role}/{ident}"

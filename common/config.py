@@ -3,7 +3,8 @@
 Every service (actors, replay, learner, evaluator, launcher) takes the same flags, generated
 from ``TrainConfig``'s fields, so a run is described once. ``TrainConfig.resolve()`` fills the
 fields left at ``None`` from the task and the preset, following the paper where it says
-something and the calibration in ``shared/facts.md`` where it does not.
+something and what was measured on this project's machines where it does not (each field's
+reason is given below; the measurements are in docs/RESULTS.md and docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import json
 import re
 from typing import Any
 
-from common.envs.shaping import REWARD_MODES
+from envs import REWARD_MODES
 
 PRESETS = ("fast", "paper")
 AGENTS = ("gdqn", "dqn")
@@ -154,12 +155,10 @@ class TrainConfig:
         }
 
     def make_env(self, **extra):
-        import gymnasium as gym
-
-        import common.envs  # noqa: F401
+        import envs
 
         env_id, kwargs = self.env_id_and_kwargs()
-        return gym.make(env_id, **kwargs, **extra).unwrapped
+        return envs.make(env_id, **kwargs, **extra)
 
     @property
     def anneal_steps(self) -> int:
@@ -198,9 +197,10 @@ class TrainConfig:
         if c.is_grid and c.grid_size < 2:
             raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
         if not c.is_grid:
-            from common.envs.targets import get_target_set
+            from envs.targets import target_set_names
 
-            get_target_set(c.target_set)  # raises with the allowed names
+            if c.target_set not in target_set_names():  # by name: building a random set runs physics
+                raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(target_set_names())}")
         _choice("agent", c.agent, AGENTS)
         _choice("preset", c.preset, PRESETS)
         _choice("network", c.network, NETWORKS)
@@ -258,7 +258,7 @@ class TrainConfig:
                 f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
             )
         if not c.is_grid and c.network == "mlp":
-            from common.envs.targets import GRID_HEIGHT, GRID_WIDTH
+            from envs.targets import GRID_HEIGHT, GRID_WIDTH
 
             # Actors pool frames before the wire; that is exact (the same input the network
             # would compute itself) only when every pool x pool square lies in one grid cell.
@@ -339,6 +339,11 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             metavar=field.name.upper() if parse is not _parse_bool else "BOOL",
             help=f"{helps.get(field.name, '')} (default: {default if default is not None else 'derived'})".replace("%", "%%"),
         )
+
+
+def config_given(args: argparse.Namespace) -> bool:
+    """Whether the command line says anything about the run's configuration."""
+    return bool(args.config_json) or any(getattr(args, f.name, None) is not None for f in dataclasses.fields(TrainConfig))
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

@@ -1,9 +1,10 @@
 """What an actor or the evaluator keeps of the episode in progress, for the episode logs.
 
-At episode end ``message_fields`` gives the ``episode_log`` wire fields: every observation,
-the goal, actions, rewards, the Q-values the policy saw, and the wall-clock time of each
-step. Publishing it costs the actor one message per episode; the recorder service does the
-file writing (see recorder/).
+An observer of ``common.environment_loop.EnvironmentLoop``. At episode end
+``message_fields`` gives the ``episode_log`` wire fields: every observation, the goal,
+actions, rewards, the Q-values the policy saw, and the wall-clock time of each step.
+Publishing it costs the actor one message per episode; the recorder service does the file
+writing (see recorder/).
 """
 from __future__ import annotations
 
@@ -13,19 +14,19 @@ import numpy as np
 
 
 class EpisodeBuffer:
-    def begin(self, obs: np.ndarray, goal: np.ndarray) -> None:
-        self.frames = [obs]
-        self.goal = goal
+    def begin(self, obs: dict) -> None:
+        self.frames = [obs["observation"]]
+        self.goal = obs["desired_goal"]
         self.actions: list[int] = []
         self.rewards: list[float] = []
         self.q: list[np.ndarray] = []
         self.times = [time.time_ns()]
 
-    def step(self, obs: np.ndarray, action: int, reward: float, q: np.ndarray) -> None:
-        self.frames.append(obs)
-        self.actions.append(action)
-        self.rewards.append(reward)
-        self.q.append(q)
+    def step(self, step) -> None:
+        self.frames.append(step.next_obs["observation"])
+        self.actions.append(step.action)
+        self.rewards.append(step.reward)
+        self.q.append(step.q)
         self.times.append(time.time_ns())
 
     def message_fields(self) -> dict:

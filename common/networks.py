@@ -113,11 +113,6 @@ def build_network(config, image_shape, n_actions: int) -> QNetwork:
     return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool)
 
 
-def network_for_env(config, env) -> QNetwork:
-    shape = env.observation_space["observation"].shape
-    return build_network(config, shape, env.action_space.n)
-
-
 def export_weights(net: nn.Module) -> dict[str, np.ndarray]:
     """Plain float32 arrays of the state dict, ready for the wire."""
     return {k: v.detach().to("cpu", torch.float32).numpy() for k, v in net.state_dict().items()}

@@ -15,16 +15,18 @@ import time
 import numpy as np
 
 from common.bus import Bus
-from common.networks import load_weights, network_for_env, q_function
+from common.contract import DataContract
+from common.networks import build_network, load_weights, q_function
 
 log = logging.getLogger(__name__)
 
 
 class Policy:
-    def __init__(self, config, env, bus: Bus):
-        self.net = network_for_env(config, env).eval()
+    def __init__(self, config, bus: Bus):
+        contract = DataContract.from_config(config)
+        self.net = build_network(config, contract.observation_shape, contract.n_actions).eval()
         self.q = q_function(self.net)
-        self.n_actions = env.action_space.n
+        self.n_actions = contract.n_actions
         self.bus = bus
         self.version = 0
         self.incarnation = -1

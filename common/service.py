@@ -14,7 +14,7 @@ import threading
 import time
 
 from common.bus import Bus, endpoints
-from common.config import add_config_arguments, config_from_args
+from common.config import TrainConfig, add_config_arguments, config_from_args
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
@@ -74,15 +74,18 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def serve(args, run: str, role: str, ident: str, build) -> None:
-    """Open the bus, build the service (``build(bus)``), declare it alive once it is ready,
-    run it until stopped, and always close the bus."""
+def serve(args, run: str, role: str, ident: str, build, config: TrainConfig | None = None) -> None:
+    """Open the bus, build the service (``build(bus, config)``), declare it alive once it is
+    ready, run it until stopped, and always close the bus. ``config`` None: take the run's
+    configuration from the bus (``config_from_bus``)."""
     stop = stop_on_signals()
     bus = open_bus(args, run)
     try:
         if not bus.wait_connected(stop):
             return
-        service = build(bus)
+        if config is None and (config := config_from_bus(bus, stop)) is None:
+            return
+        service = build(bus, config)
         bus.declare_alive(role, ident)  # alive = ready: the launcher starts actors after the others
         if args.hang_timeout > 0:
             start_watchdog(args.hang_timeout, stop)
@@ -102,6 +105,29 @@ def watch_control(bus: Bus, stop: threading.Event):
         return stop.is_set()
 
     return check
+
+
+def config_from_bus(bus: Bus, stop: threading.Event) -> TrainConfig | None:
+    """The run's configuration as its replay server serves it (``config`` queries); waits,
+    saying so every 10 s, until one answers. None if ``stop`` is set first."""
+    log = logging.getLogger("config")
+    started, next_note = time.monotonic(), 5.0
+    while not stop.is_set():
+        message = bus.ask(bus.keys.config, "config", timeout=2.0)
+        if message is not None:
+            try:
+                config = TrainConfig.from_json(message["json"]).resolve()
+            except (ValueError, TypeError) as error:
+                bus.drop("bad_config", str(error))
+            else:
+                log.info("took the run's configuration from the bus: %s, %s, reward %s, %s steps", config.task,
+                         config.agent, config.reward, f"{config.total_steps:,}")
+                return config
+        if time.monotonic() - started > next_note:
+            log.warning("waiting for the run's configuration on %s (is its replay server up?)", bus.keys.config)
+            next_note += 10.0
+        stop.wait(0.5)
+    return None
 
 
 HUNG_EXIT_CODE = 70

@@ -42,6 +42,8 @@ stats        any service -> status/launcher. role str, id str, fields map
 evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, OR, episodes,
              weight_version, best_epoch, best_SR, best_OR; more keys may follow)
 control      launcher -> every service. command str ("stop")
+config       replay -> anyone (reply to a query on ``config``). The run's whole TrainConfig:
+             json str. An actor started with no run flags takes its configuration from here.
 """
 from __future__ import annotations
 
@@ -113,6 +115,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "stats": {"role": str, "id": str, "fields": dict},
     "evaluation": {"fields": EVALUATION_FIELDS},
     "control": {"command": str},
+    "config": {"json": str},
 }
 
 

@@ -11,7 +11,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     config, run, run_dir = setup(args, "evaluator")
     torch.set_num_threads(1)
-    serve(args, run, "evaluator", "0", lambda bus: Evaluator(config, bus, run_dir, not args.no_episode_logs))
+    serve(args, run, "evaluator", "0", lambda bus, c: Evaluator(c, bus, run_dir, not args.no_episode_logs), config)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import numpy as np
 from common import checkpoint
 from common.bus import Bus
 from common.config import TrainConfig
+from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer
 from common.policy import Policy
 from common.results import rank, read_evaluations
@@ -42,17 +43,16 @@ class Evaluator:
     def __init__(self, config: TrainConfig, bus: Bus, run_dir: str, log_episodes: bool = True):
         self.config, self.bus, self.run_dir = config, bus, run_dir
         self.env = config.make_env()
-        self.policy = Policy(config, self.env, bus)
+        self.policy = Policy(config, bus)
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.rng = np.random.default_rng(config.seed + 999)
         self.episode_log = EpisodeBuffer() if log_episodes else None
+        self.loop = EnvironmentLoop(self.env, self.policy, self.rng, [self.episode_log], source_start=time.time_ns())
         self.results_path = os.path.join(run_dir, "evaluations.jsonl")
         self.best: dict | None = None
         self.last: dict | None = None
         self.done_epochs: set[int] = set()
-        self.episode_counter = 0
         self.heartbeat = Heartbeat(bus, "evaluator", "0")
-        self.started_ns = time.time_ns()  # tells this process's episodes from a predecessor's
         self._resume()
 
     def _resume(self) -> None:
@@ -77,28 +77,16 @@ class Evaluator:
     def test_epoch(self, epoch: int, env_steps: int) -> dict:
         if not self.policy.fetch_latest():  # ask: a broadcast may have gone by unseen
             self.policy.refresh()
-        c, env = self.config, self.env
+        c = self.config
         finished = []
-        obs, info = env.reset(seed=int(self.rng.integers(2**31)))
-        self._begin(obs, info)
-        ret, length = 0.0, 0
+        self.loop.reset(seed=int(self.rng.integers(2**31)))  # an episode left over from the last epoch is dropped
         for _ in range(c.test_steps):
-            action, q = self.policy.act(obs["observation"], obs["desired_goal"], c.eval_epsilon, self.rng)
-            obs, reward, terminated, truncated, info = env.step(action)
-            if self.episode_log is not None:
-                self.episode_log.step(obs["observation"], action, reward, q)
-            ret += reward
-            length += 1
-            if terminated or truncated:
-                episode = {"return": ret, "length": length, "success": bool(info["success"]), "OR": info.get("OR"),
-                           "reason": info["reason"], "target": str(info.get("target", "")),
-                           "epsilon": c.eval_epsilon, "weight_version": self.policy.version, "epoch": epoch,
-                           "source_start": self.started_ns}
-                finished.append(episode)
-                self._end(episode)
-                obs, info = env.reset()
-                self._begin(obs, info)
-                ret, length = 0.0, 0
+            result = self.loop.step(c.eval_epsilon)
+            if result is not None:  # only finished episodes count, as in the paper
+                result.extra["epoch"] = epoch
+                finished.append(result.fields())
+                publish_episode(self.bus, "evaluator", "evaluator", result, self.episode_log, c.episode_log_cache)
+                self.loop.reset()
         n = len(finished)
         per_target = collections.defaultdict(list)
         for e in finished:
@@ -115,18 +103,6 @@ class Evaluator:
             "SR_by_target": {t: sum(v) / len(v) for t, v in sorted(per_target.items())},
             "time": time.time(),
         }
-
-    def _begin(self, obs, info) -> None:
-        if self.episode_log is not None:
-            self.episode_log.begin(obs["observation"], obs["desired_goal"])
-
-    def _end(self, episode: dict) -> None:
-        ident = dict(role="evaluator", actor="evaluator", episode=self.episode_counter, fields=episode)
-        self.bus.send(f"{self.bus.keys.episodes}/evaluator/0", "episode", **ident)
-        if self.episode_log is not None:
-            self.bus.send_cached(f"{self.bus.keys.episode_logs}/evaluator/0", "episode_log", self.config.episode_log_cache,
-                                 **ident, **self.episode_log.message_fields())
-        self.episode_counter += 1
 
     def record(self, result: dict) -> None:
         with open(self.results_path, "a") as f:

@@ -11,7 +11,7 @@ def main(argv=None) -> None:
     device = pick_device(config.device)
     if device.type == "cpu":
         torch.set_num_threads(1)  # small networks; several processes share the cores
-    serve(args, run, "learner", "0", lambda bus: LearnerService(config, bus, run_dir, device))
+    serve(args, run, "learner", "0", lambda bus, c: LearnerService(c, bus, run_dir, device), config)
 
 
 if __name__ == "__main__":

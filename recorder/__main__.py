@@ -8,7 +8,7 @@ def main(argv=None) -> None:
     parser.add_argument("--rrd-every", type=int, default=1, help="write a Rerun .rrd for every K-th episode of a source (MCAP gets all)")
     args = parser.parse_args(argv)
     config, run, run_dir = setup(args, "recorder")
-    serve(args, run, "recorder", "0", lambda bus: Recorder(config, bus, run, run_dir, args.rrd_every))
+    serve(args, run, "recorder", "0", lambda bus, c: Recorder(c, bus, run, run_dir, args.rrd_every), config)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ def main(argv=None) -> None:
     parser.add_argument("--id", default="0", help="this replay server's id")
     args = parser.parse_args(argv)
     config, run, run_dir = setup(args, "replay")
-    serve(args, run, "replay", args.id, lambda bus: ReplayServer(config, bus, args.id, run_dir))
+    serve(args, run, "replay", args.id, lambda bus, c: ReplayServer(c, bus, args.id, run_dir), config)
 
 
 if __name__ == "__main__":

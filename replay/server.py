@@ -10,6 +10,8 @@
 * snapshots buffer and counters to ``<run-dir>/replay-snapshot.npz`` every
   ``replay_snapshot_every`` seconds and at stop, and restores the newest one at start
   (``replay/snapshot.py``: what is kept, what can be lost);
+* answers ``config`` queries with the run's whole configuration (an actor that joins with
+  only ``--connect`` and ``--run`` takes it from there);
 * drops and counts malformed messages; never crashes on them.
 """
 from __future__ import annotations
@@ -46,6 +48,8 @@ class ReplayServer:
         self._restore()
         self.inbox = bus.subscribe(bus.keys.transitions, "transitions", capacity=512)
         self.queries = bus.queryable(bus.keys.sample)
+        self.config_queries = bus.queryable(bus.keys.config, capacity=16)
+        self._config_reply = wire.encode("config", json=config.to_json())
         self.dropped = bus.dropped  # decode failures and rejected chunks share one counter
         self.actor_seen: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.refusals: collections.Counter = collections.Counter()
@@ -160,6 +164,9 @@ class ReplayServer:
                     self.serve(query)
                     del query  # the reply is final when the query object is released
                     busy = True
+                while (query := self.config_queries.try_recv()) is not None:
+                    query.reply(self.bus.keys.config, self._config_reply)
+                    del query
                 self.publish_flow()
                 self.heartbeat.beat(self.stats)
                 if every > 0 and time.monotonic() - last_snapshot >= every:

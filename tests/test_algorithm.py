@@ -230,3 +230,39 @@ def test_report_figures_from_a_hand_made_evaluations_file(tmp_path):
     assert run["truncated"] == pytest.approx(10 / 50) and run["env_steps"] == 5000
     assert _agg([0.5, 0.7, 0.9]) == "0.70 (0.50–0.90)" and _agg([0.25]) == "0.25" and _agg([None]) == "–"
     assert math.isclose(float(_agg([0.1, 0.2]).split()[0]), 0.15)
+
+
+@pytest.mark.parametrize("reward", ["sparse", "overlap"])
+def test_hindsight_rewards_come_from_the_environments_compute_reward(reward):
+    """HER relabelling reads placements from achieved_goal and asks the environment for the
+    rewards; they must be the rewards the environment would have given for that goal."""
+    from envs import shaping
+    from envs.builder import builder_action
+
+    config = TrainConfig(task="stacking-3", reward=reward, her=True).resolve()
+    env = config.make_env()
+    try:
+        adder = NStepAdder(1, 0.9, relabel=env.compute_reward)
+        obs, _ = env.reset(seed=3)
+        adder.reset(obs["observation"], obs["desired_goal"], obs["achieved_goal"])
+        frames, rng = [obs["observation"]], np.random.default_rng(0)
+        while True:
+            action = builder_action(env) if rng.random() < 0.85 else int(rng.integers(3))
+            obs, r, terminated, truncated, info = env.step(action)
+            adder.add(action, r, obs["observation"], terminated, truncated, obs["achieved_goal"], info)
+            frames.append(obs["observation"])
+            if terminated or truncated:
+                break
+        chunk = adder.chunk("a")
+    finally:
+        env.close()
+    hindsight = np.flatnonzero(chunk["goal_ref"] >= 0)
+    assert len(chunk["hindsight_goals"]) >= 1 and len(hindsight) >= 1
+    frames = np.stack(frames)
+    for i in hindsight:
+        t, goal = chunk["obs_index"][i], chunk["hindsight_goals"][chunk["goal_ref"][i]]
+        expected = shaping.shaped_reward(reward, frames[t], frames[t + 1], goal)
+        assert chunk["rewards"][i] == pytest.approx(float(expected)), (t, reward)
+    # each relabelled goal is reached at its placement: reward includes the completion term
+    last_of_each = [max(i for i in hindsight if chunk["goal_ref"][i] == g) for g in range(len(chunk["hindsight_goals"]))]
+    assert all(chunk["rewards"][i] >= 1.0 for i in last_of_each) and all(chunk["discounts"][i] == 0 for i in last_of_each)

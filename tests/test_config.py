@@ -54,3 +54,19 @@ def test_malformed_flag_values_are_argparse_errors(capsys):
     with pytest.raises(SystemExit):
         parse("--hidden", "a,b")
     assert "64,64" in capsys.readouterr().err
+
+
+def test_replay_learner_recorder_and_launcher_load_no_simulator():
+    """The environments are the actors' and the evaluator's business: the other services read
+    the run's shapes from the configuration, and import neither pybullet nor Gymnasium."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    program = ("import sys\nimport replay.__main__, learner.__main__, recorder.__main__, launcher.__main__\n"
+               "from common.config import TrainConfig\nTrainConfig(task='stacking:random-3').resolve()\n"
+               "print(sorted(m for m in ('pybullet', 'gymnasium', 'scipy') if m in sys.modules))\n")
+    result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", result.stdout

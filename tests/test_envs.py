@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import common.envs  # noqa: F401  (registers the ids)
-from common.envs import shaping
-from common.envs.builder import build, builder_action
-from common.envs.physics import PhysicsWorld
-from common.envs.stacking import DOWN, LEFT, RIGHT
-from common.envs.targets import (
+import envs
+from envs import shaping
+from envs.builder import build, builder_action
+from envs.physics import PhysicsWorld
+from envs.stacking import DOWN, LEFT, RIGHT
+from envs.targets import (
     PAPER_TARGETS,
     Block,
     Target,
@@ -16,6 +16,8 @@ from common.envs.targets import (
     is_held_out,
     random_targets,
 )
+
+envs.register()  # the Gymnasium ids used below
 
 
 def make(**kwargs):

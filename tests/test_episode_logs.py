@@ -156,6 +156,7 @@ def test_view_lists_and_saves_an_episode(run_dir, tmp_path):
 
 def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     """Episode numbers restart at 0 when an actor restarts; both recordings must survive."""
+    from common.environment_loop import Step
     from common.episode_buffer import EpisodeBuffer
     from recorder.service import Recorder
 
@@ -165,8 +166,8 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
     for value in (10, 20):  # the same source and episode number twice
         log = EpisodeBuffer()
-        log.begin(np.full((64, 64), value, np.uint8), np.zeros((64, 64), np.uint8))
-        log.step(np.full((64, 64), value + 1, np.uint8), 2, 0.0, np.zeros(3, np.float32))
+        log.begin({"observation": np.full((64, 64), value, np.uint8), "desired_goal": np.zeros((64, 64), np.uint8)})
+        log.step(Step(2, 0.0, {"observation": np.full((64, 64), value + 1, np.uint8)}, True, False, {}, np.zeros(3, np.float32)))
         # a restarted actor: same id and episode number, another process (source_start)
         recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0, "source_start": value},
                             **log.message_fields()))

@@ -30,7 +30,7 @@ def test_the_contract_matches_what_the_environment_produces(task):
     try:
         assert env.observation_space["observation"].shape == contract.observation_shape
         assert env.action_space.n == contract.n_actions
-        from common.envs import gridworld, stacking
+        from envs import gridworld, stacking
 
         assert (gridworld if config.is_grid else stacking).ACTIONS == contract.action_names
     finally:
@@ -132,8 +132,7 @@ def test_policy_orders_weights_by_incarnation_and_refuses_what_does_not_fit(offl
     from common.policy import Policy
 
     config = TrainConfig(task="grid-5").resolve()
-    env = config.make_env()
-    policy = Policy(config, env, offline_bus)
+    policy = Policy(config, offline_bus)
     net = build_network(config, (5, 5), 4)
     assert policy._load(_weights(net, incarnation=100, version=40))
     assert not policy._load(_weights(net, incarnation=100, version=39))  # older
@@ -144,7 +143,6 @@ def test_policy_orders_weights_by_incarnation_and_refuses_what_does_not_fit(offl
     assert not policy._load(_weights(net, 300, 1, wrong_shape))
     assert not policy._load(_weights(net, 300, 1, nan))
     assert offline_bus.dropped["bad_weights"] == 2 and policy.incarnation == 200
-    env.close()
 
 
 def test_a_restarted_learner_broadcasts_weights_the_actors_take(offline_bus, tmp_path):
@@ -156,15 +154,13 @@ def test_a_restarted_learner_broadcasts_weights_the_actors_take(offline_bus, tmp
     first.save()  # the checkpoint a crash would leave: version 0
     for _ in range(30):
         first.publish_weights()
-    env = config.make_env()
-    policy = Policy(config, env, offline_bus)
+    policy = Policy(config, offline_bus)
     assert policy._load(wire.decode(first._latest)) and policy.version == 30
     restarted = LearnerService(config, offline_bus, str(tmp_path), torch.device("cpu"))
     assert restarted.incarnation > first.incarnation
     restarted.publish_weights()
     assert restarted.version == 1 < 30
     assert policy._load(wire.decode(restarted._latest)), "the actors must take the restarted learner's weights"
-    env.close()
 
 
 def test_recorder_drops_an_episode_with_an_action_out_of_range(offline_bus, tmp_path):

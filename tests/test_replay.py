@@ -143,7 +143,7 @@ def test_rate_limiter_keeps_updates_per_step_whatever_the_speeds():
 def test_hindsight_relabelling_makes_each_placement_a_goal():
     """Block 1 is placed at step 2, block 2 at step 5: steps 0..2 are relabelled with the
     structure after step 2 as goal, steps 3..5 with the structure after step 5."""
-    from common.envs import shaping
+    from envs import shaping
 
     goal = np.zeros((4, 4), np.uint8)
     goal[3, 0:2] = 255  # the real target differs from what gets built
@@ -152,11 +152,12 @@ def test_hindsight_relabelling_makes_each_placement_a_goal():
         frames[t][3, 2:4] = 255  # first block placed by step 2
     frames[6][3, 2:4] = 255
     frames[6][2, 2:4] = 255  # second block placed by step 5
-    relabel = lambda prev, nxt, g: shaping.shaped_reward("sparse", prev, nxt, g)  # noqa: E731
+    # the environment's compute_reward, sparse: 1 where the achieved structure is the goal
+    relabel = lambda achieved, desired, infos: shaping.completed(achieved, desired).astype(np.float32)  # noqa: E731
     adder = NStepAdder(2, 0.5, relabel=relabel)
-    adder.reset(frames[0], goal)
-    for t in range(6):
-        adder.add(2, 0.0, frames[t + 1], t == 5, False)
+    adder.reset(frames[0], goal, achieved_goal=frames[0])
+    for t in range(6):  # here the frames show only the structure, so they are the achieved goals too
+        adder.add(2, 0.0, frames[t + 1], t == 5, False, achieved_goal=frames[t + 1], info={})
     chunk = adder.chunk("a")
     hindsight = chunk["goal_ref"] >= 0
     assert hindsight.sum() == 6 and len(chunk["hindsight_goals"]) == 2

@@ -1,4 +1,5 @@
-"""The two-process smoke test: replay + learner in one process, an actor in another."""
+"""The two-process smoke test: replay + learner in one process, an actor in another (and a
+second actor that joins with no run flags, as one on another machine would)."""
 import os
 import subprocess
 import sys
@@ -20,6 +21,9 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
                     "--run-dir", str(tmp_path), *TINY], str(tmp_path / "server.log"))
     actor = start(["actors", "--connect", endpoint, "--run", run, "--run-dir", str(tmp_path), "--index", "0",
                    "--no-episode-logs", *TINY], str(tmp_path / "actor.log"))
+    # A second actor joins as one on another machine would: no run flags, it asks the bus.
+    joiner = start(["actors", "--connect", endpoint, "--run", run, "--run-dir", str(tmp_path / "joiner"), "--index", "1",
+                    "--no-episode-logs"], str(tmp_path / "joiner.log"))
     bus = Bus(run, connect=[endpoint])
     stats = bus.subscribe(bus.keys.stats + "/**", "stats")
     seen = {}
@@ -37,8 +41,11 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         wait_for(observed("replay/0", lambda f: f["inserts"] >= 200), 90, what="transitions in replay")
         wait_for(observed("learner/0", lambda f: f["updates"] >= 20), 90, what="learner updates")
         wait_for(observed("actor/actor-0", lambda f: f["weight_version"] >= 2), 90, what="actor loading new weights")
-        assert set(bus.alive()) >= {"replay/0", "learner/0", "actor/actor-0"}
-        assert seen["replay/0"]["dropped"] == {}
+        wait_for(observed("actor/actor-1", lambda f: f["steps"] >= 100), 90, what="the joining actor at work")
+        assert "took the run's configuration from the bus" in (tmp_path / "joiner.log").read_text()
+        assert set(bus.alive()) >= {"replay/0", "learner/0", "actor/actor-0", "actor/actor-1"}
+        assert seen["replay/0"]["dropped"] == {}  # its transitions fit the run's contract
+        assert seen["replay/0"]["actors"] == 2
         # Malformed messages on the replay's key: dropped and counted, and ingest goes on.
         good = wire.encode("control", command="stop")  # valid, but not a transitions message
         for payload in (b"\x00garbage\xff", msgpack.packb({"v": 99, "kind": "transitions"}), good, good[:-3]):
@@ -50,10 +57,11 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         status = subprocess.run([sys.executable, "-m", "launcher.status", "--run", run, "--connect", endpoint, "--seconds", "1.5"],
                                 capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert status.returncode == 0, status.stderr
-        for expected in ("alive (3)", "replay:", "learner:", "actor/actor-0:", "garbage"):
+        for expected in ("alive (4)", "replay:", "learner:", "actor/actor-0:", "garbage"):
             assert expected in status.stdout, status.stdout
     finally:
         bus.close()
-        codes = stop(actor), stop(server)
-    assert codes == (0, 0), (tail(str(tmp_path / "actor.log")), tail(str(tmp_path / "server.log")))
+        codes = stop(joiner), stop(actor), stop(server)
+    assert codes == (0, 0, 0), (tail(str(tmp_path / "joiner.log")), tail(str(tmp_path / "actor.log")),
+                                tail(str(tmp_path / "server.log")))
     assert os.listdir(tmp_path / "checkpoints")  # the learner checkpointed on stop

@@ -12,8 +12,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-import common.envs  # noqa: E402,F401
-from common.envs.builder import build  # noqa: E402
+import envs  # noqa: E402
+from envs.builder import build  # noqa: E402
+
+envs.register()  # the Gymnasium ids used below
 
 
 def main(argv=None) -> None:

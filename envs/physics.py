@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pybullet as pb
 
-from common.envs.targets import BLOCK_DEPTH, LYING, STANDING, Block, block_extent
+from envs.blocks import BLOCK_DEPTH, LYING, STANDING, Block, block_extent
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,10 +35,10 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 
-from common.envs import shaping
-from common.envs.checks import check_step
-from common.envs.physics import PhysicsParams, PhysicsWorld
-from common.envs.targets import (
+from envs import shaping
+from envs.checks import check_step
+from envs.physics import PhysicsParams, PhysicsWorld
+from envs.targets import (
     GRID_HEIGHT,
     GRID_WIDTH,
     Block,
@@ -52,7 +52,6 @@ from common.envs.targets import (
 
 ACTIONS = ("left", "right", "down")
 LEFT, RIGHT, DOWN = range(3)
-END_REASONS = ("success", "mismatch", "collision", "collapse", "truncated")
 
 
 def pixel_index(grid_width: int, grid_height: int, size: int) -> np.ndarray:
@@ -73,7 +72,7 @@ class TargetStackingEnv(gym.Env):
     target_set: name of a target set (``paper-2``, ``paper-3``, ``paper-4``, ``random-N``,
         ``random-N-heldout``); ignored when ``targets`` is given.
     targets: explicit targets instead of a named set (each is checked to be buildable).
-    reward: ``sparse``, ``overlap`` or ``distance`` (see ``common.envs.shaping``).
+    reward: ``sparse``, ``overlap`` or ``distance`` (see ``envs.shaping``).
     image_size: side of the square observation in pixels (8..512).
     max_steps: step limit; default 32 per block of the largest target.
     grid_width, grid_height: scene size in grid units (block length is 5 units).

@@ -6,7 +6,7 @@ that every target is buildable and gives the benchmarks a best case.
 """
 from __future__ import annotations
 
-from common.envs.stacking import DOWN, LEFT, RIGHT, TargetStackingEnv
+from envs.stacking import DOWN, LEFT, RIGHT, TargetStackingEnv
 
 
 def builder_action(env: TargetStackingEnv) -> int:

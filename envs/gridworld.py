@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from common.envs.checks import check_step
+from envs.checks import check_step
 
 ACTIONS = ("left", "right", "up", "down")
 _MOVES = ((0, -1), (0, 1), (-1, 0), (1, 0))  # (row, column) steps; row 0 is the top

@@ -29,40 +29,17 @@ from typing import Iterable
 
 import numpy as np
 
-LYING = "lying"
-STANDING = "standing"
-ORIENTATIONS = (LYING, STANDING)
-BLOCK_LENGTH = 5  # grid units; the block's height is 1 and its depth 2
-BLOCK_DEPTH = 2
-
-GRID_WIDTH = 16
-GRID_HEIGHT = 16
-
-
-def block_extent(orientation: str) -> tuple[int, int]:
-    """Width and height in grid units of a block seen from the front."""
-    if orientation == LYING:
-        return BLOCK_LENGTH, 1
-    if orientation == STANDING:
-        return 1, BLOCK_LENGTH
-    raise ValueError(f"unknown block orientation {orientation!r}; allowed: {ORIENTATIONS}")
-
-
-@dataclasses.dataclass(frozen=True)
-class Block:
-    """One block at a grid pose: left column ``x`` and bottom row ``z``."""
-
-    orientation: str
-    x: int
-    z: int
-
-    @property
-    def width(self) -> int:
-        return block_extent(self.orientation)[0]
-
-    @property
-    def height(self) -> int:
-        return block_extent(self.orientation)[1]
+from envs.blocks import (  # noqa: F401  (re-exported: the geometry is part of what a target is)
+    BLOCK_DEPTH,
+    BLOCK_LENGTH,
+    GRID_HEIGHT,
+    GRID_WIDTH,
+    LYING,
+    ORIENTATIONS,
+    STANDING,
+    Block,
+    block_extent,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +169,7 @@ def random_targets(
     found: list[Target] = []
     world = None
     if verify:
-        from common.envs.physics import PhysicsWorld
+        from envs.physics import PhysicsWorld  # here, not at the top: naming a set needs no simulator
 
         world = PhysicsWorld()
     try:

@@ -20,9 +20,10 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from envs import REWARD_MODES  # defined where the package is cheap to import
+
 STRUCTURE = 255
 MOVING = 128
-REWARD_MODES = ("sparse", "overlap", "distance")
 
 
 def check_reward_mode(mode: str) -> str:
