@@ -39,6 +39,7 @@ class QNetwork(nn.Module):
         )
         channels = 2 if goal_conditioned else 1
         # What prepare() feeds the body, per image: pooled for the MLP.
+        self.image_shape = (height, width)
         self.input_shape = (height // pool, width // pool) if kind == "mlp" else (height, width)
         if kind == "mlp":
             if height % pool or width % pool:
@@ -79,9 +80,12 @@ class QNetwork(nn.Module):
         return x.flatten(1) if self.kind == "mlp" else x
 
     def _pooled(self, images: torch.Tensor) -> torch.Tensor:
-        if self.kind != "mlp" or self.pool == 1 or tuple(images.shape[1:]) == self.input_shape:
+        shape = tuple(images.shape[1:])
+        if shape == self.input_shape:  # pooled already (replay's frames), or nothing to pool
             return images
-        return F.avg_pool2d(images.unsqueeze(1), self.pool).squeeze(1)
+        if shape == self.image_shape:
+            return F.avg_pool2d(images.unsqueeze(1), self.pool).squeeze(1)
+        raise ValueError(f"images of {shape}: this network takes {self.image_shape} or, pooled, {self.input_shape}")
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         return self.body(self.prepare(obs, goal))

@@ -12,7 +12,8 @@ transitions  actor -> replay. One chunk of an episode's n-step transitions, stam
              run's data contract (``common.contract``). Frames (the observations) travel once: ``frames`` are the episode's frames numbered from
              ``frame_start``; ``obs_index``/``next_index`` point at episode frame numbers.
              The goal image travels once per episode, in chunk 0. Frames and goals are
-             at the network's input resolution (pooled by the actor; 16x16 by default).
+             of the contract's ``frame_shape`` (pooled by the actor for the MLP; 16x16 by
+             default).
              actor str, contract str, episode int, chunk int, frame_start int, frames A[u1,3],
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
              rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,

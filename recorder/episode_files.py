@@ -74,14 +74,15 @@ class McapEpisodeWriter:
         self.goal = self.writer.register_channel("/goal", "protobuf", image_schema)
         self.step = self.writer.register_channel("/step", "json", step_schema)
         self.episode = self.writer.register_channel("/episode", "json", episode_schema)
-        self._image = RawImage(encoding="mono8", frame_id=source)
 
     def _image_bytes(self, image: np.ndarray, t_ns: int) -> bytes:
-        self._image.timestamp.FromNanoseconds(int(t_ns))
-        self._image.height, self._image.width = image.shape
-        self._image.step = image.shape[1]
-        self._image.data = image.tobytes()
-        return self._image.SerializeToString()
+        # A new message per image: protobuf (upb) keeps every value ever assigned to a reused
+        # message in that message's arena, so one RawImage reused for all frames grew the
+        # recorder by the size of every frame it wrote (~0.17 MB an episode, ~0.3 GB a minute).
+        raw = RawImage(encoding="mono8", frame_id=self.source, height=image.shape[0], width=image.shape[1],
+                       step=image.shape[1], data=image.tobytes())
+        raw.timestamp.FromNanoseconds(int(t_ns))
+        return raw.SerializeToString()
 
     def write(self, meta: dict, log: dict, action_names) -> None:
         times = log["step_times"]

@@ -184,24 +184,36 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     assert ids == ["r-actor-0-ep0", "r-actor-0-ep0-2"]
 
 
-def test_writing_many_episode_recordings_does_not_keep_threads_or_memory(tmp_path):
-    """Each .rrd is its own Rerun recording; one left behind per episode grew the recorder
-    by ~0.5 GB a minute (two native threads and ~0.45 MiB each)."""
+def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
+    """The recorder's whole write path (MCAP, one .rrd per episode, index) run 300 times.
+    Two leaks were found here: each episode's Rerun recording was kept (two native threads and
+    ~0.45 MiB), and one protobuf image reused for every frame kept each frame in its arena
+    (~0.17 MiB an episode). Together the recorder grew by ~0.3-0.5 GB a minute."""
     import psutil
 
-    from recorder.episode_files import write_rrd
+    from common import wire
+    from common.bus import Bus
+    from recorder.service import Recorder
 
-    frames = np.zeros((36, 64, 64), np.uint8)
-    args = (np.zeros((64, 64), np.uint8), np.zeros(35, np.uint8), np.zeros(35, np.float32), np.zeros((35, 3), np.float32))
+    fields = {"return": 0.0, "length": 35, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
+              "weight_version": 0, "source_start": 1}
+    log = dict(role="actor", actor="actor-0", fields=fields, frames=np.zeros((36, 64, 64), np.uint8),
+               goal=np.zeros((64, 64), np.uint8), actions=np.zeros(35, np.uint8), rewards=np.zeros(35, np.float32),
+               q=np.zeros((35, 3), np.float32), step_times=np.arange(36, dtype=np.int64))
+    bus = Bus("memory-test")  # no endpoints: only the recorder's write path is used
+    recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
     me = psutil.Process()
-
-    def write(i):
-        write_rrd(str(tmp_path / f"ep{i % 3}.rrd"), f"leak-ep{i}", {"episode": i}, frames, *args, ("l", "r", "d"))
-
-    for i in range(20):  # warm up: the first calls start Rerun's shared threads
-        write(i)
-    threads, rss = me.num_threads(), me.memory_info().rss
-    for i in range(20, 220):
-        write(i)
-    assert me.num_threads() <= threads + 1, (threads, me.num_threads())
-    assert me.memory_info().rss - rss < 40 * 2**20  # was ~90 MiB for 200 episodes
+    try:
+        for i in range(30):  # warm up: the first calls start Rerun's shared threads
+            recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
+        threads, rss = me.num_threads(), me.memory_info().rss
+        for i in range(30, 330):
+            recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
+        assert me.num_threads() <= threads + 1, (threads, me.num_threads())
+        grown = me.memory_info().rss - rss
+        assert grown < 25 * 2**20, f"{grown / 2**20:.0f} MiB for 300 episodes"  # was ~190 MiB
+        assert recorder.episodes == 330
+    finally:
+        for writer in recorder.writers.values():
+            writer.close()
+        bus.close()
