@@ -34,8 +34,8 @@ def main(argv=None) -> None:
     if args.index < 0:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)
-    ident = args.id or f"actor-{args.index}"
-    serve(args, run, "actor", ident, lambda bus, c: ActorService(c, bus, args.index, ident, not args.no_episode_logs), config)
+    source = args.id or f"actor-{args.index}"
+    serve(args, run, "actor", source, lambda bus, c: ActorService(c, bus, args.index, source, not args.no_episode_logs), config)
 
 
 if __name__ == "__main__":

@@ -113,7 +113,7 @@ class NStepAdder:
         """Complete transitions not yet in a chunk."""
         return len(self.ready)
 
-    def chunk(self, actor: str) -> dict:
+    def chunk(self, source: str) -> dict:
         """Wire fields of a ``transitions`` message with everything not yet sent."""
         ready, self.ready = self.ready, []
         hindsight, self.hindsight_goals = self.hindsight_goals, []
@@ -121,7 +121,7 @@ class NStepAdder:
         wire_images = lambda images: pool_frames(np.stack(images), self.pool)  # noqa: E731
         empty = np.zeros((0,) + self.wire_goal.shape, np.uint8)
         fields = {
-            "actor": actor,
+            "source": source,
             "episode": self.episode,
             "chunk": self.chunks_sent,
             "frame_start": self.frames_sent,

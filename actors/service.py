@@ -54,10 +54,10 @@ class ChunkPublisher:
 
 
 class ActorService:
-    def __init__(self, config: TrainConfig, bus: Bus, index: int, ident: str | None = None,
+    def __init__(self, config: TrainConfig, bus: Bus, index: int, source: str | None = None,
                  log_episodes: bool = True, role: str = "actor"):
         self.config, self.bus, self.index = config, bus, index
-        self.ident = ident or f"actor-{index}"
+        self.source = source or f"actor-{index}"
         self.role = role
         self.env = config.make_env()
         self.policy = Policy(config, bus)
@@ -66,7 +66,7 @@ class ActorService:
                                 pool=frame_pool(config))
         contract = DataContract.from_config(config).tag
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(bus.keys.transitions, "transitions", contract=contract,
-                                                                   **chunk(self.ident)), config.send_every)
+                                                                   **chunk(self.source)), config.send_every)
         self.episode_log = EpisodeBuffer() if log_episodes else None
         self.loop = EnvironmentLoop(self.env, self.policy, np.random.default_rng(config.actor_seed(index)),
                                     [chunks, self.episode_log], source_start=time.time_ns())
@@ -74,7 +74,7 @@ class ActorService:
         self.flow: dict | None = None
         self.steps_since_flow = 0
         self.throttled_s = 0.0
-        self.heartbeat = Heartbeat(bus, role, self.ident)
+        self.heartbeat = Heartbeat(bus, role, self.source)
 
     # -- flow control ---------------------------------------------------------------------------
     def _take_flow(self) -> None:
@@ -131,7 +131,7 @@ class ActorService:
             self.steps_since_flow += 1
             if result is not None:
                 result.extra["global_step"] = self.global_step
-                publish_episode(self.bus, self.role, self.ident, result, self.episode_log, self.config.episode_log_cache)
+                publish_episode(self.bus, self.role, self.source, result, self.episode_log, self.config.episode_log_cache)
                 self.loop.reset()
             self._take_flow()
             self.heartbeat.beat(self.stats)

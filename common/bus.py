@@ -48,11 +48,11 @@ class Keys:
         self.alive = f"{p}/alive"
         self.config = f"{p}/config"
 
-    def stats_of(self, role: str, ident: str) -> str:
-        return f"{self.stats}/{role}/{ident}"
+    def stats_of(self, role: str, source: str) -> str:
+        return f"{self.stats}/{role}/{source}"
 
-    def alive_of(self, role: str, ident: str) -> str:
-        return f"{self.alive}/{role}/{ident}"
+    def alive_of(self, role: str, source: str) -> str:
+        return f"{self.alive}/{role}/{source}"
 
 
 def endpoints(text: str | None) -> list[str]:
@@ -193,8 +193,8 @@ class Bus:
                 self.dropped[error.reason] += 1
         return None
 
-    def declare_alive(self, role: str, ident: str):
-        token = self.session.liveliness().declare_token(self.keys.alive_of(role, ident))
+    def declare_alive(self, role: str, source: str):
+        token = self.session.liveliness().declare_token(self.keys.alive_of(role, source))
         self._declared.append(token)
         return token
 

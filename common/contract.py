@@ -98,7 +98,7 @@ class DataContract:
         """A decoded ``transitions`` message, before it may touch the buffer."""
         if chunk["contract"] != self.tag:
             raise WireError("wrong_contract", f"{chunk['contract'][:80]!r}, this run's is {self.tag!r}")
-        self._name(chunk["actor"])
+        self._name(chunk["source"])
         n = len(chunk["actions"])
         if n > MAX_CHUNK_TRANSITIONS or chunk["episode"] < 0 or chunk["chunk"] < 0 or chunk["frame_start"] < 0:
             raise WireError("bad_field", "negative counters or an oversized chunk")
@@ -127,7 +127,7 @@ class DataContract:
 
     def check_episode_log(self, log: dict) -> None:
         """A decoded ``episode_log`` message, before the recorder writes it."""
-        self._name(log["actor"])
+        self._name(log["source"])
         n = len(log["actions"])
         lengths = {"frames": n + 1, "rewards": n, "q": n, "step_times": n + 1}
         for name, expected in lengths.items():

@@ -100,8 +100,8 @@ class EnvironmentLoop:
 def publish_episode(bus, role: str, source: str, result: EpisodeResult, episode_log=None, cache: int = 64) -> None:
     """An ended episode on the bus: its result on ``episodes``; with an episode log, the whole
     episode on ``episode_logs`` for the recorder (cached: a restarted recorder can ask)."""
-    ident = dict(role=role, actor=source, episode=result.number, fields=result.fields())
-    bus.send(f"{bus.keys.episodes}/{role}/{source}", "episode", **ident)
+    header = dict(role=role, source=source, episode=result.number, fields=result.fields())
+    bus.send(f"{bus.keys.episodes}/{role}/{source}", "episode", **header)
     if episode_log is not None:
-        bus.send_cached(f"{bus.keys.episode_logs}/{role}/{source}", "episode_log", cache, **ident,
+        bus.send_cached(f"{bus.keys.episode_logs}/{role}/{source}", "episode_log", cache, **header,
                         **episode_log.message_fields())

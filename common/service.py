@@ -74,7 +74,7 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def serve(args, run: str, role: str, ident: str, build, config: TrainConfig | None = None) -> None:
+def serve(args, run: str, role: str, source: str, build, config: TrainConfig | None = None) -> None:
     """Open the bus, build the service (``build(bus, config)``), declare it alive once it is
     ready, run it until stopped, and always close the bus. ``config`` None: take the run's
     configuration from the bus (``config_from_bus``)."""
@@ -86,7 +86,7 @@ def serve(args, run: str, role: str, ident: str, build, config: TrainConfig | No
         if config is None and (config := config_from_bus(bus, stop)) is None:
             return
         service = build(bus, config)
-        bus.declare_alive(role, ident)  # alive = ready: the launcher starts actors after the others
+        bus.declare_alive(role, source)  # alive = ready: the launcher starts actors after the others
         if args.hang_timeout > 0:
             start_watchdog(args.hang_timeout, stop)
         service.run(stop, watch_control(bus, stop))
@@ -161,9 +161,9 @@ class Heartbeat:
     waiting loops included. ``fields`` is called only when a message is due.
     """
 
-    def __init__(self, bus: Bus, role: str, ident: str, every: float = 1.0):
-        self.bus, self.role, self.ident, self.every = bus, role, ident, every
-        self.key = bus.keys.stats_of(role, ident)
+    def __init__(self, bus: Bus, role: str, source: str, every: float = 1.0):
+        self.bus, self.role, self.source, self.every = bus, role, source, every
+        self.key = bus.keys.stats_of(role, source)
         self._last = float("-inf")
 
     last_beat = 0.0  # the process's newest call to beat(), for the watchdog
@@ -174,5 +174,5 @@ class Heartbeat:
         if now - self._last < self.every:
             return False
         self._last = now
-        self.bus.send(self.key, "stats", role=self.role, id=self.ident, fields=dict(fields(), dropped=dict(self.bus.dropped)))
+        self.bus.send(self.key, "stats", role=self.role, source=self.source, fields=dict(fields(), dropped=dict(self.bus.dropped)))
         return True

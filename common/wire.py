@@ -14,7 +14,7 @@ transitions  actor -> replay. One chunk of an episode's n-step transitions, stam
              The goal image travels once per episode, in chunk 0. Frames and goals are
              of the contract's ``frame_shape`` (pooled by the actor for the MLP; 16x16 by
              default).
-             actor str, contract str, episode int, chunk int, frame_start int, frames A[u1,3],
+             source str, contract str, episode int, chunk int, frame_start int, frames A[u1,3],
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
              rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,
              hindsight_goals A[u1,3] (relabelled goals, often none), goal_ref A[i4,1] (per
@@ -33,13 +33,14 @@ weights      learner -> actors, evaluator. incarnation int (the learner process'
              incarnation), updates int, arch str, checksum str
              (sha256 of the tensors' bytes in name order), sent_at float (publisher's clock,
              for latency measurements), tensors map name -> A[f4,any]
-episode      actors, evaluator -> anyone. An episode's result: role str, actor str, episode
+episode      actors, evaluator -> anyone. An episode's result: role str, source str, episode
              int, fields EPISODE_FIELDS (return, length, success, OR, reason, target,
              epsilon, weight_version; more keys may follow)
 episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
              fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], actions A[u1,1],
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
-stats        any service -> status/launcher. role str, id str, fields map
+stats        any service -> status/launcher. role str, source str, fields map (free-form:
+             receivers check the values they use)
 evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, OR, episodes,
              weight_version, best_epoch, best_SR, best_OR; more keys may follow)
 control      launcher -> every service. command str ("stop")
@@ -94,7 +95,7 @@ EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, OR=(float, None),
 A = Array
 SCHEMAS: dict[str, dict[str, Any]] = {
     "transitions": {
-        "actor": str, "contract": str, "episode": int, "chunk": int, "frame_start": int,
+        "source": str, "contract": str, "episode": int, "chunk": int, "frame_start": int,
         "frames": A("u1", 3), "goal": A("u1", 2, optional=True),
         "obs_index": A("i4", 1), "next_index": A("i4", 1), "actions": A("u1", 1),
         "rewards": A("f4", 1), "discounts": A("f4", 1), "last": bool,
@@ -108,12 +109,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "refused": {"reason": str, "size": int},
     "flow": {"inserts": int, "env_steps": int, "credit": int, "actors": int},
     "weights": {"incarnation": int, "version": int, "updates": int, "arch": str, "checksum": str, "sent_at": float, "tensors": dict},
-    "episode": {"role": str, "actor": str, "episode": int, "fields": EPISODE_FIELDS},
+    "episode": {"role": str, "source": str, "episode": int, "fields": EPISODE_FIELDS},
     "episode_log": {
-        "role": str, "actor": str, "episode": int, "fields": EPISODE_FIELDS, "frames": A("u1", 3), "goal": A("u1", 2),
+        "role": str, "source": str, "episode": int, "fields": EPISODE_FIELDS, "frames": A("u1", 3), "goal": A("u1", 2),
         "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
     },
-    "stats": {"role": str, "id": str, "fields": dict},
+    "stats": {"role": str, "source": str, "fields": dict},
     "evaluation": {"fields": EVALUATION_FIELDS},
     "control": {"command": str},
     "config": {"json": str},

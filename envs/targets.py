@@ -30,7 +30,6 @@ from typing import Iterable
 import numpy as np
 
 from envs.blocks import (  # noqa: F401  (re-exported: the geometry is part of what a target is)
-    BLOCK_DEPTH,
     BLOCK_LENGTH,
     GRID_HEIGHT,
     GRID_WIDTH,

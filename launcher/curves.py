@@ -46,7 +46,7 @@ class TrainingCurves:
         if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             self.rec.log(path, rr.Scalars(float(value)))
 
-    def stats(self, role: str, ident: str, fields: dict, env_steps: int) -> None:
+    def stats(self, role: str, source: str, fields: dict, env_steps: int) -> None:
         self._at(env_steps)
         if role == "learner":
             self._scalar("learner/loss", fields.get("loss"))
@@ -57,7 +57,7 @@ class TrainingCurves:
             self._scalar("rates/inserts_per_s", fields.get("insert_rate"))
             self._scalar("rates/samples_per_s", fields.get("sample_rate"))
         elif role == "actor":
-            self._scalar(f"actors/epsilon/{ident}", fields.get("epsilon"))
+            self._scalar(f"actors/epsilon/{source}", fields.get("epsilon"))
 
     def evaluation(self, fields: dict) -> None:
         self._at(fields["env_steps"])

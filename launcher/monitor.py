@@ -49,7 +49,7 @@ class Monitor:
             self.bus.drop(reason, f"{type(error).__name__}: {error}")
 
     def _stats(self, m: dict) -> None:
-        key = f"{m['role']}/{m['id']}"
+        key = f"{m['role']}/{m['source']}"
         if key not in self.stats and len(self.stats) >= MAX_SOURCES:
             raise ValueError(f"more than {MAX_SOURCES} stats sources")
         fields = m["fields"]
@@ -59,7 +59,7 @@ class Monitor:
         self.stats[key] = fields
         self.seen_at[key] = time.monotonic()
         if self.curves is not None:
-            self.curves.stats(m["role"], m["id"], fields, self.env_steps)
+            self.curves.stats(m["role"], m["source"], fields, self.env_steps)
 
     def _evaluation(self, fields: dict) -> None:
         self.evaluations.append(fields)

@@ -22,7 +22,7 @@ def collect(bus: Bus, seconds: float) -> dict[str, dict]:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         for _, m in inbox.poll():
-            seen[f"{m['role']}/{m['id']}"] = m["fields"]
+            seen[f"{m['role']}/{m['source']}"] = m["fields"]
         time.sleep(0.05)
     return seen
 

@@ -2,8 +2,9 @@
 
 Layout under ``<run-dir>/episodes/``:
 
-* ``<source>/episodes-<start>.mcap``: every episode of one actor (or of the evaluator), zstd
-  chunks, flushed at each episode end. Topics: ``/scene`` (``foxglove.RawImage``, mono8, one
+* ``<source>/episodes-<start>.mcap``: the episodes of one actor (or of the evaluator), zstd
+  chunks, flushed at each episode end; a new file every 10,000 episodes (a writer keeps an
+  index entry per episode in memory until its file is finished). Topics: ``/scene`` (``foxglove.RawImage``, mono8, one
   per step, step 0 being the first observation), ``/goal`` (``foxglove.RawImage``, once per
   episode), ``/step`` (JSON: episode, step, action, action name, reward, Q-values), and
   ``/episode`` (JSON: run, source, task, target, weight version, epsilon, how it ended, OR,
@@ -61,6 +62,7 @@ class McapEpisodeWriter:
     def __init__(self, path: str, source: str):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.path, self.source = path, source
+        self.episodes = 0
         self._file = open(path, "wb")
         self.writer = Writer(self._file, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="target-stacking")
@@ -100,6 +102,7 @@ class McapEpisodeWriter:
                                 data=json.dumps(meta).encode())
         self.writer.flush()  # a finished episode survives a SIGKILL from here on
         self._file.flush()
+        self.episodes += 1
 
     def close(self) -> None:
         if self._file is not None:

@@ -39,6 +39,7 @@ from recorder.episode_files import (McapEpisodeWriter, append_index, new_mcap_pa
 
 log = logging.getLogger(__name__)
 MAX_OPEN_FILES = 64
+EPISODES_PER_FILE = 10_000  # then a new MCAP file: a writer's in-memory index grows with its file
 MAX_REMEMBERED = 100_000  # episode ids kept for telling repeats from new episodes
 
 
@@ -65,8 +66,11 @@ class Recorder:
 
     def _writer(self, source: str) -> McapEpisodeWriter:
         writer = self.writers.pop(source, None)
+        if writer is not None and writer.episodes >= EPISODES_PER_FILE:
+            writer.close()
+            writer = None
         if writer is None:
-            writer = McapEpisodeWriter(new_mcap_path(os.path.join(self.root, source)), source)
+            writer = McapEpisodeWriter(unused_path(new_mcap_path(os.path.join(self.root, source))), source)
             while len(self.writers) >= MAX_OPEN_FILES:
                 self.writers.popitem(last=False)[1].close()
         self.writers[source] = writer  # last = most recently written
@@ -76,9 +80,9 @@ class Recorder:
         try:
             self.contract.check_episode_log(message)
         except wire.WireError as error:
-            self.bus.drop(error.reason, f"an episode log from {message['actor'][:40]!r}: {error}")
+            self.bus.drop(error.reason, f"an episode log from {message['source'][:40]!r}: {error}")
             return
-        source, n = message["actor"], len(message["actions"])
+        source, n = message["source"], len(message["actions"])
         f = message["fields"]
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
         key = (source, start, message["episode"])
@@ -119,7 +123,7 @@ class Recorder:
         except Exception as error:  # a logging service must not end the run over one episode
             self.bus.dropped["write_failed"] += 1
             if self.bus.dropped["write_failed"] == 1:
-                log.exception("could not write an episode of %r: %s", message.get("actor"), error)
+                log.exception("could not write an episode of %r: %s", message.get("source"), error)
 
     def run(self, stop, check_control=lambda: False) -> None:
         try:

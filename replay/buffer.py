@@ -94,7 +94,7 @@ class ReplayBuffer:
 
     def insert_chunk(self, chunk: dict) -> int:
         """Insert one decoded ``transitions`` message; return how many transitions went in."""
-        actor, episode = chunk["actor"], chunk["episode"]
+        actor, episode = chunk["source"], chunk["episode"]
         n = len(chunk["actions"])
         for name in ("obs_index", "next_index", "rewards", "discounts", "goal_ref"):
             if len(chunk[name]) != n:

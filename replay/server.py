@@ -37,8 +37,8 @@ MAX_TRACKED_ACTORS = 1024
 
 
 class ReplayServer:
-    def __init__(self, config: TrainConfig, bus: Bus, ident: str = "0", run_dir: str | None = None):
-        self.config, self.bus, self.ident = config, bus, ident
+    def __init__(self, config: TrainConfig, bus: Bus, source: str = "0", run_dir: str | None = None):
+        self.config, self.bus, self.source = config, bus, source
         self.contract = DataContract.from_config(config)
         self.buffer = ReplayBuffer(config.replay_capacity)
         self.limiter = SampleToInsertRatio(config.samples_per_insert, config.min_replay, config.rate_error_buffer)
@@ -57,7 +57,7 @@ class ReplayServer:
         self._last_flow = None
         self._last_flow_time = 0.0
         self._rates = _Rates()
-        self.heartbeat = Heartbeat(bus, "replay", ident, every=0.5)
+        self.heartbeat = Heartbeat(bus, "replay", source, every=0.5)
 
     # -- snapshots ------------------------------------------------------------------------------
     def _restore(self) -> None:
@@ -91,18 +91,18 @@ class ReplayServer:
             self.contract.check_transitions(message)
             n = self.buffer.insert_chunk(message)
         except wire.WireError as error:
-            self.bus.drop(error.reason, f"a chunk from {message['actor'][:40]!r}: {error}")
+            self.bus.drop(error.reason, f"a chunk from {message['source'][:40]!r}: {error}")
             return
         except OrphanChunk as error:  # expected after a restart of either side: count, do not warn
             self.dropped["orphan_chunk"] += 1
             log.debug("%s", error)
             return
         except ValueError as error:
-            self.bus.drop("bad_chunk", f"a chunk from {message['actor'][:40]!r}: {error}")
+            self.bus.drop("bad_chunk", f"a chunk from {message['source'][:40]!r}: {error}")
             return
         self.limiter.record_insert(n)
-        self.actor_seen.pop(message["actor"], None)
-        self.actor_seen[message["actor"]] = time.monotonic()
+        self.actor_seen.pop(message["source"], None)
+        self.actor_seen[message["source"]] = time.monotonic()
         while len(self.actor_seen) > MAX_TRACKED_ACTORS:
             self.actor_seen.popitem(last=False)
 

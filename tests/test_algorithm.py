@@ -16,7 +16,6 @@ from common.config import TrainConfig
 from common.networks import QNetwork, export_weights, pool_frames
 from learner.gdqn import GDQNLearner
 from replay.buffer import ReplayBuffer
-from tests.test_replay import episode_chunks
 
 
 @pytest.fixture

@@ -169,10 +169,10 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
         log.begin({"observation": np.full((64, 64), value, np.uint8), "desired_goal": np.zeros((64, 64), np.uint8)})
         log.step(Step(2, 0.0, {"observation": np.full((64, 64), value + 1, np.uint8)}, True, False, {}, np.zeros(3, np.float32)))
         # a restarted actor: same id and episode number, another process (source_start)
-        recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0, "source_start": value},
+        recorder.write(dict(role="actor", source="actor-0", episode=0, fields={"return": 0.0, "source_start": value},
                             **log.message_fields()))
     # the same episode again (history a restarted recorder asks for) is not written twice
-    recorder.write(dict(role="actor", actor="actor-0", episode=0, fields={"return": 0.0, "source_start": 20},
+    recorder.write(dict(role="actor", source="actor-0", episode=0, fields={"return": 0.0, "source_start": 20},
                         **log.message_fields()))
     assert recorder.repeats == 1
     for writer in recorder.writers.values():
@@ -197,7 +197,7 @@ def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
 
     fields = {"return": 0.0, "length": 35, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
               "weight_version": 0, "source_start": 1}
-    log = dict(role="actor", actor="actor-0", fields=fields, frames=np.zeros((36, 64, 64), np.uint8),
+    log = dict(role="actor", source="actor-0", fields=fields, frames=np.zeros((36, 64, 64), np.uint8),
                goal=np.zeros((64, 64), np.uint8), actions=np.zeros(35, np.uint8), rewards=np.zeros(35, np.float32),
                q=np.zeros((35, 3), np.float32), step_times=np.arange(36, dtype=np.int64))
     bus = Bus("memory-test")  # no endpoints: only the recorder's write path is used
@@ -217,3 +217,30 @@ def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
         for writer in recorder.writers.values():
             writer.close()
         bus.close()
+
+
+def test_the_recorder_starts_a_new_mcap_file_every_so_many_episodes(tmp_path, monkeypatch):
+    from common import wire
+    from common.bus import Bus
+    from recorder import service
+
+    monkeypatch.setattr(service, "EPISODES_PER_FILE", 2)
+    fields = {"return": 0.0, "length": 1, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
+              "weight_version": 0, "source_start": 1}
+    log = dict(role="actor", source="actor-0", fields=fields, frames=np.zeros((2, 64, 64), np.uint8),
+               goal=np.zeros((64, 64), np.uint8), actions=np.zeros(1, np.uint8), rewards=np.zeros(1, np.float32),
+               q=np.zeros((1, 3), np.float32), step_times=np.arange(2, dtype=np.int64))
+    bus = Bus("rotation-test")
+    recorder = service.Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
+    try:
+        for i in range(5):
+            recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
+    finally:
+        for writer in recorder.writers.values():
+            writer.close()
+        bus.close()
+    entries = read_index(str(tmp_path / "episodes" / "index.jsonl"))
+    files = [e["mcap"] for e in entries]
+    assert len(set(files)) == 3 and files[0] == files[1] != files[2] == files[3] != files[4]
+    episodes = [m["meta"]["episode"] for f in dict.fromkeys(files) for m in read_episodes(str(tmp_path / "episodes" / f))]
+    assert episodes == [0, 1, 2, 3, 4]

@@ -62,7 +62,7 @@ def test_replay_rejects_what_would_poison_training_and_keeps_ingesting(offline_b
         "bad_discount": dict(first, discounts=np.full_like(first["discounts"], 7.0)),
         "wrong_contract": dict(first, contract="frames5x5-a4-gamma0.5-n1"),
         "wrong_shape": dict(first, frames=np.zeros((len(first["frames"]), 6, 6), np.uint8), goal=np.zeros((6, 6), np.uint8)),
-        "bad_name": dict(first, actor="../../etc"),
+        "bad_name": dict(first, source="../../etc"),
     }
     for reason, chunk in poisoned.items():
         server.insert(chunk)
@@ -170,7 +170,7 @@ def test_recorder_drops_an_episode_with_an_action_out_of_range(offline_bus, tmp_
     recorder = Recorder(config, offline_bus, "r", str(tmp_path))
     fields = {"return": 0.0, "length": 2, "success": False, "OR": None, "reason": "x", "target": "t", "epsilon": 0.1,
               "weight_version": 0}
-    log = dict(role="actor", actor="actor-0", episode=0, fields=fields, frames=np.zeros((3, 5, 5), np.uint8),
+    log = dict(role="actor", source="actor-0", episode=0, fields=fields, frames=np.zeros((3, 5, 5), np.uint8),
                goal=np.zeros((5, 5), np.uint8), actions=np.array([1, 7], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 4), np.float32), step_times=np.arange(3, dtype=np.int64))
     recorder.write_or_drop(wire.decode(wire.encode("episode_log", **log)))

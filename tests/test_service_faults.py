@@ -77,14 +77,14 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     k = run_bus.keys
     good_tensors = {"body.0.weight": np.zeros((64, 512), np.float32)}
     frames = np.zeros((3, 16, 16), np.uint8)
-    chunk = dict(actor="actor-0", contract="frames16x16-a3-gamma0.95-n3", episode=0, chunk=0, frame_start=0, frames=frames,
+    chunk = dict(source="actor-0", contract="frames16x16-a3-gamma0.95-n3", episode=0, chunk=0, frame_start=0, frames=frames,
                  goal=frames[0], obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
                  actions=np.array([1, 2], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
                  discounts=np.array([0.9, 0.0], np.float32), last=True, hindsight_goals=np.zeros((0, 16, 16), np.uint8),
                  goal_ref=np.array([-1, -1], np.int32))
     episode_fields = {"return": 1.0, "length": 2, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
                       "weight_version": 1}
-    log = dict(role="actor", actor="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
+    log = dict(role="actor", source="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
                goal=np.zeros((64, 64), np.uint8), actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 3), np.float32), step_times=np.arange(3, dtype=np.int64))
     evaluation = dict(epoch=1, env_steps=10, SR=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
@@ -94,21 +94,21 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         (k.transitions, wire.encode("transitions", **dict(chunk, discounts=np.array([5.0, -1.0], np.float32)))),
         (k.transitions, wire.encode("transitions", **dict(chunk, contract="frames16x16-a3-gamma0.5-n1"))),
         (k.transitions, wire.encode("transitions", **dict(chunk, frames=np.zeros((3, 32, 32), np.uint8), goal=np.zeros((32, 32), np.uint8)))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, actor="x" * 5000))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, actor=f"ghost-{rng.integers(1e9)}", last=False))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, source="x" * 5000))),
+        (k.transitions, wire.encode("transitions", **dict(chunk, source=f"ghost-{rng.integers(1e9)}", last=False))),
         (k.weights, wire.encode("weights", incarnation=1, version=10**9, updates=0, arch="mlp-evil", checksum="0", sent_at=0.0,
                                 tensors=good_tensors)),
         (k.flow, wire.encode("flow", inserts=-5, env_steps=-1, credit=-10, actors=0)),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, actions=np.array([7, 250], np.uint8)))),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, frames=np.zeros((3, 8, 8), np.uint8)))),
-        (k.episode_logs + "/actor/evil", wire.encode("episode_log", **dict(log, actor="../../../tmp/evil"))),
-        (k.episodes + "/actor/actor-0", msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "episode", "role": "actor", "actor": "a",
+        (k.episode_logs + "/actor/evil", wire.encode("episode_log", **dict(log, source="../../../tmp/evil"))),
+        (k.episodes + "/actor/actor-0", msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "episode", "role": "actor", "source": "a",
                                                         "episode": 1, "fields": {"success": "yes"}})),
         (k.evaluation, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "evaluation", "fields": {"epoch": 1}})),
         (k.evaluation, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "evaluation", "fields": dict(evaluation, SR="high")})),
-        (k.stats_of("replay", "0"), wire.encode("stats", role="replay", id="0", fields={"env_steps": "many", "size": [1]})),
-        (k.stats_of("evil", "x"), wire.encode("stats", role="actor", id="evil", fields={"epsilon": {"a": 1}})),
-        (k.control, wire.encode("stats", role="x", id="y", fields={})),
+        (k.stats_of("replay", "0"), wire.encode("stats", role="replay", source="0", fields={"env_steps": "many", "size": [1]})),
+        (k.stats_of("evil", "x"), wire.encode("stats", role="actor", source="evil", fields={"epsilon": {"a": 1}})),
+        (k.control, wire.encode("stats", role="x", source="y", fields={})),
         (k.control, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "control", "command": "explode"})),
     ]
     out = []
@@ -122,7 +122,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         out.append((key, bytes(flipped)))  # bit-flipped
     for key in keys:
         out.append((key, rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()))  # random bytes
-        out.append((key, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions", "actor": 1})))  # wrong shape
+        out.append((key, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions", "source": 1})))  # wrong shape
     return out
 
 

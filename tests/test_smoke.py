@@ -31,7 +31,7 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
     def observed(key, check):
         def probe():
             for _, m in stats.poll():
-                seen[f"{m['role']}/{m['id']}"] = m["fields"]
+                seen[f"{m['role']}/{m['source']}"] = m["fields"]
             assert server.poll() is None, tail(str(tmp_path / "server.log"))
             assert actor.poll() is None, tail(str(tmp_path / "actor.log"))
             return key in seen and check(seen[key])

@@ -11,7 +11,7 @@ EVALUATION = dict(epoch=1, env_steps=10, SR=0.5, OR=None, episodes=3, weight_ver
 
 def _chunk(**overrides):
     fields = dict(
-        actor="a", contract="frames8x8-a3-gamma0.99-n1", episode=0, chunk=0, frame_start=0, frames=np.zeros((3, 8, 8), np.uint8),
+        source="a", contract="frames8x8-a3-gamma0.99-n1", episode=0, chunk=0, frame_start=0, frames=np.zeros((3, 8, 8), np.uint8),
         goal=np.ones((8, 8), np.uint8), obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
         actions=np.array([2, 0], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
         discounts=np.array([0.99, 0.0], np.float32), last=True,
@@ -53,7 +53,7 @@ def test_weights_round_trip_and_checksum():
         (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, SR="high")}), "bad_field"),
         (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, SR=float("nan"))}), "bad_field"),
         (msgpack.packb({"v": V, "kind": "evaluation", "fields": dict(EVALUATION, epoch=True)}), "bad_field"),
-        (msgpack.packb({"v": V, "kind": "episode", "role": "actor", "actor": "a", "episode": 0, "fields": [1]}), "bad_field"),
+        (msgpack.packb({"v": V, "kind": "episode", "role": "actor", "source": "a", "episode": 0, "fields": [1]}), "bad_field"),
         (b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), "oversized"),
     ],
 )
@@ -93,4 +93,4 @@ def test_typed_records_accept_what_the_services_send():
     assert message["fields"]["SR"] == 0.5 and message["fields"]["extra"] == {"a": 1}
     episode = {"return": 1, "length": 3, "success": True, "OR": 0.5, "reason": "complete", "target": "t",
                "epsilon": 0.1, "weight_version": 0}
-    assert wire.decode(wire.encode("episode", role="actor", actor="a", episode=0, fields=episode))["fields"]["return"] == 1
+    assert wire.decode(wire.encode("episode", role="actor", source="a", episode=0, fields=episode))["fields"]["return"] == 1
