@@ -39,8 +39,8 @@ episode      actors, evaluator -> anyone. An episode's result: role str, source 
 episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
              fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], actions A[u1,1],
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
-stats        any service -> status/launcher. role str, source str, fields map (free-form:
-             receivers check the values they use)
+stats        any service -> status/launcher. role str, source str, fields STATS_FIELDS[role]
+             (a typed record for each of the project's roles; more keys may follow)
 evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, OR, episodes,
              weight_version, best_epoch, best_SR, best_OR; more keys may follow)
 control      launcher -> every service. command str ("stop")
@@ -79,8 +79,8 @@ class Array:
 class Record:
     """Schema of a map field: required keys and their types; other keys may follow.
 
-    Types: ``int``, ``float`` (an int is accepted), ``str``, ``bool``, ``dict``, and
-    ``(float, None)`` for a number that may be null.
+    Types: ``int``, ``float`` (an int is accepted), ``str``, ``bool``, ``dict``, ``list``, and
+    ``(T, None)`` for a value of type T that may be null.
     """
 
     def __init__(self, **types):
@@ -91,6 +91,20 @@ EPISODE_FIELDS = Record(**{"return": float, "length": int, "success": bool, "OR"
                            "target": str, "epsilon": float, "weight_version": int})
 EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, OR=(float, None), episodes=int, weight_version=int,
                            best_epoch=int, best_SR=float, best_OR=(float, None))
+# A service's stats, by role (what each service's ``stats()`` returns; ``dropped`` is added by
+# its heartbeat). Stats of other roles are free-form maps.
+_DROPPED = {"dropped": dict}
+STATS_FIELDS = {
+    "replay": Record(size=int, capacity=int, inserts=int, env_steps=int, samples=int, insert_rate=float,
+                     sample_rate=float, credit=int, actors=int, memory_mb=float, refused=dict, snapshot=dict, **_DROPPED),
+    "learner": Record(updates=int, version=int, incarnation=int, loss=(float, None), q_mean=(float, None),
+                      updates_per_s=float, device=str, wait_s=float, **_DROPPED),
+    "actor": Record(steps=int, episodes=int, weight_version=int, weight_load_latency_ms=(float, None), epsilon=float,
+                    throttled_s=float, **_DROPPED),
+    "evaluator": Record(epochs=int, best=(dict, None), last=(dict, None), weight_version=int, **_DROPPED),
+    "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, **_DROPPED),
+    "launcher": Record(restarts=int, recent_restarts=list, children=int, **_DROPPED),
+}
 
 A = Array
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -114,7 +128,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "role": str, "source": str, "episode": int, "fields": EPISODE_FIELDS, "frames": A("u1", 3), "goal": A("u1", 2),
         "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
     },
-    "stats": {"role": str, "source": str, "fields": dict},
+    "stats": {"role": str, "source": str, "fields": dict},  # fields: checked by role below
     "evaluation": {"fields": EVALUATION_FIELDS},
     "control": {"command": str},
     "config": {"json": str},
@@ -190,16 +204,16 @@ def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[
                 continue
             message[name] = _unpack_array(value, name, schema)
         elif isinstance(schema, Record):
-            if not isinstance(value, dict):
-                raise WireError("bad_field", f"{name} is not a map")
-            for key, expected in schema.types.items():
-                if key not in value:
-                    raise WireError("missing_field", f"{name}.{key}")
-                _check_scalar(value[key], expected, f"{name}.{key}")
+            _check_record(value, schema, name)
         else:
             _check_scalar(value, schema, name)
     if kind == "weights":
         message["tensors"] = {k: _unpack_array(v, f"tensors.{k}", Array("f4", None)) for k, v in message["tensors"].items()}
+    if kind == "stats":
+        if not isinstance(message["fields"], dict):
+            raise WireError("bad_field", "fields is not a map")
+        if message["role"] in STATS_FIELDS:
+            _check_record(message["fields"], STATS_FIELDS[message["role"]], f"{message['role']} stats")
     check = _VALUE_CHECKS.get(kind)
     if check is not None and not check(message):
         raise WireError("bad_value", f"a {kind} message whose values make no sense")
@@ -215,6 +229,15 @@ _VALUE_CHECKS = {
     "control": lambda m: m["command"] == "stop",
     "refused": lambda m: m["size"] >= 0,
 }
+
+
+def _check_record(value: Any, schema: Record, name: str) -> None:
+    if not isinstance(value, dict):
+        raise WireError("bad_field", f"{name} is not a map")
+    for key, expected in schema.types.items():
+        if key not in value:
+            raise WireError("missing_field", f"{name}.{key}")
+        _check_scalar(value[key], expected, f"{name}.{key}")
 
 
 def _check_scalar(value: Any, expected, name: str) -> None:

@@ -6,15 +6,14 @@ training curves (``launcher.curves``). ``python -m launcher.monitor`` runs it on
 is how a Docker deployment gets the same progress view and curves.
 
 It also keeps when each service's stats last arrived (``seen_at``): stats are the services'
-heartbeat, and the launcher's supervisor restarts a service whose heartbeat stops. Stats are
-free-form maps; one whose values do not make sense is dropped and counted, like any
-malformed message, and the monitor goes on.
+heartbeat, and the launcher's supervisor restarts a service whose heartbeat stops. Stats of
+the project's roles are typed at decode (``wire.STATS_FIELDS``); anything else that still
+fails here is dropped and counted, like any malformed message, and the monitor goes on.
 """
 from __future__ import annotations
 
 import collections
 import json
-import numbers
 import time
 
 from common.bus import Bus
@@ -52,10 +51,7 @@ class Monitor:
         key = f"{m['role']}/{m['source']}"
         if key not in self.stats and len(self.stats) >= MAX_SOURCES:
             raise ValueError(f"more than {MAX_SOURCES} stats sources")
-        fields = m["fields"]
-        for name in ("env_steps", "inserts", "size", "updates", "version", "epsilon"):
-            if name in fields and (not isinstance(fields[name], numbers.Real) or isinstance(fields[name], bool)):
-                raise ValueError(f"{key} stats field {name} is {type(fields[name]).__name__}")
+        fields = m["fields"]  # typed by role at decode (wire.STATS_FIELDS)
         self.stats[key] = fields
         self.seen_at[key] = time.monotonic()
         if self.curves is not None:

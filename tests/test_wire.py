@@ -94,3 +94,13 @@ def test_typed_records_accept_what_the_services_send():
     episode = {"return": 1, "length": 3, "success": True, "OR": 0.5, "reason": "complete", "target": "t",
                "epsilon": 0.1, "weight_version": 0}
     assert wire.decode(wire.encode("episode", role="actor", source="a", episode=0, fields=episode))["fields"]["return"] == 1
+
+
+def test_stats_are_typed_by_role_and_free_form_otherwise():
+    replay = dict(size=1, capacity=10, inserts=1, env_steps=1, samples=0, insert_rate=0.5, sample_rate=0.0, credit=5,
+                  actors=1, memory_mb=0.1, refused={}, snapshot={}, dropped={})
+    assert wire.decode(wire.encode("stats", role="replay", source="0", fields=replay))["fields"]["size"] == 1
+    for bad in (dict(replay, env_steps="many"), dict(replay, size=[1]), {k: v for k, v in replay.items() if k != "size"}):
+        with pytest.raises(wire.WireError):
+            wire.decode(wire.encode("stats", role="replay", source="0", fields=bad))
+    assert wire.decode(wire.encode("stats", role="listener", source="0", fields={"anything": [1]}))["fields"]
