@@ -76,12 +76,18 @@ class ReplayServer:
         self.snapshot_info = {"restored": True}
 
     def save_snapshot(self) -> None:
+        """Write a snapshot; a failure (a full disk) is logged and counted, and serving goes on."""
         if self.snapshot_path is None:
             return
         started = time.perf_counter()
         arrays = dict(self.buffer.state(), limiter_inserts=np.int64(self.limiter.inserts),
                       limiter_samples=np.int64(self.limiter.samples))
-        size = snapshot.save(self.snapshot_path, arrays, self.contract.tag)
+        try:
+            size = snapshot.save(self.snapshot_path, arrays, self.contract.tag)
+        except OSError as error:
+            self.snapshot_info = dict(self.snapshot_info, failures=self.snapshot_info.get("failures", 0) + 1)
+            log.warning("could not write the replay snapshot %s: %s", self.snapshot_path, error)
+            return
         self.snapshot_info = dict(self.snapshot_info, bytes=size, seconds=round(time.perf_counter() - started, 3),
                                   at_env_steps=self.buffer.env_steps, time=time.time())
 

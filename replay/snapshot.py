@@ -33,11 +33,16 @@ def save(path: str, arrays: dict[str, np.ndarray], contract: str) -> int:
     """Write a snapshot atomically; returns its size in bytes."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)  # the previous snapshot stays as it was
+        raise
     return os.path.getsize(path)
 
 
