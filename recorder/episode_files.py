@@ -241,16 +241,22 @@ def append_index(path: str, entry: dict) -> None:
         f.write(json.dumps(entry) + "\n")
 
 
-def read_index(path: str) -> list[dict]:
+def read_index(path: str, last: int | None = None) -> list[dict]:
+    """The entries of ``index.jsonl``; with ``last``, only (about) the last that many, read
+    from the end of the file (a long run's index holds a line per episode)."""
     entries = []
     if os.path.exists(path):
-        with open(path) as f:
+        with open(path, "rb") as f:
+            if last is not None:
+                f.seek(max(0, os.path.getsize(path) - last * 1024))  # entries are ~0.3-0.6 KB
+                if f.tell():
+                    f.readline()  # most likely the middle of a line
             for line in f:
                 try:
                     entries.append(json.loads(line))
-                except json.JSONDecodeError:
+                except (json.JSONDecodeError, UnicodeDecodeError):
                     continue  # a line cut short by a crash
-    return entries
+    return entries[-last:] if last is not None else entries
 
 
 def unused_path(path: str) -> str:

@@ -40,7 +40,7 @@ from recorder.episode_files import (McapEpisodeWriter, append_index, new_mcap_pa
 log = logging.getLogger(__name__)
 MAX_OPEN_FILES = 64
 EPISODES_PER_FILE = 10_000  # then a new MCAP file: a writer's in-memory index grows with its file
-MAX_REMEMBERED = 100_000  # episode ids kept for telling repeats from new episodes
+MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: the last 64 of each source) from new ones
 
 
 class Recorder:
@@ -52,7 +52,7 @@ class Recorder:
         os.makedirs(self.root, exist_ok=True)
         self.index_path = os.path.join(self.root, "index.jsonl")
         self.written: collections.OrderedDict[tuple, None] = collections.OrderedDict(
-            (_episode_id(e), None) for e in read_index(self.index_path)[-MAX_REMEMBERED:])
+            (_episode_id(e), None) for e in read_index(self.index_path, last=MAX_REMEMBERED))
         self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256,
                                    history=config.episode_log_cache)
         self.repeats = 0

@@ -244,3 +244,14 @@ def test_the_recorder_starts_a_new_mcap_file_every_so_many_episodes(tmp_path, mo
     assert len(set(files)) == 3 and files[0] == files[1] != files[2] == files[3] != files[4]
     episodes = [m["meta"]["episode"] for f in dict.fromkeys(files) for m in read_episodes(str(tmp_path / "episodes" / f))]
     assert episodes == [0, 1, 2, 3, 4]
+
+
+def test_the_index_tail_is_read_from_the_end(tmp_path):
+    from recorder.episode_files import append_index
+
+    path = str(tmp_path / "index.jsonl")
+    for i in range(3000):
+        append_index(path, {"episode": i, "source": "actor-0", "pad": "x" * 200})
+    tail_entries = read_index(path, last=10)
+    assert [e["episode"] for e in tail_entries] == list(range(2990, 3000))
+    assert len(read_index(path)) == 3000
