@@ -71,11 +71,11 @@ def steps_per_second(config, bus, log_episodes: bool, seconds: float) -> float:
 
     def mark():
         nonlocal start_steps, started
-        start_steps, started = actor.steps, time.perf_counter()
+        start_steps, started = actor.loop.steps, time.perf_counter()
 
     threading.Timer(1.0, mark).start()
     actor.run(stop)
-    return (actor.steps - start_steps) / (time.perf_counter() - started)
+    return (actor.loop.steps - start_steps) / (time.perf_counter() - started)
 
 
 def main(argv=None) -> None:
