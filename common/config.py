@@ -161,6 +161,11 @@ class TrainConfig:
         return envs.make(env_id, **kwargs, **extra)
 
     @property
+    def final_epoch(self) -> int:
+        """The last epoch's number: its boundary is ``total_steps`` (a short last epoch counts)."""
+        return -(-self.total_steps // self.epoch_steps)
+
+    @property
     def anneal_steps(self) -> int:
         return int(self.total_steps * self.epsilon_anneal_fraction)
 

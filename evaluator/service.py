@@ -69,9 +69,8 @@ class Evaluator:
     def boundary(self, env_steps: int) -> int:
         """The newest epoch boundary reached (the final one is at total_steps)."""
         c = self.config
-        last_epoch = -(-c.total_steps // c.epoch_steps)
         if env_steps >= c.total_steps:
-            return last_epoch
+            return c.final_epoch
         return env_steps // c.epoch_steps
 
     def test_epoch(self, epoch: int, env_steps: int) -> dict:
@@ -123,16 +122,12 @@ class Evaluator:
                  result["SR"], None if result["OR"] is None else round(result["OR"], 3), result["episodes"],
                  result["weight_version"])
 
-    @property
-    def final_epoch(self) -> int:
-        return -(-self.config.total_steps // self.config.epoch_steps)
-
     def stats(self) -> dict:
         return {"epochs": len(self.done_epochs), "best": self.best, "last": self.last,
                 "weight_version": self.policy.version}
 
     def run(self, stop, check_control=lambda: False) -> None:
-        final = self.final_epoch
+        final = self.config.final_epoch
         if final in self.done_epochs:
             log.info("the final test epoch (%d) is already in %s: the run is over", final, self.results_path)
             self.bus.send(self.bus.keys.control, "control", command="stop")

@@ -111,7 +111,6 @@ class Launcher:
         self.bus: Bus | None = None
         self.interrupted = False
         self.failed: str | None = None
-        self.final_epoch = -(-c.total_steps // c.epoch_steps)
         self.connect = ""
 
     def say(self, line: str) -> None:
@@ -199,12 +198,12 @@ class Launcher:
     def run_over(self, monitor: Monitor) -> bool:
         """The final test epoch is in: seen on the bus, or in evaluations.jsonl (the
         evaluator writes it before it publishes it, so a lost message does not matter)."""
-        if any(e["epoch"] >= self.final_epoch for e in monitor.evaluations):
+        if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
             return True
         evaluator = next((c for c in self.supervisor.children if c.role == "evaluator"), None)
         if evaluator is not None and evaluator.proc.poll() is not None:
             results = read_evaluations(os.path.join(self.run_dir, "evaluations.jsonl"))
-            return any(r["epoch"] >= self.final_epoch for r in results)
+            return any(r["epoch"] >= self.config.final_epoch for r in results)
         return False
 
     def stop_all(self, bus: Bus | None) -> None:
@@ -305,7 +304,7 @@ def main(argv=None) -> int:
         "failed": launcher.failed, "env_steps": monitor.env_steps if monitor else 0,
         "config": json.loads(c.to_json()), "final_evaluation": evaluations[-1] if evaluations else None,
         "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
-        "skipped_epochs": sorted(set(range(1, launcher.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
+        "skipped_epochs": sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
         "restarts": restarts, "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
     }
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:
