@@ -35,7 +35,9 @@ ROLES = {
 }
 TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/0", "recorder": "recorder/0",
           "actor-0": "actor/actor-0", "hub": None, "actor-1": "actor/actor-1"}
-KILLED_IN_TURN = ("learner", "replay", "evaluator", "recorder", "actor-0", "hub")
+# actor-0 before the recorder: an episode is lost if its source dies before a restarted
+# recorder has fetched it from that source's cache (docs/RELIABILITY.md).
+KILLED_IN_TURN = ("learner", "replay", "evaluator", "actor-0", "recorder", "hub")
 
 
 def find_child(launcher_pid: int, role: str) -> psutil.Process | None:

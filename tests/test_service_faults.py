@@ -40,7 +40,7 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     back = {}
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
-        for role in KILLED_IN_TURN:  # learner, replay, evaluator, recorder, actor-0, hub
+        for role in KILLED_IN_TURN:  # learner, replay, evaluator, actor-0, recorder, hub
             back[role] = kill_and_wait(launcher, role, bus, port)
             time.sleep(1.0)
         # Frozen, not dead: found hung (no stats, then no token) and replaced.
