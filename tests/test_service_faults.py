@@ -41,6 +41,9 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
         for role in KILLED_IN_TURN:  # learner, replay, evaluator, actor-0, recorder, hub
+            if role == "hub":  # the episode logs as they stand before the hub's death (see below)
+                time.sleep(3.0)
+                logged = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
             back[role] = kill_and_wait(launcher, role, bus, port)
             time.sleep(1.0)
         # Frozen, not dead: found hung (no stats, then no token) and replaced.
@@ -63,11 +66,13 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert max(back.values()) < 60, back
     assert back["actor-1 (SIGSTOP)"] > 15  # not before the hang timeout
     # No finished episode is missing from the logs, the recorder's own downtime included: per
-    # source process, episode numbers run 0, 1, 2, ... without a gap and without a repeat.
+    # source process, episode numbers run 0, 1, 2, ... without a gap and without a repeat. Checked
+    # on the logs from before the hub was killed: episodes in flight when the hub dies can be
+    # lost (docs/RELIABILITY.md), and their sources may die later in this test.
     by_process = {}
-    for entry in read_index(str(run / "episodes" / "index.jsonl")):
+    for entry in logged:
         by_process.setdefault((entry["source"], entry["source_start"]), []).append(entry["episode"])
-    assert len(by_process) >= 4  # actor-0 twice, actor-1, the evaluator twice
+    assert len(by_process) >= 4  # actor-0 twice, actor-1, the evaluator twice (before the hub's death)
     for process, episodes in by_process.items():
         assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
 
