@@ -12,6 +12,7 @@ Zenoh); sessions are closed explicitly from the main thread.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import os
 import time
@@ -34,7 +35,7 @@ class Keys:
     def __init__(self, run: str):
         if not run or any(c in run for c in "/*$?#"):
             raise ValueError(f"run name {run!r} must be non-empty and free of / * $ ? #")
-        p = f"tgs/{run}"
+        p = self.prefix = f"tgs/{run}"
         self.transitions = f"{p}/transitions"
         self.sample = f"{p}/replay/sample"
         self.flow = f"{p}/replay/flow"
@@ -55,39 +56,160 @@ class Keys:
         return f"{self.alive}/{role}/{source}"
 
 
-def endpoints(text: str | None) -> list[str]:
-    """Endpoints from a flag, else from $TGS_CONNECT, else the local default."""
-    text = text or os.environ.get(ENDPOINT_ENV) or DEFAULT_ENDPOINT
+def endpoints(text: str | None, default: bool = True) -> list[str]:
+    """Endpoints from a flag, else from $TGS_CONNECT, else (``default``) the local hub."""
+    text = text or os.environ.get(ENDPOINT_ENV) or (DEFAULT_ENDPOINT if default else "")
     items = [e.strip() for e in text.split(",") if e.strip()]
     for item in items:
         if "/" not in item:
-            raise ValueError(f"endpoint {item!r} must look like tcp/HOST:PORT")
+            raise ValueError(f"endpoint {item!r} must look like tcp/HOST:PORT or tls/HOST:PORT")
     return items
 
 
-def make_config(mode: str, connect: list[str] = (), listen: list[str] = (), lease_ms: int = 3000) -> zenoh.Config:
+def is_local(endpoint: str) -> bool:
+    """A plain TCP endpoint on this machine's loopback (the default embedded hub)."""
+    protocol, _, address = endpoint.partition("/")
+    host = address.rpartition(":")[0].strip("[]")
+    return protocol == "tcp" and (host.startswith("127.") or host in ("localhost", "::1"))
+
+
+class ZenohConfigError(ValueError):
+    """A ``--zenoh-config`` file that cannot be read or that Zenoh refuses; names file and key."""
+
+
+def load_zenoh_config(path: str) -> dict:
+    """A Zenoh configuration file (json5, as ``zenohd -c`` takes) as a dict."""
+    import json5
+
+    try:
+        with open(path) as f:
+            tree = json5.load(f)
+    except OSError as error:
+        raise ZenohConfigError(f"cannot read the Zenoh config {path}: {error.strerror}") from None
+    except ValueError as error:
+        raise ZenohConfigError(f"the Zenoh config {path} is not valid json5: {error}") from None
+    if not isinstance(tree, dict):
+        raise ZenohConfigError(f"the Zenoh config {path} must hold an object, not {type(tree).__name__}")
+    return tree
+
+
+def _insert(config: zenoh.Config, key: str, value, source: str) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except Exception as error:  # zenoh raises a bare ZError naming neither file nor key
+        raise ZenohConfigError(f"{source}: Zenoh refuses {key} = {json.dumps(value)[:200]}: {error}") from None
+
+
+def _insert_tree(config: zenoh.Config, tree: dict, source: str, prefix: str = "") -> None:
+    """Leaf by leaf, so that a file setting ``transport/link/tls`` keeps our lease setting.
+    Lists and free-form sections (plugins, access control) go in whole."""
+    for key, value in tree.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and value and path not in ("plugins", "access_control"):
+            _insert_tree(config, value, source, path + "/")
+        else:
+            _insert(config, path, value, source)
+
+
+def make_config(mode: str | None = None, connect: list[str] = (), listen: list[str] = (),
+                zenoh_config: str | None = None, lease_ms: int = 3000) -> tuple[zenoh.Config, str]:
+    """A session's configuration and mode: the project's settings, then the ``zenoh_config``
+    file's (its keys win), then ``connect``/``listen`` and an explicit ``mode`` (they win).
+
+    Mode, when neither ``mode`` nor the file sets one: ``peer`` when every endpoint is plain
+    TCP on loopback (the default local run: peers then talk to each other directly, over
+    listeners on 127.0.0.1 only), else ``client``: every message goes through the router,
+    which is what lets the router's access control see all of it, and what a session on
+    another machine needs (peers there could not reach loopback listeners here).
+    """
+    tree = load_zenoh_config(zenoh_config) if zenoh_config else {}
+    source = zenoh_config or "bus settings"
+    file_connect = (tree.get("connect") or {}).get("endpoints") or []
+    if isinstance(file_connect, dict):  # one list per mode
+        file_connect = [e for per_mode in file_connect.values() for e in per_mode]
+    reach = list(connect) or list(file_connect)
+    mode = mode or tree.get("mode") or ("peer" if all(is_local(e) for e in reach) else "client")
     config = zenoh.Config()
-    config.insert_json5("mode", f'"{mode}"')
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("scouting/gossip/enabled", "true")
+    _insert(config, "scouting/multicast/enabled", False, source)
+    _insert(config, "scouting/gossip/enabled", True, source)
     # A smaller lease notices a frozen peer in ~lease instead of ~9 s.
-    config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    _insert(config, "transport/link/tx/lease", lease_ms, source)
     # Advanced publishers (a cache that a restarted subscriber can query) need timestamps.
-    config.insert_json5("timestamping/enabled", "true")
+    _insert(config, "timestamping/enabled", True, source)
+    if mode == "peer" and not listen and "listen" not in tree:
+        # Zenoh's default peer listener is tcp/[::]:0, every interface: keep it on loopback
+        # where there is a hub to route through, none at all where there is nothing to reach.
+        listen = ["tcp/127.0.0.1:0"] if reach else []
+        _insert(config, "listen/endpoints", listen, source)
+    _insert_tree(config, tree, source)
     if connect:
-        config.insert_json5("connect/endpoints", str(list(connect)).replace("'", '"'))
+        _insert(config, "connect/endpoints", list(connect), source)
     if listen:
-        config.insert_json5("listen/endpoints", str(list(listen)).replace("'", '"'))
-    return config
+        _insert(config, "listen/endpoints", list(listen), source)
+    _insert(config, "mode", mode, source)
+    return config, mode
+
+
+def config_endpoints(config: zenoh.Config, mode: str) -> list[str]:
+    """The connect endpoints a configuration ends up with (a list, or one list per mode)."""
+    value = json.loads(config.get_json("connect/endpoints"))
+    return value.get(mode, []) if isinstance(value, dict) else value
+
+
+class Unreachable(ConnectionError):
+    """A client session could not open: its router is down, unreachable, or refused it."""
+
+
+def open_bus(run: str, stop, connect: list[str] = (), listen: list[str] = (), zenoh_config: str | None = None,
+             mode: str | None = None, timeout: float | None = None, say=None) -> "Bus | None":
+    """A ``Bus`` that has reached its hub, saying so (``say``, default a log warning) with
+    a doubling interval while it has not. Zenoh retries by itself once a session is open;
+    a client session cannot open without its router, so that is retried here. None if
+    ``stop`` is set first; SystemExit naming the endpoint after ``timeout`` seconds."""
+    say = say or log.warning
+    started, next_warning, bus = time.monotonic(), 2.0, None
+    config, chosen_mode = make_config(mode, connect, listen, zenoh_config)
+    where = ", ".join(config_endpoints(config, chosen_mode)) + (f" (from {zenoh_config})" if zenoh_config else "")
+    while not stop.is_set():
+        if bus is None:
+            try:
+                bus = Bus(run, connect, listen, mode, zenoh_config)
+            except Unreachable:
+                pass
+        waited = time.monotonic() - started
+        if bus is not None and (not bus.connect or bus.connected()):
+            if waited > next_warning / 2 and waited > 2.0:
+                log.info("reached the router at %s after %.0f s", where, waited)
+            return bus
+        if timeout is not None and waited > timeout:
+            if bus is not None:
+                bus.close()
+            raise SystemExit(f"error: cannot reach the router at {where} within {timeout:.0f} s "
+                             "(is it running, is the address right" + (", are the credentials right?)" if zenoh_config else "?)"))
+        if waited >= next_warning:
+            say(f"cannot reach the router at {where} for {waited:.0f} s; retrying"
+                + (" (or it refuses this service's credentials)" if zenoh_config else ""))
+            next_warning = min(next_warning * 2, waited + 60)
+        stop.wait(0.1 if bus is not None else 0.5)
+    if bus is not None:
+        bus.close()
+    return None
 
 
 class Bus:
     """A Zenoh session with this project's conventions; one per process."""
 
-    def __init__(self, run: str, connect: list[str] = (), listen: list[str] = (), mode: str = "peer"):
+    def __init__(self, run: str, connect: list[str] = (), listen: list[str] = (), mode: str | None = None,
+                 zenoh_config: str | None = None):
         self.keys = Keys(run)
-        self.connect = list(connect)
-        self.session = zenoh.open(make_config(mode, connect, listen))
+        config, self.mode = make_config(mode, connect, listen, zenoh_config)
+        self.connect = list(connect) or config_endpoints(config, self.mode)
+        try:
+            self.session = zenoh.open(config)
+        except zenoh.ZError as error:
+            if self.mode != "client":
+                raise
+            raise Unreachable(str(error).split(" at /")[0]) from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared = []
         self.dropped: collections.Counter = collections.Counter()
@@ -104,28 +226,6 @@ class Bus:
         """Whether this session reaches anyone (a router or a peer) right now."""
         info = self.session.info
         return bool(list(info.routers_zid()) or list(info.peers_zid()))
-
-    def wait_connected(self, stop, first_warning: float = 2.0) -> bool:
-        """Block until the session reaches the hub; say so, with backoff, while it does not.
-
-        Zenoh keeps retrying the connect endpoints by itself; this only makes the wait
-        visible. True once connected, False if ``stop`` was set first. A session with no
-        connect endpoints (it is the hub) returns at once.
-        """
-        if not self.connect:
-            return True
-        started, next_warning = time.monotonic(), first_warning
-        while not stop.is_set():
-            if self.connected():
-                if time.monotonic() - started > first_warning:
-                    log.info("reached the router at %s after %.0f s", ", ".join(self.connect), time.monotonic() - started)
-                return True
-            waited = time.monotonic() - started
-            if waited >= next_warning:
-                log.warning("cannot reach the router at %s for %.0f s; retrying", ", ".join(self.connect), waited)
-                next_warning = min(next_warning * 2, waited + 60)
-            stop.wait(0.1)
-        return False
 
     # -- sending -------------------------------------------------------------------------------
     def put(self, key: str, payload: bytes) -> None:

@@ -13,7 +13,8 @@ import signal
 import threading
 import time
 
-from common.bus import Bus, endpoints
+from common import bus as bus_module
+from common.bus import Bus, ZenohConfigError, endpoints
 from common.config import TrainConfig, add_config_arguments, config_from_args
 
 
@@ -23,6 +24,7 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     net.add_argument("--connect", default=None,
                      help="Zenoh endpoint(s) of the hub, comma-separated (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
     net.add_argument("--listen", default=None, help="also listen on these endpoints (comma-separated)")
+    add_zenoh_config_argument(net)
     net.add_argument("--run", default=None, help="run name: the bus namespace (default: the run directory's name)")
     net.add_argument("--run-dir", default=None, help="directory for this service's files (checkpoints, logs)")
     net.add_argument("--hang-timeout", type=float, default=120.0,
@@ -42,13 +44,35 @@ def setup(args, role: str):
     return config, run, run_dir
 
 
-def open_bus(args, run: str) -> Bus:
+def add_zenoh_config_argument(parser) -> None:
+    parser.add_argument("--zenoh-config", default=os.environ.get(ZENOH_CONFIG_ENV), metavar="FILE",
+                        help="a Zenoh configuration (json5, as zenohd takes) merged over this project's settings: "
+                             "TLS, credentials, routers; --connect/--listen still win "
+                             f"(default ${ZENOH_CONFIG_ENV}; the secure profile writes one per role)")
+
+
+ZENOH_CONFIG_ENV = "TGS_ZENOH_CONFIG"
+
+
+def bus_arguments(args) -> dict:
+    """Connect/listen endpoints and the Zenoh config file from the shared flags."""
     try:
-        connect = endpoints(args.connect)
-        listen = [e for e in (args.listen or "").split(",") if e]
-    except ValueError as error:
+        zenoh_config = getattr(args, "zenoh_config", None)
+        if zenoh_config:
+            bus_module.load_zenoh_config(zenoh_config)  # a bad file is an error at start, naming it
+        # With a config file, its own connect endpoints count when --connect is not given.
+        connect = endpoints(args.connect, default=not zenoh_config)
+        listen = [e for e in (getattr(args, "listen", None) or "").split(",") if e]
+    except (ValueError, ZenohConfigError) as error:
         raise SystemExit(f"error: {error}") from None
-    return Bus(run, connect=connect, listen=listen)
+    return {"connect": connect, "listen": listen, "zenoh_config": zenoh_config}
+
+
+def open_bus(args, run: str, stop) -> Bus | None:
+    try:
+        return bus_module.open_bus(run, stop, **bus_arguments(args))
+    except ZenohConfigError as error:
+        raise SystemExit(f"error: {error}") from None
 
 
 PARENT_ENV = "TGS_PARENT_PID"
@@ -79,10 +103,10 @@ def serve(args, run: str, role: str, source: str, build, config: TrainConfig | N
     ready, run it until stopped, and always close the bus. ``config`` None: take the run's
     configuration from the bus (``config_from_bus``)."""
     stop = stop_on_signals()
-    bus = open_bus(args, run)
+    bus = open_bus(args, run, stop)
+    if bus is None:
+        return
     try:
-        if not bus.wait_connected(stop):
-            return
         if config is None and (config := config_from_bus(bus, stop)) is None:
             return
         service = build(bus, config)

@@ -15,6 +15,11 @@ in `make status`, in summary.json and in logs/launcher.log.
 With --connect ENDPOINT the services join a router elsewhere instead of the embedded hub;
 if that router cannot be reached within --connect-timeout seconds the launcher says so and
 ends.
+
+--secure: the bus takes TLS only, a password per role, and access rules that let each role
+do only its own part (docs/SECURITY.md). Its certificates, passwords and Zenoh configs are
+generated into <run-dir>/secrets (owner-only) unless --secrets names a directory made by
+`python -m launcher.security`.
 """
 from __future__ import annotations
 
@@ -26,13 +31,14 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 from tqdm import tqdm
 
-from common.bus import Bus
+from common.bus import Bus, ZenohConfigError, open_bus
 from common.config import add_config_arguments, config_from_args
-from common.service import PARENT_ENV, Heartbeat
+from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument
 from common.results import best_evaluation, read_evaluations
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
@@ -47,6 +53,11 @@ def parse(argv):
     parser.add_argument("--listen", default="tcp/127.0.0.1:7447",
                         help="endpoint of the embedded hub (use tcp/0.0.0.0:7447 to let other machines join)")
     parser.add_argument("--connect", default=None, help="join the router at this endpoint instead of starting a hub")
+    parser.add_argument("--secure", action="store_true",
+                        help="TLS, a password per role and access control on the bus (secrets in <run-dir>/secrets)")
+    parser.add_argument("--secrets", default=None, metavar="DIR",
+                        help="with --secure: use this directory made by `python -m launcher.security` (generated if absent)")
+    add_zenoh_config_argument(parser)
     parser.add_argument("--no-episode-logs", action="store_true", help="no MCAP/Rerun episode logs (no recorder)")
     parser.add_argument("--rrd-every", type=int, default=1, help="a Rerun .rrd for every K-th episode of each actor (MCAP gets every one)")
     parser.add_argument("--rerun-connect", default=None, help="stream training curves to a Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
@@ -67,6 +78,12 @@ def parse(argv):
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.max_failures < 1:
         parser.error(f"--max-failures must be >= 1, got {args.max_failures}")
+    if args.secrets and not args.secure:
+        parser.error("--secrets goes with --secure")
+    if args.secure and args.zenoh_config:
+        parser.error("--secure writes one Zenoh config per role; give your own with --secrets DIR, not --zenoh-config")
+    if args.secure and args.listen.startswith("tcp/"):
+        args.listen = "tls/" + args.listen[4:]
     return args
 
 
@@ -110,8 +127,17 @@ class Launcher:
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
         self.interrupted = False
+        self.stopping = threading.Event()  # set with interrupted, for waits that take an event
         self.failed: str | None = None
         self.connect = ""
+        self.secrets = os.path.abspath(args.secrets or os.path.join(self.run_dir, "secrets")) if args.secure else None
+
+    def zenoh_config(self, role: str) -> str | None:
+        """The Zenoh config file a role's session gets: its secure-profile file, or the
+        operator's --zenoh-config, or none."""
+        if self.secrets:
+            return os.path.join(self.secrets, f"{role}.json5")
+        return self.args.zenoh_config
 
     def say(self, line: str) -> None:
         """A line for the user (above the progress bar) and for logs/launcher.log."""
@@ -132,22 +158,50 @@ class Launcher:
     def service_argv(self, module: str, extra=()) -> list[str]:
         argv = [module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
                 "--config-json", self.config.to_json(), *extra]
+        zenoh_config = self.zenoh_config({"actors": "actor"}.get(module, module))
+        if zenoh_config:
+            argv += ["--zenoh-config", zenoh_config]
         if self.args.no_episode_logs and module in ("actors", "evaluator"):
             argv.append("--no-episode-logs")
         return argv
 
-    def start(self, bus_factory) -> Bus | None:
+    def prepare_secrets(self) -> None:
+        if os.path.exists(os.path.join(self.secrets, "router.json5")):
+            return
+        if self.args.secrets:
+            raise SystemExit(f"error: --secrets {self.secrets} holds no secure profile (router.json5); "
+                             "make one with `python -m launcher.security`")
+        from launcher.security import generate
+
+        listen = self.args.connect or self.args.listen
+        host, port = _host_port(listen)
+        local = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
+        generate(self.secrets, self.run, hosts=[host] if host not in ("0.0.0.0", "", "::") else [],
+                 connect=f"tls/{local}:{port}", listen=self.args.listen)
+        self.say(f"secure profile: TLS, a password per role and access control; secrets in {self.secrets} (owner-only)")
+
+    def start(self) -> Bus | None:
         """Hub, bus, then the services; actors once the others are up. None if interrupted."""
+        if self.secrets:
+            self.prepare_secrets()
         if self.args.connect:
             self.connect = self.args.connect
         else:
             host, port = _host_port(self.args.listen)
-            hub = self.supervisor.add("hub", "hub", ["launcher.hub", "--listen", self.args.listen], None)
+            hub_argv = ["launcher.hub", "--listen", self.args.listen]
+            if self.zenoh_config("router"):
+                hub_argv += ["--zenoh-config", self.zenoh_config("router")]
+            hub = self.supervisor.add("hub", "hub", hub_argv, None)
             local = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
             _wait_for_port(local, port, 15, hub.proc)
-            self.connect = f"tcp/{local}:{port}"
-        bus = self.bus = bus_factory(self.connect)
-        if not self._wait_for_router(bus):
+            self.connect = f"{self.args.listen.split('/')[0]}/{local}:{port}"
+        try:
+            bus = self.bus = open_bus(self.run, self.stopping, connect=[self.connect],
+                                      zenoh_config=self.zenoh_config("launcher"),
+                                      timeout=self.args.connect_timeout, say=self.say)
+        except ZenohConfigError as error:
+            raise SystemExit(f"error: {error}") from None
+        if bus is None:
             return None
         self.alive = bus.watch_alive()
         for role in ("replay", "learner", "evaluator"):
@@ -169,23 +223,6 @@ class Launcher:
         for i in range(self.config.actors):
             self.supervisor.add("actor", f"actor-{i}", self.service_argv("actors", ["--index", str(i)]), f"actor/actor-{i}")
         return bus
-
-    def _wait_for_router(self, bus: Bus) -> bool:
-        started = time.monotonic()
-        next_note = 2.0
-        while not bus.connected():
-            waited = time.monotonic() - started
-            if self.interrupted:
-                return False
-            if waited > self.args.connect_timeout:
-                raise SystemExit(f"error: cannot reach the router at {self.connect} within {self.args.connect_timeout:.0f} s "
-                                 "(is it running, and is the address right?)")
-            if waited > next_note:
-                self.say(f"waiting for the router at {self.connect} ({waited:.0f} s; giving up after "
-                         f"{self.args.connect_timeout:.0f} s)")
-                next_note *= 2
-            time.sleep(0.1)
-        return True
 
     def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:
         """One supervision round; True when the run must stop (a role failed too often)."""
@@ -246,12 +283,13 @@ def main(argv=None) -> int:
 
     def interrupt(signum, frame):
         launcher.interrupted = True
+        launcher.stopping.set()
 
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
     curves = monitor = bar = None
     try:
-        bus = launcher.start(lambda endpoint: Bus(launcher.run, connect=[endpoint]))
+        bus = launcher.start()
         if bus is not None:
             curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
             monitor = Monitor(bus, c.total_steps, curves)

@@ -1,29 +1,41 @@
 """python -m launcher.hub: the embedded Zenoh hub (a Python session in router mode).
 
-Every other process connects to it. It stands in for the official ``eclipse/zenoh`` router,
-which cannot be installed here; in Docker the router image plays this role.
+Every other process connects to it. It stands in for the official ``eclipse/zenoh`` router
+where that cannot be installed; it takes the same configuration file (``--zenoh-config``,
+e.g. the secure profile's ``router.json5``), so it can enforce the same TLS, passwords and
+access control.
 """
 from __future__ import annotations
 
 import argparse
+import os
 
 import zenoh
 
-from common.bus import make_config
-from common.service import stop_on_signals
+from common.bus import ZenohConfigError, make_config
+from common.service import add_zenoh_config_argument, stop_on_signals
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint(s) to listen on, comma-separated")
+    parser.add_argument("--listen", default=None,
+                        help="endpoint(s) to listen on, comma-separated (default: the config file's, else tcp/127.0.0.1:7447)")
+    add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
     stop = stop_on_signals()  # also set when the launcher that started it is gone
-    listen = [e for e in args.listen.split(",") if e]
+    listen = [e for e in (args.listen or "").split(",") if e]
+    if not listen and not args.zenoh_config:
+        listen = ["tcp/127.0.0.1:7447"]
+    # Denied messages are logged by Zenoh's access control at debug level; RUST_LOG shows them.
+    zenoh.init_log_from_env_or("error")
     try:
-        session = zenoh.open(make_config("router", listen=listen))
+        config, _ = make_config("router", listen=listen, zenoh_config=args.zenoh_config)
+        session = zenoh.open(config)
+    except ZenohConfigError as error:
+        raise SystemExit(f"error: {error}") from None
     except zenoh.ZError as error:
-        raise SystemExit(f"error: the hub cannot listen on {listen}: {error}") from None
-    print(f"hub listening on {', '.join(listen)}", flush=True)
+        raise SystemExit(f"error: the hub cannot listen on {listen or 'the endpoints of ' + args.zenoh_config}: {error}") from None
+    print(f"hub listening on {', '.join(listen) or 'the endpoints of ' + os.path.basename(args.zenoh_config)}", flush=True)
     try:
         while not stop.wait(0.2):
             pass

@@ -98,7 +98,10 @@ def main(argv=None) -> None:
 
     from tqdm import tqdm
 
-    from common.bus import endpoints
+    import threading
+
+    from common.bus import open_bus
+    from common.service import add_zenoh_config_argument, bus_arguments
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--connect", default=None, help="hub endpoint(s)")
@@ -106,8 +109,9 @@ def main(argv=None) -> None:
     parser.add_argument("--total-steps", type=int, default=0, help="for the progress bar")
     parser.add_argument("--run-dir", default=None, help="write training curves (training.rrd) here")
     parser.add_argument("--rerun-connect", default=None, help="also stream curves to a Rerun viewer at this URL")
+    add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
-    bus = Bus(args.run, connect=endpoints(args.connect))
+    bus = open_bus(args.run, threading.Event(), **bus_arguments(args), timeout=60)
     curves = None
     if args.run_dir:
         from launcher.curves import TrainingCurves

@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
 
-from common.bus import Bus, endpoints
+from common.bus import Bus, ZenohConfigError, open_bus
+from common.service import add_zenoh_config_argument, bus_arguments
 
 
 def collect(bus: Bus, seconds: float) -> dict[str, dict]:
@@ -100,11 +102,12 @@ def main(argv=None) -> int:
     parser.add_argument("--alive", metavar="ROLE/ID", default=None,
                         help="only check that this service holds its liveliness token (exit 0) or not (exit 2): "
                              "a container healthcheck")
+    add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
     try:
-        bus = Bus(args.run, connect=endpoints(args.connect))
-    except Exception as error:
-        print(f"error: cannot reach the bus: {error}", file=sys.stderr)
+        bus = open_bus(args.run, threading.Event(), **bus_arguments(args), timeout=args.seconds + 3)
+    except (SystemExit, ZenohConfigError) as error:
+        print(error if isinstance(error, SystemExit) else f"error: {error}", file=sys.stderr)
         return 1
     if args.alive:
         try:

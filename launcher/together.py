@@ -11,8 +11,8 @@ import threading
 
 import torch
 
-from common.bus import Bus, endpoints
-from common.service import base_parser, setup, stop_on_signals, watch_control
+from common.bus import Bus, ZenohConfigError
+from common.service import base_parser, bus_arguments, setup, stop_on_signals, watch_control
 
 ROLES = ("replay", "learner", "evaluator")
 log = logging.getLogger("together")
@@ -25,9 +25,13 @@ def main(argv=None) -> None:
     config, run, run_dir = setup(args, "+".join(args.roles))
     torch.set_num_threads(1)
     stop = stop_on_signals()
-    listen = [e for e in (args.listen or "").split(",") if e]
-    bus = Bus(run, connect=endpoints(args.connect) if args.connect else [], listen=listen,
-              mode="router" if listen else "peer")
+    where = bus_arguments(args)
+    if where["listen"] and not args.connect:  # this process is the hub
+        where["connect"] = []
+    try:
+        bus = Bus(run, **where, mode="router" if where["listen"] else None)
+    except ZenohConfigError as error:
+        raise SystemExit(f"error: {error}") from None
     services = []
     if "replay" in args.roles:
         from replay.server import ReplayServer

@@ -1,0 +1,260 @@
+"""The secure profile against a real hub on loopback: TLS, passwords per role, access rules.
+
+Also: a default (non-secure) local run listens on loopback only, its services included.
+"""
+import json
+import os
+import stat
+import subprocess
+import sys
+import threading
+import time
+
+import psutil
+import pytest
+import zenoh
+
+from common.bus import Bus, Unreachable, ZenohConfigError, make_config, open_bus
+from conftest import ROOT, free_port
+from launcher.security import PERMISSIONS, ROLES, generate
+
+RUN = "sec"
+
+
+@pytest.fixture(scope="module")
+def secure_hub(tmp_path_factory):
+    """A hub with the secure profile of run RUN, and the directory of its secrets."""
+    secrets = str(tmp_path_factory.mktemp("sec") / "secrets")
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    generate(secrets, RUN, connect=endpoint, listen=endpoint)
+    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--zenoh-config", f"{secrets}/router.json5"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = hub.stdout.readline()
+        assert "hub listening" in line, line + hub.stdout.read()
+        yield secrets, endpoint
+    finally:
+        hub.terminate()
+        hub.wait(timeout=10)
+
+
+def session(secrets: str, role: str) -> Bus:
+    return Bus(RUN, zenoh_config=f"{secrets}/{role}.json5")
+
+
+def client_config(endpoint: str, **settings) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    for key, value in settings.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def received(subscriber, wait: float = 0.6) -> list[bytes]:
+    time.sleep(wait)
+    return [sample.payload.to_bytes() for sample in iter(subscriber.try_recv, None)]
+
+
+def test_secrets_are_owner_only_and_never_printed(tmp_path):
+    out = tmp_path / "secrets"
+    result = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(out), "--run", RUN],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o700
+    for path in out.iterdir():
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o600, path
+    passwords = dict(line.split(":", 1) for line in (out / "passwords.txt").read_text().split())
+    assert sorted(passwords) == sorted(ROLES) and len(set(passwords.values())) == len(ROLES)
+    for password in passwords.values():
+        assert len(password) >= 24 and password not in result.stdout + result.stderr
+    actor = json.loads((out / "actor.json5").read_text())
+    assert actor["transport"]["auth"]["usrpwd"] == {"user": "actor", "password": passwords["actor"]}
+    # A second generation into the same place is refused: nothing is overwritten.
+    again = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(out), "--run", RUN],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "already holds" in again.stderr
+    assert dict(line.split(":", 1) for line in (out / "passwords.txt").read_text().split()) == passwords
+
+
+def test_no_credentials_wrong_password_or_plain_tcp_cannot_open_a_session(secure_hub):
+    secrets, endpoint = secure_hub
+    ca = f"{secrets}/ca.pem"
+    refused = {
+        "no credentials": client_config(endpoint, **{"transport/link/tls/root_ca_certificate": ca}),
+        "wrong password": client_config(endpoint, **{"transport/link/tls/root_ca_certificate": ca,
+                                                      "transport/auth/usrpwd/user": "learner",
+                                                      "transport/auth/usrpwd/password": "not-the-password"}),
+        "another role's password": client_config(endpoint, **{
+            "transport/link/tls/root_ca_certificate": ca, "transport/auth/usrpwd/user": "learner",
+            "transport/auth/usrpwd/password": json.loads(open(f"{secrets}/actor.json5").read())
+            ["transport"]["auth"]["usrpwd"]["password"]}),
+        "no CA to check the router": client_config(endpoint, **{"transport/auth/usrpwd/user": "learner",
+                                                                 "transport/auth/usrpwd/password": "x"}),
+        "plain TCP": client_config("tcp/" + endpoint.split("/", 1)[1]),
+    }
+    for what, config in refused.items():
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(config).close()
+            pytest.fail(f"{what}: the session opened")
+    # Bus says so by name: a client that cannot open raises Unreachable, and open_bus gives
+    # up after its timeout with a message naming the endpoint.
+    bad = os.path.join(os.path.dirname(secrets), "bad.json5")
+    with open(bad, "w") as f:
+        json.dump({"mode": "client", "connect": {"endpoints": [endpoint]},
+                   "transport": {"link": {"tls": {"root_ca_certificate": ca}},
+                                 "auth": {"usrpwd": {"user": "actor", "password": "wrong"}}}}, f)
+    with pytest.raises(Unreachable):
+        Bus(RUN, zenoh_config=bad)
+    with pytest.raises(SystemExit, match=endpoint.replace(".", r"\.") + ".*credentials"):
+        open_bus(RUN, threading.Event(), zenoh_config=bad, timeout=1.0)
+
+
+def test_each_role_may_do_only_its_own_part(secure_hub):
+    secrets, _ = secure_hub
+    buses = {role: session(secrets, role) for role in ("launcher", "replay", "learner", "evaluator", "actor")}
+    try:
+        keys = buses["actor"].keys
+        # Weights: the learner's arrive at the actors and evaluator; an actor's do not.
+        actor_inbox = buses["actor"].session.declare_subscriber(keys.weights, zenoh.handlers.FifoChannel(16))
+        evaluator_inbox = buses["evaluator"].session.declare_subscriber(keys.weights, zenoh.handlers.FifoChannel(16))
+        time.sleep(0.5)
+        buses["actor"].put(keys.weights, b"forged by an actor")
+        buses["launcher"].put(keys.weights, b"forged by the operator")
+        buses["learner"].put(keys.weights, b"genuine")
+        assert received(evaluator_inbox) == [b"genuine"]
+        assert b"genuine" in received(actor_inbox, 0)  # (a session always sees its own puts)
+        # Control: the launcher's stop arrives; an actor's does not.
+        replay_control = buses["replay"].session.declare_subscriber(keys.control, zenoh.handlers.FifoChannel(16))
+        time.sleep(0.5)
+        buses["actor"].put(keys.control, b"stop from an actor")
+        buses["launcher"].put(keys.control, b"stop from the operator")
+        assert received(replay_control) == [b"stop from the operator"]
+        # Sample queries: an actor that answers them is never heard; the replay server is.
+        impostor = buses["actor"].session.declare_queryable(keys.sample, lambda query: query.reply(keys.sample, b"fake batch"))
+        time.sleep(0.5)
+        replies = [r.ok.payload.to_bytes() for r in buses["learner"].session.get(keys.sample, timeout=1.0) if r.ok]
+        assert replies == []
+        genuine = buses["replay"].session.declare_queryable(keys.sample, lambda query: query.reply(keys.sample, b"batch"))
+        time.sleep(0.5)
+        replies = [r.ok.payload.to_bytes() for r in buses["learner"].session.get(keys.sample, timeout=2.0) if r.ok]
+        assert replies == [b"batch"]
+        # ... and only the learner may ask: an actor's query reaches nobody (but itself).
+        replies = [r.ok.payload.to_bytes() for r in buses["actor"].session.get(keys.sample, timeout=1.0) if r.ok]
+        assert b"batch" not in replies
+        # The learner answers weights/latest; an actor that tries to is not heard.
+        impostor_latest = buses["actor"].session.declare_queryable(keys.weights_latest,
+                                                                   lambda query: query.reply(keys.weights_latest, b"fake"))
+        time.sleep(0.5)
+        assert [r for r in buses["evaluator"].session.get(keys.weights_latest, timeout=1.0) if r.ok] == []
+        # Transitions: only actors insert them.
+        replay_inbox = buses["replay"].session.declare_subscriber(keys.transitions, zenoh.handlers.FifoChannel(16))
+        time.sleep(0.5)
+        buses["learner"].put(keys.transitions, b"from the learner")
+        buses["actor"].put(keys.transitions, b"from an actor")
+        assert received(replay_inbox) == [b"from an actor"]
+        # Reading: an actor cannot take the model's stats or other actors' episodes.
+        spy = buses["actor"].session.declare_subscriber(keys.prefix + "/**", zenoh.handlers.FifoChannel(64))
+        time.sleep(0.5)
+        buses["learner"].put(keys.stats_of("learner", "0"), b"learner stats")
+        buses["evaluator"].put(keys.evaluation, b"an evaluation")
+        assert received(spy) == []
+        for entity in (impostor, genuine, impostor_latest):
+            entity.undeclare()
+    finally:
+        for bus in buses.values():
+            bus.close()
+
+
+def test_permissions_cover_every_role_and_name_real_keys():
+    from common.bus import Keys
+
+    keys = Keys(RUN)
+    assert set(PERMISSIONS) == set(ROLES)
+    for role, granted in PERMISSIONS.items():
+        for kind, names in granted.items():
+            for name in names:
+                assert hasattr(keys, name.split("/")[0]), f"{role} {kind}: {name} names no key of common.bus.Keys"
+
+
+def test_zenoh_config_file_is_merged_and_bad_ones_are_named(tmp_path):
+    path = tmp_path / "mine.json5"
+    path.write_text('{ // json5, as zenohd takes it\n  transport: { link: { tx: { batch_size: 8192 } } },\n'
+                    '  connect: { endpoints: ["tcp/10.1.2.3:7447"] } }')
+    config, mode = make_config(zenoh_config=str(path))
+    assert mode == "client"  # a router on another machine: everything through it
+    assert json.loads(config.get_json("transport/link/tx/batch_size")) == 8192
+    assert json.loads(config.get_json("transport/link/tx/lease")) == 3000  # ours, kept beside the file's
+    config, _ = make_config(connect=["tcp/127.0.0.1:9"], zenoh_config=str(path))
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]  # the flag wins
+    path.write_text("{ transport: { link: { tx: { no_such_setting: 1 } } } }")
+    with pytest.raises(ZenohConfigError, match="mine.json5.*no_such_setting"):
+        make_config(zenoh_config=str(path))
+    path.write_text("{ not json5 ")
+    with pytest.raises(ZenohConfigError, match="mine.json5.*not valid json5"):
+        make_config(zenoh_config=str(path))
+    with pytest.raises(ZenohConfigError, match="cannot read"):
+        make_config(zenoh_config=str(tmp_path / "missing.json5"))
+
+
+def listeners(pids: set[int]) -> list[tuple[int, str, int]]:
+    found = []
+    for connection in psutil.net_connections(kind="inet"):
+        if connection.status == psutil.CONN_LISTEN and connection.pid in pids:
+            found.append((connection.pid, connection.laddr.ip, connection.laddr.port))
+    return found
+
+
+def run_and_watch_listeners(tmp_path, *flags) -> tuple[int, list, str]:
+    """A short launcher run; every listening socket of its process tree while it trains."""
+    run_dir = tmp_path / "run"
+    log = open(tmp_path / "launcher.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "launcher", "--run-dir", str(run_dir), "--task", "stacking-2",
+                             "--total-steps", "3000", "--epoch-steps", "1000", "--test-steps", "200",
+                             "--min-replay", "300", *flags], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                            env=dict(os.environ, HOME=str(tmp_path)))
+    seen, services = set(), set()
+    try:
+        deadline = time.monotonic() + 240
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                tree = {proc.pid} | {c.pid for c in psutil.Process(proc.pid).children(recursive=True)}
+            except psutil.NoSuchProcess:
+                break
+            services |= tree
+            seen |= set(listeners(tree))
+            time.sleep(0.5)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.close()
+    return code, sorted(seen), (tmp_path / "launcher.log").read_text()[-3000:], len(services)
+
+
+def test_a_default_local_run_listens_on_loopback_only(tmp_path):
+    port = free_port()
+    code, seen, log, processes = run_and_watch_listeners(tmp_path, "--listen", f"tcp/127.0.0.1:{port}")
+    assert code == 0, log
+    assert processes >= 6  # launcher, hub, replay, learner, evaluator, recorder, actors were all watched
+    assert any(p == port for _, _, p in seen), seen  # the hub's listener was seen
+    assert len({pid for pid, _, _ in seen}) >= 5, seen  # and the services' own peer listeners
+    assert all(ip.startswith("127.") or ip == "::1" for _, ip, _ in seen), seen
+
+
+def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
+    port = free_port()
+    code, seen, log, _ = run_and_watch_listeners(tmp_path, "--secure", "--listen", f"tcp/127.0.0.1:{port}")
+    assert code == 0, log
+    assert "final test epoch 3" in log and "secure profile" in log
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["env_steps"] >= 3000 and summary["restarts"] == [] and summary["failed"] is None
+    assert os.path.exists(tmp_path / "run" / "best.pt")
+    # Every service reached the others through the hub: the only listener is the hub's TLS port.
+    assert {(ip, p) for _, ip, p in seen} == {("127.0.0.1", port)}, seen
+    episodes = os.listdir(tmp_path / "run" / "episodes")
+    assert {"actor-0", "actor-1", "evaluator"} <= set(episodes), episodes  # the recorder got them all
+    assert stat.S_IMODE(os.stat(tmp_path / "run" / "secrets").st_mode) == 0o700
+    assert not any(secret in log for secret in open(tmp_path / "run" / "secrets" / "passwords.txt").read().split())
