@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce compose-tool clean
+.PHONY: run test venv bench targets frames view status reproduce compose-tool compose-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,20 @@ compose-tool:
 
 test: $(STAMP) compose-tool
 	$(PY) -m pytest -q tests $(ARGS)
+
+# `docker compose up` for real: an offline-built image, three compose runs (tests/compose/run.py).
+compose-test: $(STAMP) compose-tool
+	$(PY) tests/compose/run.py $(ARGS)
+
+# The secure compose variant's secrets (docker-compose.secure.yml), owner-only, for the image's
+# user (uid 1000: as root they are given to it).
+compose-secrets: $(STAMP)
+	$(PY) -m launcher.security --out secrets --run $(or $(TGS_RUN),compose) --host zenoh --listen tls/0.0.0.0:7447 \
+	  --connect tls/zenoh:7447 --mount /secrets $(if $(filter 0,$(shell id -u)),--owner 1000)
+
+# Every pinned wheel into wheels/, for an image built without a registry (see Dockerfile).
+wheelhouse: $(STAMP)
+	$(PY) -m pip download --quiet --disable-pip-version-check -d wheels -r requirements.txt -c requirements.lock
 
 targets: $(STAMP)
 	$(PY) -m tools.draw_targets --out docs/targets.png

@@ -14,7 +14,7 @@ import torch
 
 from actors.service import ActorService
 from common.config import config_given
-from common.service import base_parser, serve, setup
+from common.service import base_parser, container_id, serve, setup
 
 
 def main(argv=None) -> None:
@@ -22,9 +22,16 @@ def main(argv=None) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--index", type=int, default=None,
                         help="actor index: its seed and Ape-X epsilon follow it (default 0, or derived from --id)")
-    parser.add_argument("--id", default=None, help="actor id on the bus (default actor-INDEX)")
+    parser.add_argument("--id", default=None,
+                        help="actor id on the bus (default actor-INDEX); 'container': actor-<this container's id>, "
+                             "distinct for every replica of one compose service, host networking included")
     parser.add_argument("--no-episode-logs", action="store_true", help="do not publish episodes for the MCAP/Rerun logs")
+    parser.add_argument("--stay", action="store_true",
+                        help="once the step budget is spent, wait for the run's stop instead of exiting (compose: a "
+                             "container that exits ends the stack)")
     args = parser.parse_args(argv)
+    if args.id == "container":
+        args.id = f"actor-{container_id()}"
     config, run, _ = setup(args, "actor")
     if not config_given(args):
         config = None  # take the run's own from the bus
@@ -35,7 +42,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)
     source = args.id or f"actor-{args.index}"
-    serve(args, run, "actor", source, lambda bus, c: ActorService(c, bus, args.index, source, not args.no_episode_logs), config)
+    serve(args, run, "actor", source, lambda bus, c: ActorService(c, bus, args.index, source, not args.no_episode_logs,
+                                                                  stay=args.stay), config)
 
 
 if __name__ == "__main__":

@@ -55,8 +55,9 @@ class ChunkPublisher:
 
 class ActorService:
     def __init__(self, config: TrainConfig, bus: Bus, index: int, source: str | None = None,
-                 log_episodes: bool = True, role: str = "actor"):
+                 log_episodes: bool = True, role: str = "actor", stay: bool = False):
         self.config, self.bus, self.index = config, bus, index
+        self.stay = stay  # after the budget, wait for the run's stop instead of returning
         self.source = source or f"actor-{index}"
         self.role = role
         self.env = config.make_env()
@@ -119,6 +120,14 @@ class ActorService:
         return self.config.actor_epsilon(self.index, self.global_step)
 
     def run(self, stop, check_control=lambda: False) -> None:
+        self._act(stop, check_control)
+        if self.stay:  # the budget is spent: wait for the run's stop, beating, instead of exiting
+            while not stop.is_set() and not check_control():
+                self.heartbeat.beat(self.stats)
+                stop.wait(0.2)
+        self.close()
+
+    def _act(self, stop, check_control) -> None:
         if not self._wait_for_credit(stop, check_control):
             return
         self.policy.fetch_latest()
@@ -135,7 +144,6 @@ class ActorService:
                 self.loop.reset()
             self._take_flow()
             self.heartbeat.beat(self.stats)
-        self.close()
 
     def stats(self) -> dict:
         return {

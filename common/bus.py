@@ -305,11 +305,12 @@ class Bus:
         self._declared.append(subscriber)
         return AliveWatcher(subscriber, self.keys.alive + "/")
 
-    def alive(self, timeout: float = 1.0) -> list[str]:
-        """Who holds a liveliness token now, as ``role/id`` strings."""
+    def alive(self, timeout: float = 1.0, which: str = "**") -> list[str]:
+        """Who holds a liveliness token now, as ``role/id`` strings (``which``: a key
+        expression under alive/, e.g. one ``role/id``)."""
         prefix = self.keys.alive + "/"
         found = []
-        for reply in self.session.liveliness().get(self.keys.alive + "/**", timeout=timeout):
+        for reply in self.session.liveliness().get(f"{prefix}{which}", timeout=timeout):
             if reply.ok is not None:
                 found.append(str(reply.ok.key_expr)[len(prefix):])
         return sorted(found)

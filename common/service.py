@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
+import socket
 import signal
 import threading
 import time
@@ -40,7 +42,11 @@ def setup(args, role: str):
     config = config_from_args(args)
     run_dir = args.run_dir or os.path.join("runs", args.run or "default")
     run = args.run or os.path.basename(os.path.abspath(run_dir))
-    os.makedirs(run_dir, exist_ok=True)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as error:
+        raise SystemExit(f"error: cannot create the run directory {run_dir}: {error.strerror} (user id {os.getuid()}; "
+                         "in Docker the bind-mounted runs/ must be writable by the image's user, uid 1000)") from None
     return config, run, run_dir
 
 
@@ -73,6 +79,17 @@ def open_bus(args, run: str, stop) -> Bus | None:
         return bus_module.open_bus(run, stop, **bus_arguments(args))
     except ZenohConfigError as error:
         raise SystemExit(f"error: {error}") from None
+
+
+def container_id() -> str:
+    """The first 12 hex digits of this Docker container's id (from the bind mount of its
+    /etc/hostname, which is there with any network mode), else HOSTNAME-PID."""
+    try:
+        with open("/proc/self/mountinfo") as f:
+            found = re.search(r"/containers/([0-9a-f]{64})/", f.read())
+    except OSError:
+        found = None
+    return found.group(1)[:12] if found else f"{socket.gethostname()}-{os.getpid()}"
 
 
 PARENT_ENV = "TGS_PARENT_PID"

@@ -93,49 +93,86 @@ class Monitor:
         return out
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    """Exit 0 once the run's final test epoch is in (also when it was before we started),
+    1 when the run stopped before it, 130 on Ctrl-C/SIGTERM."""
     import argparse
+    import os
+    import signal
+    import sys
+    import threading
 
     from tqdm import tqdm
 
-    import threading
-
     from common.bus import open_bus
-    from common.service import add_zenoh_config_argument, bus_arguments
+    from common.results import read_evaluations
+    from common.service import add_zenoh_config_argument, bus_arguments, config_from_bus
 
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__ + "\n" + main.__doc__)
     parser.add_argument("--connect", default=None, help="hub endpoint(s)")
     parser.add_argument("--run", required=True)
-    parser.add_argument("--total-steps", type=int, default=0, help="for the progress bar")
-    parser.add_argument("--run-dir", default=None, help="write training curves (training.rrd) here")
+    parser.add_argument("--run-dir", default=None, help="the run's directory: its evaluations.jsonl counts, curves go here")
     parser.add_argument("--rerun-connect", default=None, help="also stream curves to a Rerun viewer at this URL")
     add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
-    bus = open_bus(args.run, threading.Event(), **bus_arguments(args), timeout=60)
-    curves = None
-    if args.run_dir:
-        from launcher.curves import TrainingCurves
-
-        curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
-    monitor = Monitor(bus, args.total_steps, curves)
-    control = bus.subscribe(bus.keys.control, "control")
-    bar = tqdm(total=args.total_steps or None, unit="step", dynamic_ncols=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    bus = open_bus(args.run, stop, **bus_arguments(args), timeout=120)
+    if bus is None:
+        return 130
+    curves = bar = None
+    stopped_at = None
     try:
-        while not any(True for _ in control.poll()):  # the run's end (a stop) ends the monitor too
+        config = config_from_bus(bus, stop)  # the run's own: its budget and final epoch
+        if config is None:
+            return 130
+        final = config.final_epoch
+        results = os.path.join(args.run_dir, "evaluations.jsonl") if args.run_dir else None
+
+        def over() -> bool:
+            if any(e["epoch"] >= final for e in monitor.evaluations):
+                return True
+            return bool(results) and any(e["epoch"] >= final for e in read_evaluations(results))
+
+        if args.run_dir:
+            from launcher.curves import TrainingCurves
+
+            curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
+        monitor = Monitor(bus, config.total_steps, curves)
+        if over():
+            print(f"run {args.run} is already over: its final test epoch ({final}) is in {results}; "
+                  "start a new run under another name (see the README)", flush=True)
+            return 0
+        control = bus.subscribe(bus.keys.control, "control")
+        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True,
+                   mininterval=0.5 if sys.stderr.isatty() else 15.0)
+        last_check = 0.0
+        while not stop.is_set():
             monitor.poll()
-            bar.n = monitor.env_steps
-            bar.set_postfix(monitor.postfix(), refresh=True)
+            bar.n = min(monitor.env_steps, config.total_steps)
+            bar.set_postfix(monitor.postfix(), refresh=False)
+            bar.update(0)
+            if any(True for _ in control.poll()) and stopped_at is None:
+                stopped_at = time.monotonic()  # the final evaluation may still be on its way
+            if time.monotonic() - last_check > 5.0 or stopped_at is not None:
+                last_check = time.monotonic()
+                if over():
+                    return 0
+            if stopped_at is not None and time.monotonic() - stopped_at > 10.0:
+                print(f"the run was stopped before its final test epoch ({final})", file=sys.stderr)
+                return 1
             time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
+        return 130
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         if curves is not None:
             curves.close()
         bus.close()
-        if monitor.evaluations:
+        if "monitor" in locals() and monitor.evaluations:
             print(json.dumps(monitor.evaluations[-1], indent=1))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

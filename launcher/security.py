@@ -50,6 +50,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "subscribe": ["transitions", "control"],
         "answer": ["sample", "config"],
         "token": ["alive/replay/*"],
+        "watch": ["alive/replay/*"],  # its container's healthcheck
     },
     "learner": {
         "publish": ["weights", "stats/learner/*"],
@@ -57,12 +58,14 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "answer": ["weights_latest"],
         "ask": ["sample", "config"],
         "token": ["alive/learner/*"],
+        "watch": ["alive/learner/*"],  # its container's healthcheck
     },
     "evaluator": {
         "publish": ["evaluation", "control", "episodes/evaluator/*", "episode_logs/evaluator/*", "stats/evaluator/*"],
         "subscribe": ["weights", "flow", "control"],
         "ask": ["weights_latest", "config"],
         "token": ["alive/evaluator/*"],
+        "watch": ["alive/evaluator/*"],  # its container's healthcheck
         "advanced_publish": ["episode_logs/evaluator/*"],
     },
     "recorder": {
@@ -70,6 +73,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "subscribe": ["episode_logs/**", "control"],
         "ask": ["config"],
         "token": ["alive/recorder/*"],
+        "watch": ["alive/recorder/*"],  # its container's healthcheck
         "advanced_subscribe": ["episode_logs/**"],
     },
     "actor": {
@@ -77,6 +81,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "subscribe": ["weights", "flow", "control"],
         "ask": ["weights_latest", "config"],
         "token": ["alive/actor/*"],
+        "watch": ["alive/actor/*"],  # its container's healthcheck
         "advanced_publish": ["episode_logs/actor/*"],
     },
 }
@@ -189,10 +194,11 @@ def _write_private(path: str, data: bytes | str) -> None:
 
 
 def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.0.0.1:7447",
-             listen: str = "tls/127.0.0.1:7447", mount: str | None = None) -> str:
+             listen: str = "tls/127.0.0.1:7447", mount: str | None = None, owner: int | None = None) -> str:
     """Write the secure profile for ``run`` into ``out`` (see the module docstring); returns
     ``out``. ``mount``: where the services will see this directory (a container's mount
-    point), if not at ``out`` itself. Refuses to overwrite a directory that has secrets."""
+    point), if not at ``out`` itself; ``owner``: the user id to own the files (the image's
+    user, 1000, for compose). Refuses to overwrite a directory that has secrets."""
     from common.bus import Keys
 
     Keys(run)  # the run name is valid
@@ -232,6 +238,9 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
                           "auth": {"usrpwd": {"user": role, "password": password}}},
         }
         _write_private(os.path.join(out, f"{role}.json5"), json.dumps(client, indent=1))
+    if owner is not None:
+        for name in [".", *os.listdir(out)]:
+            os.chown(os.path.join(out, name), owner, owner)
     return out
 
 
@@ -245,10 +254,11 @@ def main(argv=None) -> int:
     parser.add_argument("--listen", default="tls/127.0.0.1:7447", help="the endpoint the router config listens on")
     parser.add_argument("--mount", default=None,
                         help="where the services and router will see this directory (e.g. a container mount point)")
+    parser.add_argument("--owner", type=int, default=None, help="user id to own the files (compose: the image's, 1000)")
     args = parser.parse_args(argv)
     try:
-        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount)
-    except (ValueError, FileExistsError) as error:
+        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, args.owner)
+    except (ValueError, FileExistsError, PermissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"wrote the secure profile for run {args.run} to {args.out} (owner-only): router.json5 for the router, "

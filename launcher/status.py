@@ -15,7 +15,7 @@ import threading
 import time
 
 from common.bus import Bus, ZenohConfigError, open_bus
-from common.service import add_zenoh_config_argument, bus_arguments
+from common.service import add_zenoh_config_argument, bus_arguments, container_id
 
 
 def collect(bus: Bus, seconds: float) -> dict[str, dict]:
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
     parser.add_argument("--alive", metavar="ROLE/ID", default=None,
                         help="only check that this service holds its liveliness token (exit 0) or not (exit 2): "
-                             "a container healthcheck")
+                             "a container healthcheck ('actor/container': the actor of this container)")
     add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -109,11 +109,13 @@ def main(argv=None) -> int:
     except (SystemExit, ZenohConfigError) as error:
         print(error if isinstance(error, SystemExit) else f"error: {error}", file=sys.stderr)
         return 1
+    if args.alive == "actor/container":
+        args.alive = f"actor/actor-{container_id()}"
     if args.alive:
         try:
             deadline = time.monotonic() + args.seconds
             while time.monotonic() < deadline:
-                if args.alive in bus.alive(timeout=0.5):
+                if args.alive in bus.alive(timeout=0.5, which=args.alive):  # (a role may ask for its own only)
                     return 0
         finally:
             bus.close()

@@ -47,10 +47,10 @@ class Supervisor:
     def __init__(self, spawn: Callable[[str, list[str]], object], *, hang_timeout: float = 60.0,
                  max_failures: int = 5, failure_window: float = 300.0, backoff_start: float = 1.0,
                  backoff_max: float = 30.0, clock: Callable[[], float] = time.monotonic,
-                 report: Callable[[str], None] = print):
+                 report: Callable[[str], None] = print, log_hint: str = "see logs/{name}.log"):
         if hang_timeout <= 0 or max_failures < 1 or failure_window <= 0 or backoff_start < 0:
             raise ValueError("hang_timeout and failure_window must be > 0, max_failures >= 1, backoff_start >= 0")
-        self.spawn, self.clock, self.report = spawn, clock, report
+        self.spawn, self.clock, self.report, self.log_hint = spawn, clock, report, log_hint
         self.hang_timeout, self.max_failures, self.failure_window = hang_timeout, max_failures, failure_window
         self.backoff_start, self.backoff_max = backoff_start, backoff_max
         self.children: list[Child] = []
@@ -117,7 +117,7 @@ class Supervisor:
         self._failures[child.role] = recent
         if len(recent) >= self.max_failures:
             return (f"{child.name} failed {len(recent)} times within {self.failure_window:.0f} s (last: {reason}); "
-                    f"giving up; see logs/{child.name}.log")
+                    f"giving up; {self.log_hint.format(name=child.name)}")
         delay = min(self.backoff_max, self.backoff_start * 2 ** (len(recent) - 1))
         child.restart_at = now + delay
         self.restarts.append({"time": time.time(), "role": child.role, "name": child.name, "reason": reason,
