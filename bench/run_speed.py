@@ -1,6 +1,8 @@
-"""Whole-run throughput of `make run`, this tree against another commit, side by side.
+"""Whole-run throughput of `make run`, this tree against another commit (or against itself
+with extra flags), side by side.
 
     python -m bench.run_speed --baseline d10ff4e [--rounds 2] [--total-steps 80000] [launcher flags]
+    python -m bench.run_speed --with-flags=--secure [...]      # the cost of the secure profile
 
 Checks the baseline commit out into a temporary git worktree and, round after round,
 alternates a launcher run of each tree with the same flags (same venv, fresh run directory
@@ -42,28 +44,40 @@ def one_run(tree: str, flags: list[str]) -> tuple[float, int, float]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--baseline", required=True, help="commit to compare against")
+    parser.add_argument("--baseline", default=None, help="commit to compare against")
+    parser.add_argument("--with-flags", default=None,
+                        help="instead of a commit: this tree with these extra launcher flags against it without them")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--total-steps", type=int, default=80_000)
     args, flags = parser.parse_known_args(argv)
+    if (args.baseline is None) == (args.with_flags is None):
+        parser.error("give one of --baseline COMMIT or --with-flags FLAGS")
     flags = ["--total-steps", str(args.total_steps), *flags]
-    worktree = tempfile.mkdtemp(prefix="tgs-baseline-")
-    subprocess.run(["git", "worktree", "add", "--detach", worktree, args.baseline], cwd=ROOT, check=True,
-                   capture_output=True)
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    worktree = None
+    if args.baseline:
+        worktree = tempfile.mkdtemp(prefix="tgs-baseline-")
+        subprocess.run(["git", "worktree", "add", "--detach", worktree, args.baseline], cwd=ROOT, check=True,
+                       capture_output=True)
+        variants = [(args.baseline, worktree, flags), (head, ROOT, flags)]
+    else:
+        variants = [(f"{head}", ROOT, flags), (f"{head} {args.with_flags}", ROOT, flags + args.with_flags.split())]
     print(machine())
-    print(f"launcher flags: {' '.join(flags)}; baseline {args.baseline}, this tree {head} (+ uncommitted changes, if any)")
-    rates: dict[str, list[float]] = {args.baseline: [], head: []}
+    print(f"launcher flags: {' '.join(flags)}; " + " against ".join(name for name, _, _ in variants)
+          + " (+ uncommitted changes, if any)")
+    rates: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     try:
         for k in range(args.rounds):
-            for name, tree in ((args.baseline, worktree), (head, ROOT)):
-                rate, steps, wall = one_run(tree, flags)
+            for name, tree, variant_flags in variants:
+                rate, steps, wall = one_run(tree, variant_flags)
                 rates[name].append(rate)
                 print(f"  round {k + 1}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s", flush=True)
     finally:
-        subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)
-    base, this = statistics.median(rates[args.baseline]), statistics.median(rates[head])
-    print(f"| {args.baseline} (baseline) | {base:,.0f} steps/s |\n| {head} | {this:,.0f} steps/s |\n"
+        if worktree:
+            subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)
+    (first, _, _), (second, _, _) = variants
+    base, this = statistics.median(rates[first]), statistics.median(rates[second])
+    print(f"| {first} (baseline) | {base:,.0f} steps/s |\n| {second} | {this:,.0f} steps/s |\n"
           f"| ratio (median of {args.rounds} interleaved rounds) | {this / base:.2f} |")
 
 

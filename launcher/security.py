@@ -14,8 +14,8 @@ Writes, into a directory only its owner can read (files 0600):
   TLS only, user/password authentication, and access control that denies by default and
   allows each role exactly what it does on the bus (``PERMISSIONS`` below);
 - ``<role>.json5`` for each role: a client config with the router's endpoint, the CA to
-  check it against, and that role's user and password. A service takes it with
-  ``--zenoh-config``.
+  check it against (inline), and that role's user and password: the one file a service
+  needs, here or on another machine (``--zenoh-config``).
 
 Nothing secret is printed. Sessions in client mode send everything through the router,
 so the router's access control sees every message: a role can only publish, subscribe,
@@ -24,6 +24,7 @@ query and answer on the keys listed for it.
 from __future__ import annotations
 
 import argparse
+import base64
 import datetime
 import ipaddress
 import json
@@ -234,7 +235,8 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
         client = {
             "mode": "client",
             "connect": {"endpoints": [connect]},
-            "transport": {"link": {"tls": {"root_ca_certificate": f"{seen}/ca.pem"}},
+            # The CA inline: a role's file is all another machine needs to join.
+            "transport": {"link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca).decode()}},
                           "auth": {"usrpwd": {"user": role, "password": password}}},
         }
         _write_private(os.path.join(out, f"{role}.json5"), json.dumps(client, indent=1))

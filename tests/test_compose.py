@@ -1,4 +1,6 @@
-"""docker-compose.yml is valid and every service's entry point starts (no Docker engine here)."""
+"""docker-compose.yml and its variants are valid and every service's entry point starts.
+
+The compose run itself, with a Docker engine, is tests/compose/run.py (`make compose-test`)."""
 import os
 import re
 import shutil
@@ -10,6 +12,10 @@ import pytest
 from tests.helpers import ROOT
 
 COMPOSE = os.path.join(ROOT, "docker-compose.yml")
+OVERRIDE = os.path.join(ROOT, "docker-compose.override.yml")
+SECURE = os.path.join(ROOT, "docker-compose.secure.yml")
+TEST_OVERRIDE = os.path.join(ROOT, "tests", "compose", "docker-compose.test.yml")
+TEST_SECURE = os.path.join(ROOT, "tests", "compose", "docker-compose.test-secure.yml")
 
 
 def test_compose_file_is_valid():
@@ -17,12 +23,23 @@ def test_compose_file_is_valid():
         # CI (.ci/run sets TGS_CI) must validate the file: a missing tool is a failure there.
         assert not os.environ.get("TGS_CI"), "docker-compose is missing in CI (make test installs it with apt)"
         pytest.skip("docker-compose is not installed (make test installs it with apt)")
-    result = subprocess.run(["docker-compose", "-f", COMPOSE, "config", "-q"], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    resolved = subprocess.run(["docker-compose", "-f", COMPOSE, "config", "--services"], capture_output=True, text=True, timeout=60)
-    assert set(resolved.stdout.split()) == {"zenoh", "replay", "learner", "evaluator", "recorder", "monitor", "actor"}
+    variants = [[COMPOSE], [COMPOSE, OVERRIDE], [COMPOSE, OVERRIDE, SECURE],
+                [COMPOSE, SECURE, TEST_OVERRIDE, TEST_SECURE]]
+    for files in variants:
+        flags = [a for f in files for a in ("-f", f)]
+        env = dict(os.environ, TGS_IMAGE="x", TGS_PORT="1")
+        result = subprocess.run(["docker-compose", *flags, "config", "-q"], capture_output=True, text=True, timeout=60, env=env)
+        assert result.returncode == 0, (files, result.stderr)
+        resolved = subprocess.run(["docker-compose", *flags, "config", "--services"], capture_output=True, text=True,
+                                  timeout=60, env=env)
+        assert set(resolved.stdout.split()) == {"zenoh", "replay", "learner", "evaluator", "recorder", "monitor", "actor"}
+    # The router's port is published on loopback only, unless TGS_BIND says otherwise; no REST API.
+    published = subprocess.run(["docker-compose", "-f", COMPOSE, "-f", OVERRIDE, "config"], capture_output=True,
+                               text=True, timeout=60).stdout
+    assert "- 127.0.0.1:7447:7447" in published and "8000" not in published
     text = open(COMPOSE).read()
-    assert text.count("restart: on-failure") == 1 and text.count("healthcheck:") == 5  # the anchor, and each service
+    # Supervision lives in each container (launcher.keep), so that --abort-on-container-exit ends the stack.
+    assert text.count('restart: "no"') == 1 and text.count("python -m launcher.keep --") == 5
 
 
 def test_compose_has_the_router_and_actor_replicas():
@@ -33,7 +50,9 @@ def test_compose_has_the_router_and_actor_replicas():
 
 def test_every_service_command_starts():
     modules = sorted(set(re.findall(r"python -m ([\w.]+)", open(COMPOSE).read())))
-    assert modules == ["actors", "evaluator", "launcher.monitor", "launcher.status", "learner", "recorder", "replay"]
-    for module in modules + ["launcher", "launcher.hub", "launcher.status", "launcher.together", "reproduce", "tools.view"]:
+    assert modules == ["launcher.keep", "launcher.monitor", "launcher.status"]
+    kept = sorted(set(re.findall(r"python -m launcher.keep -- ([\w.]+)", open(COMPOSE).read())))
+    assert kept == ["actors", "evaluator", "learner", "recorder", "replay"]
+    for module in modules + kept + ["launcher", "launcher.hub", "launcher.together", "launcher.security", "reproduce", "tools.view"]:
         result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=120)
         assert result.returncode == 0 and "usage" in result.stdout, (module, result.stderr[-1000:])
