@@ -1,8 +1,11 @@
 """The Zenoh bus: sessions, key expressions, and the safe way to send and receive.
 
-Keys of a run live under ``tgs/<run>/``. Each process opens one session in peer mode that
-connects to a hub (a router: the launcher's embedded one, or the official ``eclipse/zenoh``
-router in Docker). Multicast scouting is off: peers find each other through the hub only.
+Keys of a run live under ``tgs/<run>/``. Each process opens one session that connects to a
+hub (a router: the launcher's embedded one, or the official ``eclipse/zenoh`` router in
+Docker): as a peer listening on loopback only when the hub is plain TCP on loopback, else as
+a client of the router (``make_config``). Multicast scouting is off: sessions find each other
+through the hub only. ``--zenoh-config`` files (TLS, credentials; the secure profile's) are
+merged over these settings.
 
 Traps handled here (measured on Zenoh 1.10): every ``put`` uses congestion control BLOCK and
 reliable delivery (the default DROP lost 39% of messages at full speed); receiving uses pull
@@ -139,8 +142,7 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     if mode == "peer" and not listen and "listen" not in tree:
         # Zenoh's default peer listener is tcp/[::]:0, every interface: keep it on loopback
         # where there is a hub to route through, none at all where there is nothing to reach.
-        listen = ["tcp/127.0.0.1:0"] if reach else []
-        _insert(config, "listen/endpoints", listen, source)
+        _insert(config, "listen/endpoints", ["tcp/127.0.0.1:0"] if reach else [], source)
     _insert_tree(config, tree, source)
     if connect:
         _insert(config, "connect/endpoints", list(connect), source)

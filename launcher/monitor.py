@@ -163,7 +163,7 @@ def main(argv=None) -> int:
                 print(f"the run was stopped before its final test epoch ({final})", file=sys.stderr)
                 return 1
             time.sleep(0.5)
-        return 130
+        return 0 if over() else 130  # stopped with the stack: did the run get to its end first?
     finally:
         if bar is not None:
             bar.close()

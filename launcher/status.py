@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -104,6 +105,9 @@ def main(argv=None) -> int:
                              "a container healthcheck ('actor/container': the actor of this container)")
     add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
+    secure = os.path.join("runs", args.run, "secrets", "launcher.json5")
+    if not args.zenoh_config and not args.connect and os.path.exists(secure):
+        args.zenoh_config = secure  # a secure run of this machine: ask as its operator
     try:
         bus = open_bus(args.run, threading.Event(), **bus_arguments(args), timeout=args.seconds + 3)
     except (SystemExit, ZenohConfigError) as error:
