@@ -25,7 +25,7 @@ import torch
 
 from actors.service import ActorService
 from bench.common import free_port, machine
-from common.bus import Bus, Keys
+from common.bus import Keys, open_bus
 from common.config import TrainConfig
 
 
@@ -94,7 +94,7 @@ def main(argv=None) -> None:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     recorder = subprocess.Popen([sys.executable, "-m", "recorder", "--connect", endpoint, *flags],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    bus = Bus("bench", connect=[endpoint])
+    bus = open_bus("bench", connect=[endpoint], timeout=60)
     try:
         deadline = time.monotonic() + 60
         while not {"replay/0", "recorder/0"} <= set(bus.alive(timeout=0.5)):

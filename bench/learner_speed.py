@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from bench.common import free_port, machine, realistic_chunks
-from common.bus import Bus
+from common.bus import open_bus
 from common.config import TrainConfig
 from common.networks import QNetwork
 from learner.gdqn import GDQNLearner
@@ -36,11 +36,11 @@ from learner.service import LearnerService
 LISTENER = r"""
 import sys, time, statistics
 sys.path.insert(0, ".")
-from common.bus import Bus
+from common.bus import open_bus
 from common.config import TrainConfig
 from common.policy import Policy
 config = TrainConfig(task="stacking-2", reward="overlap").resolve()
-bus = Bus("bench", connect=[{endpoint!r}])
+bus = open_bus("bench", connect=[{endpoint!r}], timeout=60)
 policy = Policy(config, bus)
 bus.declare_alive("listener", "0")
 latencies, version, deadline = [], 0, time.monotonic() + {seconds}
@@ -78,7 +78,7 @@ def bare_updates_per_second(seconds: float) -> float:
 
 def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, list[float]]:
     config = bench_config()
-    bus = Bus("bench", connect=[endpoint])
+    bus = open_bus("bench", connect=[endpoint], timeout=60)
     listener = subprocess.Popen([sys.executable, "-c", LISTENER.format(endpoint=endpoint, seconds=seconds + 4)],
                                 stdout=subprocess.PIPE, text=True)
     while "listener/0" not in bus.alive(timeout=0.5):
@@ -109,7 +109,7 @@ def main(argv=None) -> None:
         [sys.executable, "-m", "launcher.together", "replay", "--listen", endpoint, "--run", "bench", "--run-dir", tempfile.mkdtemp(prefix="tgs-bench-"),
          "--replay-snapshot-every", "0", "--task", "stacking-2", "--replay-capacity", "50000", "--min-replay", "100", "--samples-per-insert", "1e9",
          "--rate-error-buffer", "1e12"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    bus = Bus("bench", connect=[endpoint])
+    bus = open_bus("bench", connect=[endpoint], timeout=60)
     try:
         while "replay/0" not in bus.alive(timeout=0.5):
             time.sleep(0.2)

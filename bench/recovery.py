@@ -25,7 +25,7 @@ import time
 import psutil
 
 from bench.common import free_port, machine
-from common.bus import Bus
+from common.bus import Bus, open_bus
 
 # How to recognise each role's process among the launcher's children.
 ROLES = {
@@ -126,7 +126,7 @@ def main(argv=None) -> None:
     launcher = start_launcher(run_dir, port, ["--total-steps", str(args.total_steps), *flags], os.path.join(run_dir, "launcher.out"))
     print(machine())
     print(f"run directory {run_dir}; flags: --total-steps {args.total_steps} {' '.join(flags)}")
-    bus = Bus(os.path.basename(run_dir), connect=[f"tcp/127.0.0.1:{port}"])
+    bus = open_bus(os.path.basename(run_dir), connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     try:
         wait_for_first_epoch(launcher, run_dir, 300)
         rows = []

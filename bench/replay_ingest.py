@@ -22,13 +22,13 @@ import time
 import msgpack
 
 from bench.common import free_port, machine, realistic_chunks
-from common.bus import Bus
+from common.bus import Bus, open_bus
 
 RAW_SUBSCRIBER = r"""
 import sys, time, zenoh
 sys.path.insert(0, {root!r})
 from common.bus import make_config
-session = zenoh.open(make_config("router", listen=[{endpoint!r}]))
+session = zenoh.open(make_config("router", listen=[{endpoint!r}])[0])
 sub = session.declare_subscriber({key!r}, zenoh.handlers.FifoChannel(512))
 print("ready", flush=True)
 count, first = 0, None
@@ -53,7 +53,7 @@ def raw_round(chunks: list[bytes], transitions: int) -> float:
     code = RAW_SUBSCRIBER.format(root=os.getcwd(), endpoint=endpoint, key="tgs/bench/transitions", n=len(chunks))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
-    bus = Bus("bench", connect=[endpoint])
+    bus = open_bus("bench", connect=[endpoint], timeout=60)
     time.sleep(1.0)
     publish(bus, bus.keys.transitions, chunks)
     elapsed = float(proc.stdout.readline().split()[1])
@@ -70,7 +70,7 @@ def replay_round(chunks: list[bytes], transitions: int) -> float:
          "--replay-capacity", str(transitions + 10), "--min-replay", "10", "--rate-error-buffer", "1e12",
          "--replay-snapshot-every", "0"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    bus = Bus("bench", connect=[endpoint])
+    bus = open_bus("bench", connect=[endpoint], timeout=60)
     flow = bus.subscribe(bus.keys.flow, "flow")  # the replay's insert count, every few ms
     deadline = time.monotonic() + 60
     while "replay/0" not in bus.alive(timeout=0.5):

@@ -19,7 +19,7 @@ import psutil
 
 from bench.common import free_port, machine
 from bench.recovery import find_child, start_launcher
-from common.bus import Bus
+from common.bus import open_bus
 
 NAMES = ("launcher", "hub", "replay", "learner", "evaluator", "recorder", "actor-0", "actor-1")
 
@@ -42,7 +42,7 @@ def main(argv=None) -> None:
     launcher = start_launcher(run_dir, port, flags, os.path.join(run_dir, "launcher.out"))
     print(machine())
     print(f"run directory {run_dir}; launcher flags: {' '.join(flags)}")
-    bus = Bus(os.path.basename(run_dir), connect=[f"tcp/127.0.0.1:{port}"])
+    bus = open_bus(os.path.basename(run_dir), connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     stats = bus.subscribe(bus.keys.stats + "/replay/0", "stats", latest_only=True)
     replay: dict = {}
     print("| min | env steps | replay size | " + " | ".join(f"{n} MiB" for n in NAMES) + " |")

@@ -2,8 +2,8 @@
 
 Keys of a run live under ``tgs/<run>/``. Each process opens one session that connects to a
 hub (a router: the launcher's embedded one, or the official ``eclipse/zenoh`` router in
-Docker): as a peer listening on loopback only when the hub is plain TCP on loopback, else as
-a client of the router (``make_config``). Multicast scouting is off: sessions find each other
+Docker), as a client of that router: every message goes through it, and only the hub
+listens (``make_config``). Multicast scouting is off: sessions find each other
 through the hub only. ``--zenoh-config`` files (TLS, credentials; the secure profile's) are
 merged over these settings.
 
@@ -18,6 +18,7 @@ import collections
 import json
 import logging
 import os
+import threading
 import time
 from typing import Iterator
 
@@ -69,13 +70,6 @@ def endpoints(text: str | None, default: bool = True) -> list[str]:
     return items
 
 
-def is_local(endpoint: str) -> bool:
-    """A plain TCP endpoint on this machine's loopback (the default embedded hub)."""
-    protocol, _, address = endpoint.partition("/")
-    host = address.rpartition(":")[0].strip("[]")
-    return protocol == "tcp" and (host.startswith("127.") or host in ("localhost", "::1"))
-
-
 class ZenohConfigError(ValueError):
     """A ``--zenoh-config`` file that cannot be read or that Zenoh refuses; names file and key."""
 
@@ -119,11 +113,12 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     """A session's configuration and mode: the project's settings, then the ``zenoh_config``
     file's (its keys win), then ``connect``/``listen`` and an explicit ``mode`` (they win).
 
-    Mode, when neither ``mode`` nor the file sets one: ``peer`` when every endpoint is plain
-    TCP on loopback (the default local run: peers then talk to each other directly, over
-    listeners on 127.0.0.1 only), else ``client``: every message goes through the router,
-    which is what lets the router's access control see all of it, and what a session on
-    another machine needs (peers there could not reach loopback listeners here).
+    Mode, when neither ``mode`` nor the file sets one: ``client`` of the hub, so that every
+    message goes through the router: the router's access control sees all of it, sessions
+    on other machines need nothing but the router's address, and no session but the hub
+    opens a listener. (Zenoh 1.x peers need a full mesh of direct links, which did not always
+    form under load; routing through the hub measured the same run rate: BENCHMARKS.md.) A
+    session with nowhere to connect (unit tests) is a peer with no listener.
     """
     tree = load_zenoh_config(zenoh_config) if zenoh_config else {}
     source = zenoh_config or "bus settings"
@@ -131,7 +126,7 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     if isinstance(file_connect, dict):  # one list per mode
         file_connect = [e for per_mode in file_connect.values() for e in per_mode]
     reach = list(connect) or list(file_connect)
-    mode = mode or tree.get("mode") or ("peer" if all(is_local(e) for e in reach) else "client")
+    mode = mode or tree.get("mode") or ("client" if reach else "peer")
     config = zenoh.Config()
     _insert(config, "scouting/multicast/enabled", False, source)
     _insert(config, "scouting/gossip/enabled", True, source)
@@ -140,9 +135,7 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     # Advanced publishers (a cache that a restarted subscriber can query) need timestamps.
     _insert(config, "timestamping/enabled", True, source)
     if mode == "peer" and not listen and "listen" not in tree:
-        # Zenoh's default peer listener is tcp/[::]:0, every interface: keep it on loopback
-        # where there is a hub to route through, none at all where there is nothing to reach.
-        _insert(config, "listen/endpoints", ["tcp/127.0.0.1:0"] if reach else [], source)
+        _insert(config, "listen/endpoints", [], source)  # Zenoh's default for a peer: tcp/[::]:0, every interface
     _insert_tree(config, tree, source)
     if connect:
         _insert(config, "connect/endpoints", list(connect), source)
@@ -162,13 +155,15 @@ class Unreachable(ConnectionError):
     """A client session could not open: its router is down, unreachable, or refused it."""
 
 
-def open_bus(run: str, stop, connect: list[str] = (), listen: list[str] = (), zenoh_config: str | None = None,
+def open_bus(run: str, stop=None, connect: list[str] = (), listen: list[str] = (), zenoh_config: str | None = None,
              mode: str | None = None, timeout: float | None = None, say=None) -> "Bus | None":
     """A ``Bus`` that has reached its hub, saying so (``say``, default a log warning) with
     a doubling interval while it has not. Zenoh retries by itself once a session is open;
     a client session cannot open without its router, so that is retried here. None if
-    ``stop`` is set first; SystemExit naming the endpoint after ``timeout`` seconds."""
+    ``stop`` (an Event; None: never) is set first; SystemExit naming the endpoint after
+    ``timeout`` seconds."""
     say = say or log.warning
+    stop = stop or threading.Event()
     started, next_warning, bus = time.monotonic(), 2.0, None
     config, chosen_mode = make_config(mode, connect, listen, zenoh_config)
     where = ", ".join(config_endpoints(config, chosen_mode)) + (f" (from {zenoh_config})" if zenoh_config else "")

@@ -239,9 +239,9 @@ def test_a_default_local_run_listens_on_loopback_only(tmp_path):
     code, seen, log, processes = run_and_watch_listeners(tmp_path, "--listen", f"tcp/127.0.0.1:{port}")
     assert code == 0, log
     assert processes >= 6  # launcher, hub, replay, learner, evaluator, recorder, actors were all watched
-    assert any(p == port for _, _, p in seen), seen  # the hub's listener was seen
-    assert len({pid for pid, _, _ in seen}) >= 5, seen  # and the services' own peer listeners
-    assert all(ip.startswith("127.") or ip == "::1" for _, ip, _ in seen), seen
+    # The hub's is the only listener (services are its clients: Zenoh's default peer listener,
+    # tcp/[::]:0 on every interface, is never opened), and it is on loopback.
+    assert {(ip, p) for _, ip, p in seen} == {("127.0.0.1", port)}, seen
 
 
 def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
@@ -252,7 +252,7 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and summary["restarts"] == [] and summary["failed"] is None
     assert os.path.exists(tmp_path / "run" / "best.pt")
-    # Every service reached the others through the hub: the only listener is the hub's TLS port.
+    # The only listener is the hub's TLS port.
     assert {(ip, p) for _, ip, p in seen} == {("127.0.0.1", port)}, seen
     episodes = os.listdir(tmp_path / "run" / "episodes")
     assert {"actor-0", "actor-1", "evaluator"} <= set(episodes), episodes  # the recorder got them all

@@ -11,7 +11,7 @@ import numpy as np
 
 from bench.recovery import KILLED_IN_TURN, kill_and_wait, start_launcher, wait_for_first_epoch
 from common import wire
-from common.bus import Bus
+from common.bus import Bus, open_bus
 from common.checkpoint import newest_checkpoint
 from recorder.episode_files import read_index
 from tests.conftest import free_port
@@ -36,7 +36,7 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
         "--task", "stacking-2", "--total-steps", "80000", "--epoch-steps", "10000", "--test-steps", "200",
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "500", "--hang-timeout", "15",
     ], str(tmp_path / "launcher.out"))
-    bus = Bus("run", connect=[f"tcp/127.0.0.1:{port}"])
+    bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     back = {}
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
@@ -136,7 +136,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     launcher = start_launcher(run_dir, port, [
         "--task", "stacking-2", "--total-steps", "16000", "--epoch-steps", "4000", "--test-steps", "200", "--min-replay", "300",
     ], str(tmp_path / "launcher.out"))
-    bus = Bus("run", connect=[f"tcp/127.0.0.1:{port}"])
+    bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     rng = np.random.default_rng(0)
     sent = 0
     try:

@@ -7,7 +7,7 @@ import sys
 import msgpack
 
 from common import wire
-from common.bus import Bus
+from common.bus import open_bus
 from tests.helpers import ROOT, start, stop, tail, wait_for
 
 TINY = ["--task", "stacking-2", "--reward", "overlap", "--min-replay", "200", "--publish-every", "10",
@@ -24,7 +24,7 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
     # A second actor joins as one on another machine would: no run flags, it asks the bus.
     joiner = start(["actors", "--connect", endpoint, "--run", run, "--run-dir", str(tmp_path / "joiner"), "--index", "1",
                     "--no-episode-logs"], str(tmp_path / "joiner.log"))
-    bus = Bus(run, connect=[endpoint])
+    bus = open_bus(run, connect=[endpoint], timeout=60)
     stats = bus.subscribe(bus.keys.stats + "/**", "stats")
     seen = {}
 
