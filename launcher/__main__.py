@@ -95,6 +95,14 @@ def _host_port(endpoint: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+ANY_HOST = ("0.0.0.0", "", "::")
+
+
+def _reachable(host: str) -> str:
+    """Where this machine reaches a listener on ``host`` (one on every interface: loopback)."""
+    return "127.0.0.1" if host in ANY_HOST else host
+
+
 def _wait_for_port(host: str, port: int, timeout: float, proc) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -126,11 +134,14 @@ class Launcher:
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
-        self.interrupted = False
-        self.stopping = threading.Event()  # set with interrupted, for waits that take an event
+        self.stopping = threading.Event()  # Ctrl-C / SIGTERM
         self.failed: str | None = None
         self.connect = ""
         self.secrets = os.path.abspath(args.secrets or os.path.join(self.run_dir, "secrets")) if args.secure else None
+
+    @property
+    def interrupted(self) -> bool:
+        return self.stopping.is_set()
 
     def zenoh_config(self, role: str) -> str | None:
         """The Zenoh config file a role's session gets: its secure-profile file, or the
@@ -173,11 +184,9 @@ class Launcher:
                              "make one with `python -m launcher.security`")
         from launcher.security import generate
 
-        listen = self.args.connect or self.args.listen
-        host, port = _host_port(listen)
-        local = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
-        generate(self.secrets, self.run, hosts=[host] if host not in ("0.0.0.0", "", "::") else [],
-                 connect=f"tls/{local}:{port}", listen=self.args.listen)
+        host, port = _host_port(self.args.connect or self.args.listen)
+        generate(self.secrets, self.run, hosts=[] if host in ANY_HOST else [host],
+                 connect=f"tls/{_reachable(host)}:{port}", listen=self.args.listen)
         self.say(f"secure profile: TLS, a password per role and access control; secrets in {self.secrets} (owner-only)")
 
     def start(self) -> Bus | None:
@@ -192,9 +201,8 @@ class Launcher:
             if self.zenoh_config("router"):
                 hub_argv += ["--zenoh-config", self.zenoh_config("router")]
             hub = self.supervisor.add("hub", "hub", hub_argv, None)
-            local = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
-            _wait_for_port(local, port, 15, hub.proc)
-            self.connect = f"{self.args.listen.split('/')[0]}/{local}:{port}"
+            _wait_for_port(_reachable(host), port, 15, hub.proc)
+            self.connect = f"{self.args.listen.split('/')[0]}/{_reachable(host)}:{port}"
         try:
             bus = self.bus = open_bus(self.run, self.stopping, connect=[self.connect],
                                       zenoh_config=self.zenoh_config("launcher"),
@@ -282,7 +290,6 @@ def main(argv=None) -> int:
               + (f" (changed since: {', '.join(launcher.changed)})" if launcher.changed else ""), flush=True)
 
     def interrupt(signum, frame):
-        launcher.interrupted = True
         launcher.stopping.set()
 
     signal.signal(signal.SIGINT, interrupt)

@@ -8,7 +8,10 @@ import sys
 from common.results import best_evaluation, read_evaluations
 from tests.helpers import ROOT, wait_for
 
-TINY = "--total-steps 600 --epoch-steps 300 --test-steps 60 --min-replay 100"
+# Five epoch boundaries: the grid world trains at thousands of steps/s, and an evaluator that
+# falls behind skips to the newest boundary (CI once saw only epoch 2 of 2), so a run that
+# must show two test epochs needs more than two boundaries.
+TINY = "--total-steps 1500 --epoch-steps 300 --test-steps 60 --min-replay 100"
 
 
 def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
