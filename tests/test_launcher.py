@@ -59,8 +59,13 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     assert summary["restarts"] == []
     # The rate limiter held the learner to samples_per_insert / batch = 8 / 32 updates per
     # environment step beyond min_replay, within its slack (640 samples = 20 updates) plus
-    # the weights in flight (publish_every = 50 updates) and the chunks in flight.
-    for e in evaluations:
+    # the weights in flight (publish_every = 50 updates) and the chunks in flight. The
+    # evaluator learns the update count from the weights it holds: an epoch tested before
+    # any trained weights reached it (seen once in CI, a cold first run: epoch 1 at 1,045
+    # steps with 0 updates) says nothing about the limiter, so it is not counted.
+    checked = [e for e in evaluations if e["learner_updates"] > 0]
+    assert len(checked) >= 2, evaluations
+    for e in checked:
         expected = (e["env_steps"] - 300) * 8 / 32
         assert abs(e["learner_updates"] - expected) <= 20 + 50 + 2 * 32 * 8 / 32, (e["env_steps"], e["learner_updates"], expected)
 

@@ -35,6 +35,9 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     launcher = start_launcher(run_dir, port, [
         "--task", "stacking-2", "--total-steps", "80000", "--epoch-steps", "10000", "--test-steps", "200",
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "500", "--hang-timeout", "15",
+        # A restarted recorder gets the last episode_log_cache episodes of each source: in a cold
+        # CI run its downtime came to ~74 of actor-1's short episodes, more than the default 64.
+        "--episode-log-cache", "512",
     ], str(tmp_path / "launcher.out"))
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     back = {}
