@@ -27,7 +27,7 @@ from bench.common import free_port, machine
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def one_run(tree: str, flags: list[str]) -> tuple[float, int, float]:
+def one_run(tree: str, flags: list[str]) -> tuple[float, int, float, str]:
     run_dir = tempfile.mkdtemp(prefix="tgs-speed-")
     env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=run_dir)
     started = time.monotonic()
@@ -38,8 +38,10 @@ def one_run(tree: str, flags: list[str]) -> tuple[float, int, float]:
     if result.returncode != 0:
         raise SystemExit(f"error: the run in {tree} failed (code {result.returncode}):\n{result.stderr[-2000:]}")
     steps = json.load(open(os.path.join(run_dir, "run", "summary.json")))["env_steps"]
+    evaluations = [json.loads(line) for line in open(os.path.join(run_dir, "run", "evaluations.jsonl"))]
+    sr = ", ".join(f"{e['SR']:.2f}" for e in evaluations)  # learning per step, beside the rate
     shutil.rmtree(run_dir, ignore_errors=True)
-    return steps / wall, steps, wall
+    return steps / wall, steps, wall, sr
 
 
 def main(argv=None) -> None:
@@ -69,9 +71,10 @@ def main(argv=None) -> None:
     try:
         for k in range(args.rounds):
             for name, tree, variant_flags in variants:
-                rate, steps, wall = one_run(tree, variant_flags)
+                rate, steps, wall, sr = one_run(tree, variant_flags)
                 rates[name].append(rate)
-                print(f"  round {k + 1}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s", flush=True)
+                print(f"  round {k + 1}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s; "
+                      f"test SR by epoch {sr}", flush=True)
     finally:
         if worktree:
             subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)

@@ -239,7 +239,10 @@ def main(argv=None) -> int:
         log_c.close()
         output = open(log_c.name).read()
         assert len(sources) == 4, (sources, output[-3000:])
-        assert "learner INFO stopped after" in output and "checkpoint" in output, output[-3000:]
+        # From the container's own log: `up` stops streaming logs once it starts aborting.
+        learner = sh("docker", "logs", f"{project}_learner_1", check=False)
+        learner_log = learner.stdout + learner.stderr
+        assert "learner INFO stopped after" in learner_log and "checkpoint" in learner_log, learner_log[-3000:]
         assert glob.glob(os.path.join(runs, "second", "checkpoints", "*.pt"))
         say(f"run c: 4 actors with distinct ids (and so seeds) {sorted(sources)}, stopped cleanly with a final checkpoint")
 
