@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     bus = open_bus(args.run, stop, **bus_arguments(args), timeout=120)
     if bus is None:
         return 130
-    curves = bar = None
+    curves = bar = monitor = None
     stopped_at = None
     try:
         config = config_from_bus(bus, stop)  # the run's own: its budget and final epoch
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
         if curves is not None:
             curves.close()
         bus.close()
-        if "monitor" in locals() and monitor.evaluations:
+        if monitor is not None and monitor.evaluations:
             print(json.dumps(monitor.evaluations[-1], indent=1))
 
 
