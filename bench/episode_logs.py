@@ -64,7 +64,7 @@ def main(argv=None) -> None:
         rrd_bytes = sum(os.path.getsize(os.path.join(tmp, f"ep{i}.rrd")) for i in range(len(eps)))
     print(f"{len(eps)} episodes, {steps} steps ({steps / len(eps):.1f} a episode)")
     print(f"| MCAP (zstd, flushed per episode) | {mcap_s / steps * 1e6:.1f} us/step | {mcap_s / len(eps) * 1e3:.2f} ms/episode | {mcap_bytes / steps:.0f} bytes/step |")
-    print(f"| Rerun .rrd per episode (PNG frames) | {rrd_s / steps * 1e6:.1f} us/step | {rrd_s / len(eps) * 1e3:.2f} ms/episode | {rrd_bytes / len(eps) / 1024:.1f} KiB/episode |")
+    print(f"| Rerun .rrd per episode (raw frames, built in memory) | {rrd_s / steps * 1e6:.1f} us/step | {rrd_s / len(eps) * 1e3:.2f} ms/episode | {rrd_bytes / len(eps) / 1024:.1f} KiB/episode |")
 
 
 if __name__ == "__main__":

@@ -155,12 +155,26 @@ def q_function(net: QNetwork):
         return torch_q
     layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
               for m in net.body if isinstance(m, nn.Linear)]
+    # The first layer splits into an observation part and a goal part. The goal stays the same
+    # for a whole episode, so its part (goal weights times the pooled goal, plus the bias) is
+    # computed once per goal: each step then pools and multiplies only the observation.
+    (first_weight, first_bias), rest = layers[0], layers[1:]
+    obs_inputs = int(np.prod(net.input_shape))
+    obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:]
+    goal_cache: list = [None, first_bias]  # [the goal image, its part of the first layer]
+
+    def goal_term(goal: np.ndarray) -> np.ndarray:
+        if not net.goal_conditioned:
+            return first_bias
+        if goal_cache[0] is None or not np.array_equal(goal_cache[0], goal):
+            pooled = pool_frames(goal, net.pool).reshape(-1).astype(np.float32) / 255.0
+            goal_cache[:] = [np.array(goal), pooled @ goal_weight + first_bias]
+        return goal_cache[1]
 
     def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        images = [obs, goal] if net.goal_conditioned else [obs]
-        x = np.concatenate([pool_frames(i, net.pool).reshape(-1) for i in images]).astype(np.float32) / 255.0
-        for weight, bias in layers[:-1]:
-            x = np.maximum(x @ weight + bias, 0.0)
-        weight, bias = layers[-1]
-        return x @ weight + bias
+        x = pool_frames(obs, net.pool).reshape(-1).astype(np.float32) / 255.0
+        x = x @ obs_weight + goal_term(goal)
+        for weight, bias in rest:
+            x = np.maximum(x, 0.0) @ weight + bias
+        return x
     return mlp_q

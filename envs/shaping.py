@@ -32,11 +32,18 @@ def check_reward_mode(mode: str) -> str:
     return mode
 
 
+def _count(mask: np.ndarray) -> np.ndarray:
+    """Non-zero pixels per image (the last two axes). One image takes numpy's flat count,
+    several times faster than a reduction over axes: the actors' environments call this
+    for every step."""
+    return np.count_nonzero(mask) if mask.ndim == 2 else np.count_nonzero(mask, axis=(-2, -1))
+
+
 def overlap_ratio(scene: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """|scene ∩ goal| / |goal| over the last two axes (1.0 for an empty goal)."""
-    scene, goal = np.asarray(scene) > 0, np.asarray(goal) > 0
-    inter = np.logical_and(scene, goal).sum(axis=(-2, -1))
-    total = goal.sum(axis=(-2, -1))
+    scene, goal = np.asarray(scene), np.asarray(goal)
+    inter = _count(np.logical_and(scene, goal))
+    total = _count(goal)
     return np.where(total > 0, inter / np.maximum(total, 1), 1.0)
 
 
@@ -57,12 +64,12 @@ def goal_distance(scene: np.ndarray, field: np.ndarray) -> np.ndarray:
 
 def structure_of(observation: np.ndarray) -> np.ndarray:
     """The placed structure in an observation (the moving block removed), as 0/255."""
-    return np.where(np.asarray(observation) == STRUCTURE, STRUCTURE, 0).astype(np.uint8)
+    return (np.asarray(observation) == STRUCTURE).astype(np.uint8) * np.uint8(STRUCTURE)
 
 
 def completed(achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
     """True where the structure's foreground equals the target's, pixel for pixel."""
-    return np.all((np.asarray(achieved_goal) > 0) == (np.asarray(desired_goal) > 0), axis=(-2, -1))
+    return _count(np.logical_xor(np.asarray(achieved_goal), np.asarray(desired_goal))) == 0
 
 
 def shaped_reward(
@@ -87,11 +94,11 @@ def shaped_reward(
     reward = completed(achieved_goal, desired_goal).astype(np.float32)
     if mode == "sparse":
         return reward
-    released = (observation == STRUCTURE).sum(axis=(-2, -1)) != (
-        prev_observation == STRUCTURE
-    ).sum(axis=(-2, -1))
+    released = _count(observation == STRUCTURE) != _count(prev_observation == STRUCTURE)
     if mode == "overlap":
-        change = overlap_ratio(observation, desired_goal) - overlap_ratio(prev_observation, desired_goal)
+        # Both ratios share the denominator |g|: the change has the sign of the change in
+        # overlapping pixels, an exact integer.
+        change = _count(np.logical_and(observation, desired_goal)) - _count(np.logical_and(prev_observation, desired_goal))
     else:
         if distance_fields is None:
             goals = desired_goal.reshape((-1,) + desired_goal.shape[-2:])
@@ -99,7 +106,7 @@ def shaped_reward(
         change = goal_distance(prev_observation, distance_fields) - goal_distance(
             observation, distance_fields
         )
-    # Equal sums of square roots can differ in the last bits: treat those as no change.
-    change = np.where(np.abs(change) < 1e-6, 0.0, change)
+        # Equal sums of square roots can differ in the last bits: treat those as no change.
+        change = np.where(np.abs(change) < 1e-6, 0.0, change)
     shaping = np.where(released, 0.0, np.sign(change)).astype(np.float32)
     return reward + shaping

@@ -234,7 +234,8 @@ class TargetStackingEnv(gym.Env):
         fields = self.distance_field() if self.reward_mode == "distance" else None
         reward = float(
             shaping.shaped_reward(
-                self.reward_mode, self._last_observation, obs["observation"], obs["desired_goal"], fields
+                self.reward_mode, self._last_observation, obs["observation"], obs["desired_goal"], fields,
+                achieved_goal=obs["achieved_goal"],
             )
         )
         self._last_observation = obs["observation"]

@@ -12,7 +12,7 @@ Layout under ``<run-dir>/episodes/``:
   Rerun images.
 * ``<source>/rrd/ep<N>.rrd``: the episode as a Rerun recording (id ``<run>-<source>-ep<N>``:
   the source keeps ids of different actors apart) on a ``step`` timeline: scene and target
-  images (PNG-encoded), reward and Q-values (one series per action), actions as a text log,
+  images (raw grey images; Rerun compresses the file), reward and Q-values (one series per action), actions as a text log,
   the episode's metadata as a document. ``episode.rbl`` is the blueprint that lays these out
   (scene and target, reward and Q plots, action log); ``tools.view`` opens both.
 * ``index.jsonl``: a line per episode (source, episode, result, file paths) for listing.
@@ -24,9 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import time
-import zlib
 
 import numpy as np
 import rerun as rr
@@ -182,45 +180,38 @@ def rerun_blueprint(action_names=("left", "right", "down")) -> rrb.Blueprint:
     )
 
 
-def png_mono8(image: np.ndarray) -> bytes:
-    """A grayscale PNG of a uint8 image, encoded directly (PIL takes ~20x longer here).
-
-    Episode frames are mostly background, so each compresses to ~150 bytes: Rerun files
-    stay ~15x smaller than with raw images.
-    """
-    height, width = image.shape
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    rows = np.zeros((height, width + 1), np.uint8)  # each row starts with filter type 0
-    rows[:, 1:] = image
-    header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + chunk(b"IEND", b"")
-
-
 def write_rrd(path: str, recording_id: str, meta: dict, frames: np.ndarray, goal: np.ndarray,
               actions: np.ndarray, rewards: np.ndarray, q: np.ndarray, action_names) -> None:
-    """One episode as its own Rerun recording, written with a handful of columnar sends."""
+    """One episode as its own Rerun recording, written with a handful of columnar sends.
+
+    Frames go in raw (grey, 8 bits): Rerun compresses the file itself, so they come out as
+    small as PNGs without an encoding per frame. The recording is built in memory and written
+    in one piece: cheaper than Rerun's file sink, which starts a writer thread per file.
+    """
     os.makedirs(os.path.dirname(path), exist_ok=True)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    rec.save(path)
-    rec.log("target", rr.EncodedImage(contents=png_mono8(goal), media_type="image/png"), static=True)
+    stream = rec.binary_stream()
+    frames = np.ascontiguousarray(frames, np.uint8)
+    n, height, width = frames.shape
+    rec.log("target", rr.Image(np.ascontiguousarray(goal, np.uint8), color_model="L"), static=True)
     rec.log("episode", rr.TextDocument(json.dumps(meta, indent=1), media_type="text/markdown"), static=True)
-    n = len(frames)
-    steps = rr.TimeColumn("step", sequence=np.arange(n))
-    rec.send_columns("scene", indexes=[steps], columns=rr.EncodedImage.columns(
-        blob=[png_mono8(f) for f in frames], media_type=["image/png"] * n))
+    rec.log("scene", rr.Image.from_fields(format=rr.components.ImageFormat(
+        width=width, height=height, color_model="L", channel_datatype="U8")), static=True)
+    rec.send_columns("scene", indexes=[rr.TimeColumn("step", sequence=np.arange(n))],
+                     columns=rr.Image.columns(buffer=frames.reshape(n, -1)))
     if len(actions):
         later = [rr.TimeColumn("step", sequence=np.arange(1, n))]
         rec.send_columns("reward", indexes=later, columns=rr.Scalars.columns(scalars=rewards.astype(np.float64)))
+        rec.log("q", rr.SeriesLines(names=list(action_names)), static=True)  # the legend names the actions
         rec.send_columns("q", indexes=later, columns=rr.Scalars.columns(scalars=q.astype(np.float64)))
         texts = [f"{action_names[int(a)]}  reward {r:+.0f}" for a, r in zip(actions, rewards)]
         rec.send_columns("actions", indexes=later, columns=rr.TextLog.columns(text=texts))
-    rec.flush()
+    data = stream.read(flush=True)
     rec.disconnect()
-    del rec
+    del rec, stream
     _release_orphaned_recordings()
+    with open(path, "wb") as f:
+        f.write(data)
 
 
 def _release_orphaned_recordings() -> None:

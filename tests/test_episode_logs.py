@@ -1,6 +1,5 @@
 """Episode logs of a short run read back: MCAP, Rerun, crash safety, `rerun mcap convert`."""
 import glob
-import io
 
 import os
 import signal
@@ -9,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-from PIL import Image
 from rerun.chunk import RrdReader
 
 from common.config import TrainConfig
@@ -80,12 +78,14 @@ def test_each_episode_is_a_rerun_recording_with_the_same_frames(run_dir):
         reader = RrdReader(str(root / "actor-0" / "rrd" / f"ep{n:06d}.rrd"))
         (entry,) = reader.recordings()
         assert entry.recording_id == f"{run_dir.name}-actor-0-ep{n}"
-        blobs = []
+        buffers = []
         for chunk in reader.store().stream():
             if chunk.entity_path == "/scene":
                 batch = chunk.to_record_batch()
-                blobs += [bytes(b[0]) for b in batch.column("EncodedImage:blob").to_pylist()]
-        frames = [np.array(Image.open(io.BytesIO(b))) for b in blobs]
+                if "Image:buffer" in batch.schema.names:
+                    buffers += [bytes(b[0]) for b in batch.column("Image:buffer").to_pylist() if b]
+        height, width = episode["frames"][0].shape
+        frames = [np.frombuffer(b, np.uint8).reshape(height, width) for b in buffers]
         assert len(frames) == len(episode["frames"])
         for got, want in zip(frames, episode["frames"]):
             np.testing.assert_array_equal(got, want)

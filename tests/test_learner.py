@@ -144,17 +144,26 @@ def test_adder_publishes_pooled_frames_and_goals():
     assert chunk["hindsight_goals"].shape == (0, 4, 4)
 
 
-@pytest.mark.parametrize("kind, goal_conditioned, size, pool", [("mlp", True, 64, 4), ("mlp", False, 64, 4), ("mlp", True, 7, 1), ("cnn", True, 40, 1)])
-def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool):
+@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden", [
+    ("mlp", True, 64, 4, (64, 64)), ("mlp", False, 64, 4, (64, 64)), ("mlp", True, 7, 1, (64, 64)), ("mlp", True, 16, 4, ()),
+    ("cnn", True, 40, 1, (64, 64))])
+def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden):
     torch.manual_seed(0)
-    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool).eval()
+    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden).eval()
+    q = q_function(net)  # one function for every call: its per-goal cache must follow goal changes
     rng = np.random.default_rng(1)
+
+    def torch_q(obs, goal):
+        with torch.no_grad():
+            return net(torch.from_numpy(obs)[None], torch.from_numpy(goal)[None])[0].numpy()
+
     obs, goal = (rng.integers(0, 256, (size, size), dtype=np.uint8) for _ in range(2))
-    with torch.no_grad():
-        expected = net(torch.from_numpy(obs)[None], torch.from_numpy(goal)[None])[0].numpy()
     # Off-grid random images: pooling rounds to whole grey levels, so allow for that.
-    np.testing.assert_allclose(q_function(net)(obs, goal), expected, atol=2e-3)
+    np.testing.assert_allclose(q(obs, goal), torch_q(obs, goal), atol=2e-3)
     aligned = np.kron(rng.integers(0, 2, (size // pool, size // pool), dtype=np.uint8) * 255, np.ones((pool, pool), np.uint8))
-    with torch.no_grad():
-        expected = net(torch.from_numpy(aligned)[None], torch.from_numpy(aligned.T.copy())[None])[0].numpy()
-    np.testing.assert_allclose(q_function(net)(aligned, aligned.T.copy()), expected, rtol=1e-5, atol=1e-6)
+    for o, g in [(aligned, aligned.T.copy()), (aligned.T.copy(), aligned.T.copy()), (aligned, aligned)]:
+        np.testing.assert_allclose(q(o, g), torch_q(o, g), rtol=1e-5, atol=1e-6)
+    goal_in_place = aligned.copy()
+    q(aligned, goal_in_place)
+    goal_in_place[:] = 255 - goal_in_place  # the same array, changed: must not be served from the cache
+    np.testing.assert_allclose(q(aligned, goal_in_place), torch_q(aligned, goal_in_place), rtol=1e-5, atol=1e-6)
