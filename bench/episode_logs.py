@@ -1,4 +1,5 @@
-"""What writing an episode costs the recorder: MCAP per step, Rerun per episode.
+"""What writing an episode costs the recorder: MCAP, and Rerun one recording per episode
+against the recorder's one recording per source.
 
     python -m bench.episode_logs [--episodes 300]
 
@@ -18,7 +19,7 @@ from bench.common import machine
 from common.config import TrainConfig
 from common.environment_loop import Step
 from common.episode_buffer import EpisodeBuffer
-from recorder.episode_files import McapEpisodeWriter, write_rrd
+from recorder.episode_files import McapEpisodeWriter, RerunEpisodeWriter, write_rrd
 
 NAMES = ("left", "right", "down")
 
@@ -60,11 +61,23 @@ def main(argv=None) -> None:
         for i, e in enumerate(eps):
             write_rrd(os.path.join(tmp, f"ep{i}.rrd"), f"bench-ep{i}", e["meta"], e["frames"], e["goal"], e["actions"],
                       e["rewards"], e["q"], NAMES)
-        rrd_s = time.perf_counter() - start
-        rrd_bytes = sum(os.path.getsize(os.path.join(tmp, f"ep{i}.rrd")) for i in range(len(eps)))
+        own_s = time.perf_counter() - start
+        own_bytes = sum(os.path.getsize(os.path.join(tmp, f"ep{i}.rrd")) for i in range(len(eps)))
+        start = time.perf_counter()
+        shared = RerunEpisodeWriter(os.path.join(tmp, "shared.rrd"), "bench-shared", NAMES, eps[0]["frames"].shape[1:])
+        for i, e in enumerate(eps):
+            shared.write(e["meta"], e)
+            if i % 16 == 15:  # what the recorder sends in about a second of a make run
+                shared.flush()
+        shared.close()
+        shared_s = time.perf_counter() - start
+        shared_bytes = os.path.getsize(os.path.join(tmp, "shared.rrd"))
     print(f"{len(eps)} episodes, {steps} steps ({steps / len(eps):.1f} a episode)")
     print(f"| MCAP (zstd, flushed per episode) | {mcap_s / steps * 1e6:.1f} us/step | {mcap_s / len(eps) * 1e3:.2f} ms/episode | {mcap_bytes / steps:.0f} bytes/step |")
-    print(f"| Rerun .rrd per episode (raw frames, built in memory) | {rrd_s / steps * 1e6:.1f} us/step | {rrd_s / len(eps) * 1e3:.2f} ms/episode | {rrd_bytes / len(eps) / 1024:.1f} KiB/episode |")
+    for name, seconds, size in (("Rerun, a recording of its own per episode (tools.view)", own_s, own_bytes),
+                                ("Rerun, the source's episodes in one recording, sent 16 at a time (the recorder)", shared_s, shared_bytes)):
+        print(f"| {name} | {seconds / steps * 1e6:.1f} us/step | {seconds / len(eps) * 1e3:.2f} ms/episode | "
+              f"{size / len(eps) / 1024:.1f} KiB/episode |")
 
 
 if __name__ == "__main__":

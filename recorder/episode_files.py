@@ -1,4 +1,4 @@
-"""Episode log files: MCAP per source, one Rerun recording per episode, and their readers.
+"""Episode log files: MCAP per source, Rerun recordings per source, and their readers.
 
 Layout under ``<run-dir>/episodes/``:
 
@@ -10,15 +10,20 @@ Layout under ``<run-dir>/episodes/``:
   ``/episode`` (JSON: run, source, task, target, weight version, epsilon, how it ended, OR,
   success, return, length). Foxglove shows the images; ``rerun mcap convert`` turns them into
   Rerun images.
-* ``<source>/rrd/ep<N>.rrd``: the episode as a Rerun recording (id ``<run>-<source>-ep<N>``:
-  the source keeps ids of different actors apart) on a ``step`` timeline: scene and target
-  images (raw grey images; Rerun compresses the file), reward and Q-values (one series per action), actions as a text log,
-  the episode's metadata as a document. ``episode.rbl`` is the blueprint that lays these out
-  (scene and target, reward and Q plots, action log); ``tools.view`` opens both.
-* ``index.jsonl``: a line per episode (source, episode, result, file paths) for listing.
+* ``<source>/rrd/episodes-<N>.rrd``: the source's episodes from episode N on (up to 500 a
+  file) as one Rerun recording (id ``<run>-<source>-from-ep<N>``), on three timelines:
+  ``step`` (frames since the file's first episode: the episodes play one after another),
+  ``episode`` and ``episode_step``. Scene and target images (raw grey; Rerun compresses the
+  file), reward and Q-values (one series per action), actions as a text log, each episode's
+  metadata as a document. ``episode.rbl`` is the blueprint that lays these out (scene and
+  target, reward and Q plots, action log); ``tools.view`` opens both, or writes any one
+  episode as a recording of its own.
+* ``index.jsonl``: a line per episode (source, episode, result, file paths, and
+  ``rrd_step``: where the episode starts on its Rerun file's ``step`` timeline).
 
-A writer killed with SIGKILL loses at most the episode in progress: ``read_episodes`` reads
-such a file with a non-seeking reader that stops at the cut.
+An MCAP writer killed with SIGKILL loses at most the episode in progress: ``read_episodes``
+reads such a file with a non-seeking reader that stops at the cut. A Rerun file loses what
+was buffered since its last flush (about a second of episodes; MCAP holds them).
 """
 from __future__ import annotations
 
@@ -180,38 +185,96 @@ def rerun_blueprint(action_names=("left", "right", "down")) -> rrb.Blueprint:
     )
 
 
+class RerunEpisodeWriter:
+    """Appends episodes of one source to one Rerun recording (an ``.rrd`` file).
+
+    A Rerun recording costs ~2-3 ms to open and close whatever it holds, several times what
+    one episode's data costs, so a source's episodes share one: on the ``step`` timeline
+    (steps since the file's first episode) the episodes play one after another; ``episode``
+    and ``episode_step`` (0 = the first observation) locate a frame within its episode.
+    Episodes are sent in columns, a batch at a time: ``write`` buffers, ``flush`` sends the
+    buffer (the recorder calls it about every second and at stop); after a flush the file is
+    complete up to there. ``tools.view`` writes a one-episode file of any episode from MCAP.
+    """
+
+    def __init__(self, path: str, recording_id: str, action_names, image_shape: tuple[int, int]):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        self.path, self.episodes, self.steps = path, 0, 0
+        self.last_episode: int | None = None
+        self.source_start: int | None = None  # the recorder's: which run of the source this file holds
+        self._pending: list[tuple[int, dict, dict]] = []
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+        self.rec.save(path)
+        height, width = image_shape
+        image_format = rr.components.ImageFormat(width=width, height=height, color_model="L", channel_datatype="U8")
+        for entity in ("scene", "target"):
+            self.rec.log(entity, rr.Image.from_fields(format=image_format), static=True)
+        self.rec.log("q", rr.SeriesLines(names=list(action_names)), static=True)  # the legend names the actions
+        self.action_names = action_names
+
+    def write(self, meta: dict, log: dict) -> int:
+        """Queue one episode (``meta`` as in MCAP, ``log`` the ``episode_log`` arrays);
+        returns its first frame on this file's ``step`` timeline."""
+        first = self.steps
+        self._pending.append((first, meta, log))
+        self.steps += len(log["frames"])
+        self.episodes += 1
+        self.last_episode = meta["episode"]
+        return first
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        batch, self._pending = self._pending, []
+        frames = np.concatenate([log["frames"] for _, _, log in batch]).astype(np.uint8, copy=False)
+        at_frames = _timelines(batch, offset=0)
+        self.rec.send_columns("scene", indexes=at_frames, columns=rr.Image.columns(buffer=frames.reshape(len(frames), -1)))
+        starts = [rr.TimeColumn("step", sequence=[first for first, _, _ in batch]),
+                  rr.TimeColumn("episode", sequence=[meta["episode"] for _, meta, _ in batch]),
+                  rr.TimeColumn("episode_step", sequence=np.zeros(len(batch), np.int64))]
+        goals = np.stack([np.asarray(log["goal"], np.uint8) for _, _, log in batch])
+        self.rec.send_columns("target", indexes=starts, columns=rr.Image.columns(buffer=goals.reshape(len(batch), -1)))
+        self.rec.send_columns("episode", indexes=starts, columns=rr.TextDocument.columns(
+            text=[json.dumps(meta, indent=1) for _, meta, _ in batch], media_type=["text/markdown"] * len(batch)))
+        if sum(len(log["actions"]) for _, _, log in batch):
+            at_steps = _timelines(batch, offset=1)
+            actions = np.concatenate([log["actions"] for _, _, log in batch])
+            rewards = np.concatenate([log["rewards"] for _, _, log in batch]).astype(np.float64)
+            q = np.concatenate([np.asarray(log["q"], np.float64).reshape(len(log["actions"]), -1) for _, _, log in batch])
+            self.rec.send_columns("reward", indexes=at_steps, columns=rr.Scalars.columns(scalars=rewards))
+            self.rec.send_columns("q", indexes=at_steps, columns=rr.Scalars.columns(scalars=q))
+            texts = [f"{self.action_names[int(a)]}  reward {r:+.0f}" for a, r in zip(actions, rewards)]
+            self.rec.send_columns("actions", indexes=at_steps, columns=rr.TextLog.columns(text=texts))
+        self.rec.flush()
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.flush()
+            self.rec.disconnect()
+            self.rec = None
+            _release_orphaned_recordings()
+
+
+def _timelines(batch, offset: int) -> list:
+    """The three timelines for each episode's frames (offset 0) or steps (offset 1: a step's
+    reward and Q-values belong to the frame it led to)."""
+    steps, episodes, within = [], [], []
+    for first, meta, log in batch:
+        n = len(log["frames"]) - offset
+        steps.append(np.arange(first + offset, first + offset + n))
+        episodes.append(np.full(n, meta["episode"], np.int64))
+        within.append(np.arange(offset, offset + n))
+    return [rr.TimeColumn("step", sequence=np.concatenate(steps)), rr.TimeColumn("episode", sequence=np.concatenate(episodes)),
+            rr.TimeColumn("episode_step", sequence=np.concatenate(within))]
+
+
 def write_rrd(path: str, recording_id: str, meta: dict, frames: np.ndarray, goal: np.ndarray,
               actions: np.ndarray, rewards: np.ndarray, q: np.ndarray, action_names) -> None:
-    """One episode as its own Rerun recording, written with a handful of columnar sends.
-
-    Frames go in raw (grey, 8 bits): Rerun compresses the file itself, so they come out as
-    small as PNGs without an encoding per frame. The recording is built in memory and written
-    in one piece: cheaper than Rerun's file sink, which starts a writer thread per file.
-    """
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    stream = rec.binary_stream()
-    frames = np.ascontiguousarray(frames, np.uint8)
-    n, height, width = frames.shape
-    rec.log("target", rr.Image(np.ascontiguousarray(goal, np.uint8), color_model="L"), static=True)
-    rec.log("episode", rr.TextDocument(json.dumps(meta, indent=1), media_type="text/markdown"), static=True)
-    rec.log("scene", rr.Image.from_fields(format=rr.components.ImageFormat(
-        width=width, height=height, color_model="L", channel_datatype="U8")), static=True)
-    rec.send_columns("scene", indexes=[rr.TimeColumn("step", sequence=np.arange(n))],
-                     columns=rr.Image.columns(buffer=frames.reshape(n, -1)))
-    if len(actions):
-        later = [rr.TimeColumn("step", sequence=np.arange(1, n))]
-        rec.send_columns("reward", indexes=later, columns=rr.Scalars.columns(scalars=rewards.astype(np.float64)))
-        rec.log("q", rr.SeriesLines(names=list(action_names)), static=True)  # the legend names the actions
-        rec.send_columns("q", indexes=later, columns=rr.Scalars.columns(scalars=q.astype(np.float64)))
-        texts = [f"{action_names[int(a)]}  reward {r:+.0f}" for a, r in zip(actions, rewards)]
-        rec.send_columns("actions", indexes=later, columns=rr.TextLog.columns(text=texts))
-    data = stream.read(flush=True)
-    rec.disconnect()
-    del rec, stream
-    _release_orphaned_recordings()
-    with open(path, "wb") as f:
-        f.write(data)
+    """One episode as a Rerun recording of its own (``tools.view``)."""
+    frames = np.asarray(frames, np.uint8)
+    writer = RerunEpisodeWriter(path, recording_id, action_names, frames.shape[1:])
+    writer.write(meta, {"frames": frames, "goal": goal, "actions": actions, "rewards": rewards, "q": q})
+    writer.close()
 
 
 def _release_orphaned_recordings() -> None:

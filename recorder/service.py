@@ -1,8 +1,10 @@
 """The recorder: every episode of every actor and of the evaluator, to MCAP and Rerun.
 
 Why a service of its own and not the actors: writing an episode costs ~30 us a step for
-MCAP (protobuf images, zstd) and ~2-5 ms an episode for a Rerun recording (measured in
+MCAP (protobuf images, zstd) and a Rerun recording ~2-3 ms to open and close (measured in
 docs/BENCHMARKS.md), several times the 10% of an actor's step budget that logging may take.
+So each source's episodes share one Rerun recording (a new file every ``EPISODES_PER_RRD``
+episodes), sent in columns about once a second.
 Actors instead publish each finished episode once (``episode_log``, one message per episode)
 and this process writes the files; a slow recorder throttles the actors through Zenoh's
 blocking congestion control rather than losing episodes. Files are described in
@@ -28,18 +30,21 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import time
 
 from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
 from common.service import Heartbeat
-from recorder.episode_files import (McapEpisodeWriter, append_index, new_mcap_path, read_index, save_blueprint, unused_path,
-                                    write_rrd)
+from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
+                                    save_blueprint, unused_path)
 
 log = logging.getLogger(__name__)
 MAX_OPEN_FILES = 64
 EPISODES_PER_FILE = 10_000  # then a new MCAP file: a writer's in-memory index grows with its file
+EPISODES_PER_RRD = 500  # then a new Rerun recording: each file stays small enough to open at once (~10 MB)
+RRD_FLUSH_SECONDS = 1.0  # buffered episodes go to the Rerun file at least this often (a SIGKILL loses at most this)
 MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: the last 64 of each source) from new ones
 
 
@@ -57,6 +62,8 @@ class Recorder:
                                    history=config.episode_log_cache)
         self.repeats = 0
         self.writers: collections.OrderedDict[str, McapEpisodeWriter] = collections.OrderedDict()
+        self.rrd_writers: collections.OrderedDict[str, RerunEpisodeWriter] = collections.OrderedDict()
+        self._last_rrd_flush = time.monotonic()
         self.contract = DataContract.from_config(config)
         self.action_names = self.contract.action_names
         self.heartbeat = Heartbeat(bus, "recorder", "0")
@@ -76,6 +83,33 @@ class Recorder:
         self.writers[source] = writer  # last = most recently written
         return writer
 
+    def _rrd_writer(self, source: str, start: int | None, episode: int) -> RerunEpisodeWriter:
+        """The source's open Rerun recording, or a new one: after ``EPISODES_PER_RRD``
+        episodes, and when the source restarted (its episode numbers begin again)."""
+        writer = self.rrd_writers.pop(source, None)
+        if writer is not None and (writer.episodes >= EPISODES_PER_RRD or writer.source_start != start
+                                   or episode <= writer.last_episode):
+            writer.close()
+            writer = None
+        if writer is None:
+            # A restarted source numbers its episodes from 0 again: never overwrite.
+            name = f"episodes-{episode:06d}"
+            path = unused_path(os.path.join(self.root, source, "rrd", f"{name}.rrd"))
+            renamed = os.path.splitext(os.path.basename(path))[0][len(name):]  # "" or "-2", "-3", ...
+            writer = RerunEpisodeWriter(path, f"{self.run_name}-{source}-from-ep{episode}{renamed}", self.action_names,
+                                        self.contract.observation_shape)
+            writer.source_start = start
+            while len(self.rrd_writers) >= MAX_OPEN_FILES:
+                self.rrd_writers.popitem(last=False)[1].close()
+        self.rrd_writers[source] = writer
+        return writer
+
+    def flush_rrd(self) -> None:
+        """Send the Rerun recordings' buffered episodes (the files are complete up to here)."""
+        for writer in self.rrd_writers.values():
+            writer.flush()
+        self._last_rrd_flush = time.monotonic()
+
     def write(self, message: dict) -> None:
         try:
             self.contract.check_episode_log(message)
@@ -89,7 +123,6 @@ class Recorder:
         if key in self.written:
             self.repeats += 1  # history a restarted recorder asked for: written before
             return
-        directory = os.path.join(self.root, source)
         writer = self._writer(source)
         meta = {"run": self.run_name, "source": source, "role": message["role"], "episode": message["episode"],
                 "task": self.config.task, "target": f.get("target", ""), "weight_version": f.get("weight_version", 0),
@@ -99,21 +132,27 @@ class Recorder:
         if isinstance(f.get("epoch"), int):
             meta["epoch"] = f["epoch"]
         writer.write(meta, message, self.action_names)
-        rrd = None
+        rrd = rrd_step = None
         if message["episode"] % self.rrd_every == 0:
-            # A restarted actor or evaluator numbers its episodes from 0 again: never overwrite.
-            name = f"ep{message['episode']:06d}"
-            rrd = unused_path(os.path.join(directory, "rrd", f"{name}.rrd"))
-            renamed = os.path.splitext(os.path.basename(rrd))[0][len(name):]  # "" or "-2", "-3", ...
-            write_rrd(rrd, f"{self.run_name}-{source}-ep{message['episode']}{renamed}", meta, message["frames"], message["goal"],
-                      message["actions"], message["rewards"], message["q"], self.action_names)
+            rrd_writer = self._rrd_writer(source, start, message["episode"])
+            rrd, rrd_step = rrd_writer.path, rrd_writer.write(meta, message)
         append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
-                                           rrd=os.path.relpath(rrd, self.root) if rrd else None))
+                                           rrd=os.path.relpath(rrd, self.root) if rrd else None, rrd_step=rrd_step))
         self.written[key] = None
         while len(self.written) > MAX_REMEMBERED:
             self.written.popitem(last=False)
         self.episodes += 1
         self.steps += n
+
+    def close(self) -> None:
+        """Finish every file: buffered Rerun episodes sent, MCAP files finished."""
+        for writer in [*self.rrd_writers.values(), *self.writers.values()]:
+            try:
+                writer.close()
+            except Exception as error:  # one file failing to close must not keep the others open
+                log.error("could not close %s: %s", writer.path, error)
+        self.rrd_writers.clear()
+        self.writers.clear()
 
     def write_or_drop(self, message: dict) -> None:
         """``write``, and if anything the checks did not foresee still fails, drop and count
@@ -132,6 +171,8 @@ class Recorder:
                 for _, message in self.inbox.poll(16):
                     self.write_or_drop(message)
                     busy = True
+                if time.monotonic() - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
+                    self.flush_rrd()
                 self.heartbeat.beat(lambda: {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers),
                                              "repeats_skipped": self.repeats})
                 if not busy:
@@ -139,8 +180,7 @@ class Recorder:
             for _, message in self.inbox.poll():  # what already arrived is written, not lost
                 self.write_or_drop(message)
         finally:
-            for writer in self.writers.values():
-                writer.close()
+            self.close()
 
 
 def _episode_id(entry: dict) -> tuple:

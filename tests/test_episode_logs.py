@@ -68,28 +68,39 @@ def test_mcap_holds_every_episode_with_the_frames_the_environment_produced(run_d
         obs, _ = env.reset()
 
 
-def test_each_episode_is_a_rerun_recording_with_the_same_frames(run_dir):
+def rerun_frames(path: str) -> dict[int, list[tuple[int, int, np.ndarray]]]:
+    """Scene frames of a Rerun episode file by episode: (step, episode_step, frame) in order."""
+    found: dict[int, list] = {}
+    for chunk in RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/scene" and "Image:buffer" in batch.schema.names:
+            rows = zip(batch.column("episode").to_pylist(), batch.column("step").to_pylist(),
+                       batch.column("episode_step").to_pylist(), batch.column("Image:buffer").to_pylist())
+            for episode, step, within, buffer in rows:
+                found.setdefault(episode, []).append((step, within, np.frombuffer(bytes(buffer[0]), np.uint8)))
+    return {e: sorted(frames, key=lambda f: f[0]) for e, frames in found.items()}
+
+
+def test_every_episode_is_in_its_sources_rerun_recording_with_the_same_frames(run_dir):
     root = run_dir / "episodes"
     episodes = read_episodes(glob.glob(str(root / "actor-0" / "*.mcap"))[0])
-    rrds = sorted(glob.glob(str(root / "actor-0" / "rrd" / "*.rrd")))
-    assert len(rrds) == len(episodes)
-    for episode in episodes[:3]:
+    (rrd,) = glob.glob(str(root / "actor-0" / "rrd" / "*.rrd"))  # a short run: one file
+    (entry,) = RrdReader(rrd).recordings()
+    assert entry.recording_id == f"{run_dir.name}-actor-0-from-ep0"
+    frames = rerun_frames(rrd)
+    assert sorted(frames) == [e["meta"]["episode"] for e in episodes]
+    index = {e["episode"]: e for e in read_index(str(root / "index.jsonl")) if e["source"] == "actor-0"}
+    for episode in episodes:
         n = episode["meta"]["episode"]
-        reader = RrdReader(str(root / "actor-0" / "rrd" / f"ep{n:06d}.rrd"))
-        (entry,) = reader.recordings()
-        assert entry.recording_id == f"{run_dir.name}-actor-0-ep{n}"
-        buffers = []
-        for chunk in reader.store().stream():
-            if chunk.entity_path == "/scene":
-                batch = chunk.to_record_batch()
-                if "Image:buffer" in batch.schema.names:
-                    buffers += [bytes(b[0]) for b in batch.column("Image:buffer").to_pylist() if b]
-        height, width = episode["frames"][0].shape
-        frames = [np.frombuffer(b, np.uint8).reshape(height, width) for b in buffers]
-        assert len(frames) == len(episode["frames"])
-        for got, want in zip(frames, episode["frames"]):
-            np.testing.assert_array_equal(got, want)
-    result = subprocess.run([RERUN, "rrd", "verify", *rrds[:20], str(root / "episode.rbl"), str(run_dir / "training.rrd")],
+        got = frames[n]
+        assert [within for _, within, _ in got] == list(range(len(episode["frames"])))
+        assert got[0][0] == index[n]["rrd_step"] and index[n]["rrd"] == os.path.relpath(rrd, root)
+        for (_, _, frame), want in zip(got, episode["frames"]):
+            np.testing.assert_array_equal(frame.reshape(want.shape), want)
+    steps = [step for n in sorted(frames) for step, _, _ in frames[n]]
+    assert steps == list(range(len(steps)))  # the episodes follow one another on the step timeline
+    rrds = sorted(glob.glob(str(root / "*" / "rrd" / "*.rrd")))
+    result = subprocess.run([RERUN, "rrd", "verify", *rrds, str(root / "episode.rbl"), str(run_dir / "training.rrd")],
                             capture_output=True, text=True, env=rrd_env(), timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
 
@@ -175,17 +186,18 @@ def test_a_restarted_source_does_not_overwrite_earlier_episode_files(tmp_path):
     recorder.write(dict(role="actor", source="actor-0", episode=0, fields={"return": 0.0, "source_start": 20},
                         **log.message_fields()))
     assert recorder.repeats == 1
-    for writer in recorder.writers.values():
-        writer.close()
+    recorder.close()
     bus.close()
     entries = read_index(str(tmp_path / "episodes" / "index.jsonl"))
-    assert [e["rrd"] for e in entries] == ["actor-0/rrd/ep000000.rrd", "actor-0/rrd/ep000000-2.rrd"]
+    assert [e["rrd"] for e in entries] == ["actor-0/rrd/episodes-000000.rrd", "actor-0/rrd/episodes-000000-2.rrd"]
     ids = [RrdReader(str(tmp_path / "episodes" / e["rrd"])).recordings()[0].recording_id for e in entries]
-    assert ids == ["r-actor-0-ep0", "r-actor-0-ep0-2"]
+    assert ids == ["r-actor-0-from-ep0", "r-actor-0-from-ep0-2"]
+    values = [rerun_frames(str(tmp_path / "episodes" / e["rrd"]))[0][0][2][0] for e in entries]
+    assert values == [10, 20]  # each file holds its own run of the source
 
 
-def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
-    """The recorder's whole write path (MCAP, one .rrd per episode, index) run 300 times.
+def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path, monkeypatch):
+    """The recorder's whole write path (MCAP, Rerun, index) run 300 times, Rerun files rotated.
     Two leaks were found here: each episode's Rerun recording was kept (two native threads and
     ~0.45 MiB), and one protobuf image reused for every frame kept each frame in its arena
     (~0.17 MiB an episode). Together the recorder grew by ~0.3-0.5 GB a minute."""
@@ -193,6 +205,7 @@ def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
 
     from common import wire
     from common.bus import Bus
+    from recorder import service
     from recorder.service import Recorder
 
     fields = {"return": 0.0, "length": 35, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
@@ -202,21 +215,26 @@ def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path):
                q=np.zeros((35, 3), np.float32), step_times=np.arange(36, dtype=np.int64))
     bus = Bus("memory-test")  # no endpoints: only the recorder's write path is used
     recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
+    monkeypatch.setattr(service, "EPISODES_PER_RRD", 50)  # a new Rerun recording every 50 episodes: 8 files
     me = psutil.Process()
     try:
-        for i in range(30):  # warm up: the first calls start Rerun's shared threads
+        for i in range(100):  # warm up: the first calls start Rerun's shared threads and fill buffers (~15 MiB)
             recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
+            if i % 10 == 0:
+                recorder.flush_rrd()
         threads, rss = me.num_threads(), me.memory_info().rss
-        for i in range(30, 330):
+        for i in range(100, 400):
             recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
+            if i % 10 == 0:
+                recorder.flush_rrd()
         assert me.num_threads() <= threads + 1, (threads, me.num_threads())
         grown = me.memory_info().rss - rss
         assert grown < 25 * 2**20, f"{grown / 2**20:.0f} MiB for 300 episodes"  # was ~190 MiB
-        assert recorder.episodes == 330
+        assert recorder.episodes == 400
     finally:
-        for writer in recorder.writers.values():
-            writer.close()
+        recorder.close()
         bus.close()
+    assert len(glob.glob(str(tmp_path / "episodes" / "actor-0" / "rrd" / "*.rrd"))) == 8
 
 
 def test_the_recorder_starts_a_new_mcap_file_every_so_many_episodes(tmp_path, monkeypatch):
@@ -236,8 +254,7 @@ def test_the_recorder_starts_a_new_mcap_file_every_so_many_episodes(tmp_path, mo
         for i in range(5):
             recorder.write(wire.decode(wire.encode("episode_log", episode=i, **log)))
     finally:
-        for writer in recorder.writers.values():
-            writer.close()
+        recorder.close()
         bus.close()
     entries = read_index(str(tmp_path / "episodes" / "index.jsonl"))
     files = [e["mcap"] for e in entries]

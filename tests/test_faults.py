@@ -177,8 +177,7 @@ def test_recorder_drops_an_episode_with_an_action_out_of_range(offline_bus, tmp_
     assert offline_bus.dropped["bad_action"] == 1 and recorder.episodes == 0
     recorder.write_or_drop(wire.decode(wire.encode("episode_log", **dict(log, actions=np.array([1, 3], np.uint8)))))
     assert recorder.episodes == 1
-    for writer in recorder.writers.values():
-        writer.close()
+    recorder.close()
 
 
 class FakeProc:

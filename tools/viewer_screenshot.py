@@ -3,8 +3,9 @@
     python -m tools.viewer_screenshot --run RUN_DIR --out docs/viewer.png
     python -m tools.viewer_screenshot --run RUN_DIR --source actor-0 --episode 785 --out ep.png --wait 45
 
-Without --episode it takes the last successful actor episode in ``episodes/index.jsonl``
-that has an .rrd. It serves that .rrd and ``episode.rbl`` with ``rerun --serve-web``, opens
+Without --episode it takes the last successful actor episode in ``episodes/index.jsonl``.
+It writes that episode as a recording of its own (from MCAP, as ``tools.view --save``
+does), serves it and ``episode.rbl`` with ``rerun --serve-web``, opens
 the viewer in headless Chromium (software WebGL via SwiftShader), waits --wait seconds of
 real time and captures the page over the DevTools protocol. Both processes and their temp
 home dirs are removed afterwards, also on error or Ctrl-C. Everything listens on 127.0.0.1.
@@ -28,6 +29,9 @@ import time
 import urllib.parse
 import urllib.request
 
+from recorder.episode_files import write_rrd
+from tools.view import episode_arrays, find_episode
+
 
 def pick_episode(episodes: str, source: str | None, episode: int | None) -> dict:
     with open(os.path.join(episodes, "index.jsonl")) as f:
@@ -37,10 +41,8 @@ def pick_episode(episodes: str, source: str | None, episode: int | None) -> dict
     else:  # a successful actor episode long enough to show a built structure and plots
         rows = [r for r in rows if r["role"] == "actor" and r["success"] and r["length"] >= 8
                 and source in (None, r["source"])]
-    # The recorder may skip .rrd files (--rrd-every): only episodes with one can be shown.
-    rows = [r for r in rows if r.get("rrd") and os.path.exists(os.path.join(episodes, r["rrd"]))]
     if not rows:
-        raise SystemExit(f"error: no matching episode with an .rrd in {episodes}/index.jsonl")
+        raise SystemExit(f"error: no matching episode in {episodes}/index.jsonl")
     return rows[-1]
 
 
@@ -165,9 +167,9 @@ def main(argv=None) -> int:
         raise SystemExit("error: the rerun CLI (rerun-sdk) is not installed in this environment")
     episodes = os.path.join(args.run, "episodes")
     entry = pick_episode(episodes, args.source, args.episode)
-    rrd, blueprint = os.path.join(episodes, entry["rrd"]), os.path.join(episodes, "episode.rbl")
+    blueprint = os.path.join(episodes, "episode.rbl")
     print(f"{entry['source']} episode {entry['episode']}: {entry['target']}, {entry['reason']}, "
-          f"length {entry['length']}, return {entry['return']} ({rrd})")
+          f"length {entry['length']}, return {entry['return']}")
 
     # SIGTERM should clean up like Ctrl-C does (the finally block below).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
@@ -180,6 +182,11 @@ def main(argv=None) -> int:
     started = time.monotonic()
     try:
         subprocess.run([rerun, "analytics", "disable"], env=env, stdout=log, stderr=log, check=False)
+        rrd = os.path.join(tmp, "episode.rrd")
+        found = find_episode(episodes, entry["source"], entry["episode"])
+        frames, goal, actions, rewards, q, names = episode_arrays(found)
+        write_rrd(rrd, f"{found['meta']['run']}-{entry['source']}-ep{entry['episode']}", found["meta"], frames, goal,
+                  actions, rewards, q, names)
         web, grpc, debug = free_port(), free_port(), free_port()
         cmd = [rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc), rrd]
         server = subprocess.Popen(cmd + ([blueprint] if os.path.exists(blueprint) else []),
