@@ -1,17 +1,17 @@
 """Learner updates/s against a bare torch loop of the same network and batch, and the
 latency of a weight broadcast from the learner's publish to an actor's load.
 
-    python -m bench.learner_speed [--seconds 8] [--repeats 3]
+    python -m bench.learner_speed [--seconds 8] [--repeats 3] [--batch-size N]
 
 bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a second input,
-         Huber TD loss, fused Adam) on one batch of 32 already in memory, at the resolution
-         replay serves (16x16, pooled by the actors).
+         Huber TD loss, fused Adam) on one batch already in memory (make run's batch size
+         unless --batch-size), at the resolution replay serves (16x16, pooled by the actors).
 service  the real LearnerService pulling batches from a real replay server process (filled
          with real 2-block transitions, rate limiter wide open; double-DQN targets like the
          bare loop and make run), publishing weights every 50
          updates. A third process holds a Policy, as an actor does, and reports how long
          each broadcast took from publish to loaded weights.
-Goal: service >= 80% of bare.
+Goal: service >= 90% of bare.
 """
 from __future__ import annotations
 
@@ -54,21 +54,23 @@ bus.close()
 """
 
 
-def bench_config() -> TrainConfig:
-    # make run's update (double DQN, 3-step returns), on both sides
+def bench_config(batch_size: int | None = None) -> TrainConfig:
+    # make run's update (double DQN, 3-step returns, its batch size), on both sides
     return TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=True,
-                       checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12).resolve()
+                       checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12,
+                       batch_size=batch_size).resolve()
 
 
-def bare_updates_per_second(seconds: float) -> float:
+def bare_updates_per_second(seconds: float, config: TrainConfig) -> float:
     """The service's own update (GDQNLearner.update) on one batch already in memory."""
     torch.manual_seed(0)
-    learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), bench_config(), torch.device("cpu"))
+    learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), config, torch.device("cpu"))
     rng = np.random.default_rng(0)
-    obs = rng.integers(0, 2, (32, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames
-    batch = {"obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:4], "goal_index": rng.integers(0, 4, 32),
-             "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.random(32, np.float32),
-             "discounts": np.full(32, 0.97, np.float32)}
+    n = config.batch_size
+    obs = rng.integers(0, 2, (n, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames
+    batch = {"obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:4], "goal_index": rng.integers(0, 4, n),
+             "actions": rng.integers(0, 3, n).astype(np.uint8), "rewards": rng.random(n, np.float32),
+             "discounts": np.full(n, 0.97, np.float32)}
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         learner.update(batch)
@@ -76,8 +78,7 @@ def bare_updates_per_second(seconds: float) -> float:
     return n / (time.perf_counter() - start)
 
 
-def service_updates_per_second(endpoint: str, seconds: float) -> tuple[float, list[float]]:
-    config = bench_config()
+def service_updates_per_second(endpoint: str, seconds: float, config: TrainConfig) -> tuple[float, list[float]]:
     bus = open_bus("bench", connect=[endpoint], timeout=60)
     listener = subprocess.Popen([sys.executable, "-c", LISTENER.format(endpoint=endpoint, seconds=seconds + 4)],
                                 stdout=subprocess.PIPE, text=True)
@@ -102,7 +103,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=None, help="default: make run's")
     args = parser.parse_args(argv)
+    config = bench_config(args.batch_size)
     torch.set_num_threads(1)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     replay = subprocess.Popen(
@@ -116,15 +119,16 @@ def main(argv=None) -> None:
         for payload in realistic_chunks(800):
             bus.put(bus.keys.transitions, payload)
         print(machine())
+        print(f"batch {config.batch_size}")
         bare, service, latencies = [], [], []
         for _ in range(args.repeats):
-            bare.append(bare_updates_per_second(args.seconds))
-            rate, lat = service_updates_per_second(endpoint, args.seconds)
+            bare.append(bare_updates_per_second(args.seconds, config))
+            rate, lat = service_updates_per_second(endpoint, args.seconds, config)
             service.append(rate)
             latencies += lat
             print(f"  round: bare {bare[-1]:,.0f} updates/s, service {service[-1]:,.0f} updates/s, {len(lat)} broadcasts", flush=True)
         b, s = statistics.median(bare), statistics.median(service)
-        print(f"| bare torch loop | {b:,.0f} updates/s |\n| learner service | {s:,.0f} updates/s |\n| ratio | {s / b:.0%} (goal >= 80%) |")
+        print(f"| bare torch loop | {b:,.0f} updates/s |\n| learner service | {s:,.0f} updates/s |\n| ratio | {s / b:.0%} (goal >= 90%) |")
         if latencies:
             latencies.sort()
             print(f"| weight broadcast, publish -> loaded | median {statistics.median(latencies):.2f} ms, "

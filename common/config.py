@@ -53,10 +53,16 @@ class TrainConfig:
         transitions count as inserts for the rate limiter, not as environment steps (the
         budget, epoch boundaries and epsilon follow environment steps).
     lr: Adam learning rate.
-    batch_size: transitions per learner update.
-    target_update_every: learner updates between target-network syncs. Default 2,000 for
-        stacking (8,000 environment steps, near Nature DQN's 10,000; 500 was less stable
-        here, docs/RESULTS.md); 500 for the grid world, whose runs are 20-60k steps.
+    batch_size: transitions per learner update. Default 128 for stacking with the fast
+        preset: at 8 samples per insert that is one update per 16 environment steps, which
+        made whole runs 2.2-2.5x as fast as batch 32 with the same test SR per environment
+        step within the noise, over four pairs of runs (docs/BENCHMARKS.md); 32 with the
+        paper preset (DQN's batch) and for the grid world.
+    target_update_every: learner updates between target-network syncs. Default: every
+        8,000 environment steps for stacking (near Nature DQN's 10,000; 2,000 steps was less
+        stable here, docs/RESULTS.md), every 2,000 for the grid world, whose runs are
+        20-60k steps; in updates, steps x samples_per_insert / batch_size (500 at batch 128,
+        2,000 at batch 32).
     grad_clip: gradient norm clip.
     samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
         (batch 32 at 8 per insert = one update every 4 environment steps).
@@ -102,7 +108,7 @@ class TrainConfig:
     double_dqn: bool | None = None
     her: bool = False
     lr: float = 5e-4
-    batch_size: int = 32
+    batch_size: int | None = None
     target_update_every: int | None = None
     grad_clip: float = 10.0
     samples_per_insert: float = 8.0
@@ -220,8 +226,11 @@ class TrainConfig:
         fast = c.preset == "fast"
         if c.gamma is None:
             c.gamma = 0.9 if c.is_grid else 0.95
+        if c.batch_size is None:
+            c.batch_size = 128 if fast and not c.is_grid else 32
         if c.target_update_every is None:
-            c.target_update_every = 500 if c.is_grid else 2000
+            sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
+            c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
         if c.eval_epsilon is None:
             c.eval_epsilon = 0.0 if c.is_grid else 0.05
         if c.n_step is None:

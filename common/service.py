@@ -12,6 +12,7 @@ import os
 import re
 import socket
 import signal
+import sys
 import threading
 import time
 
@@ -172,6 +173,16 @@ def config_from_bus(bus: Bus, stop: threading.Event) -> TrainConfig | None:
 
 
 HUNG_EXIT_CODE = 70
+# A service that cannot run with the configuration it was given (e.g. --device cuda on a
+# machine without CUDA) exits with sysexits' EX_CONFIG: a restart would fail the same way,
+# so the supervisor stops the run with the service's message instead of retrying.
+CONFIG_ERROR_EXIT_CODE = 78
+
+
+def refuse_configuration(message: str) -> None:
+    """Exit with ``message`` on stderr and ``CONFIG_ERROR_EXIT_CODE``."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    sys.exit(CONFIG_ERROR_EXIT_CODE)
 
 
 def start_watchdog(timeout: float, stop: threading.Event) -> None:

@@ -29,6 +29,8 @@ import dataclasses
 import time
 from typing import Callable
 
+from common.service import CONFIG_ERROR_EXIT_CODE
+
 
 @dataclasses.dataclass
 class Child:
@@ -87,6 +89,9 @@ class Supervisor:
             elif code == 0 and (child.role in finished or "*" in finished):
                 child.done = True
                 continue
+            elif code == CONFIG_ERROR_EXIT_CODE:
+                return (f"{child.name} refused its configuration (exit code {code}); not restarting it; "
+                        f"{self.log_hint.format(name=child.name)}")
             else:
                 reason = f"exited with code {code}" if code >= 0 else f"killed by signal {-code}"
             gave_up = self._failed(child, reason, now)

@@ -1,14 +1,17 @@
 """python -m learner: the GDQN learner service (see learner/service.py)."""
 import torch
 
-from common.service import base_parser, serve, setup
+from common.service import base_parser, refuse_configuration, serve, setup
 from learner.service import LearnerService, pick_device
 
 
 def main(argv=None) -> None:
     args = base_parser(__doc__).parse_args(argv)
     config, run, run_dir = setup(args, "learner")
-    device = pick_device(config.device)
+    try:
+        device = pick_device(config.device)
+    except ValueError as error:
+        refuse_configuration(str(error))
     if device.type == "cpu":
         torch.set_num_threads(1)  # small networks; several processes share the cores
     serve(args, run, "learner", "0", lambda bus, c: LearnerService(c, bus, run_dir, device), config)

@@ -39,10 +39,11 @@ log = logging.getLogger(__name__)
 
 
 def pick_device(name: str) -> torch.device:
+    """The learner's torch device for ``--device`` (auto, cpu, cuda); ValueError if unusable."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("error: --device cuda was asked for but no CUDA device is available")
+        raise ValueError(f"--device cuda was asked for, but this torch ({torch.__version__}) sees no CUDA device")
     return torch.device(name)
 
 

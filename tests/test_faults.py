@@ -214,6 +214,19 @@ def make_supervisor(**kwargs):
     return supervisor, clock, spawned, lines
 
 
+def test_supervisor_does_not_restart_a_service_that_refused_its_configuration():
+    from common.service import CONFIG_ERROR_EXIT_CODE
+
+    supervisor, clock, spawned, lines = make_supervisor(max_failures=5)
+    learner = supervisor.add("learner", "learner", ["learner"], "learner/0")
+    learner.proc.code = CONFIG_ERROR_EXIT_CODE
+    message = supervisor.check({"learner/0"}, {"learner/0": clock.now})
+    assert "refused its configuration" in message and "logs/learner.log" in message
+    clock.now += 60
+    supervisor.check(set(), {})
+    assert spawned == ["learner"] and supervisor.restarts == []  # a restart would fail the same way
+
+
 def test_supervisor_restarts_a_dead_service_with_backoff_and_gives_up_on_a_failing_one():
     supervisor, clock, spawned, lines = make_supervisor(max_failures=3, failure_window=100, backoff_start=1, backoff_max=30)
     learner = supervisor.add("learner", "learner", ["learner"], "learner/0")

@@ -8,6 +8,7 @@ import time
 
 import psutil
 import pytest
+import torch
 
 from common import checkpoint
 from common.results import best_evaluation
@@ -57,17 +58,21 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
     assert summary["restarts"] == []
-    # The rate limiter held the learner to samples_per_insert / batch = 8 / 32 updates per
-    # environment step beyond min_replay, within its slack (640 samples = 20 updates) plus
-    # the weights in flight (publish_every = 50 updates) and the chunks in flight. The
+    # The rate limiter held the learner to samples_per_insert / batch (8 / 128 for stacking,
+    # 8 / 32 for the grid world) updates per environment step beyond min_replay, within its
+    # slack (640 samples) plus the weights in flight (publish_every = 50 updates) and the
+    # chunks in flight (two of 32 transitions). The
     # evaluator learns the update count from the weights it holds: an epoch tested before
     # any trained weights reached it (seen once in CI, a cold first run: epoch 1 at 1,045
     # steps with 0 updates) says nothing about the limiter, so it is not counted.
     checked = [e for e in evaluations if e["learner_updates"] > 0]
     assert len(checked) >= 2, evaluations
+    batch = json.loads((tmp_path / "run" / "config.json").read_text())["batch_size"]
+    assert batch == (32 if task.startswith("grid") else 128)
     for e in checked:
-        expected = (e["env_steps"] - 300) * 8 / 32
-        assert abs(e["learner_updates"] - expected) <= 20 + 50 + 2 * 32 * 8 / 32, (e["env_steps"], e["learner_updates"], expected)
+        expected = (e["env_steps"] - 300) * 8 / batch
+        slack = (640 + 2 * 32 * 8) / batch + 50
+        assert abs(e["learner_updates"] - expected) <= slack, (e["env_steps"], e["learner_updates"], expected)
 
 
 def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
@@ -89,3 +94,17 @@ def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
     assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     check_run_dir(tmp_path / "run")  # the learner checkpointed on the way out
     assert "interrupted" in tail(str(tmp_path / "launcher.log"))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_device_cuda_without_cuda_stops_the_run_at_once_with_the_reason(tmp_path, port):
+    proc = launch(tmp_path, port, "--task", "stacking-2", "--total-steps", "3000", "--device", "cuda", "--no-episode-logs")
+    try:
+        code = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = tail(str(tmp_path / "launcher.log"), 40)
+    assert code != 0 and "learner refused its configuration" in log and "sees no CUDA device" in log, log
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["restarts"] == [] and "refused its configuration" in summary["failed"]

@@ -167,3 +167,13 @@ def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, siz
     q(aligned, goal_in_place)
     goal_in_place[:] = 255 - goal_in_place  # the same array, changed: must not be served from the cache
     np.testing.assert_allclose(q(aligned, goal_in_place), torch_q(aligned, goal_in_place), rtol=1e-5, atol=1e-6)
+
+
+def test_device_choice():
+    from learner.service import pick_device
+
+    assert pick_device("cpu").type == "cpu"
+    assert pick_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cuda"):
+            pick_device("cuda")
