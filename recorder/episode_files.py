@@ -4,7 +4,8 @@ Layout under ``<run-dir>/episodes/``:
 
 * ``<source>/episodes-<start>.mcap``: the episodes of one actor (or of the evaluator), zstd
   chunks, flushed at each episode end; a new file every 10,000 episodes (a writer keeps an
-  index entry per episode in memory until its file is finished). Topics: ``/scene`` (``foxglove.RawImage``, mono8, one
+  index entry per episode in memory until its file is finished). Written with the Foxglove
+  SDK, read back with the ``mcap`` library. Topics: ``/scene`` (``foxglove.RawImage``, mono8, one
   per step, step 0 being the first observation), ``/goal`` (``foxglove.RawImage``, once per
   episode), ``/step`` (JSON: episode, step, action, action name, reward, Q-values), and
   ``/episode`` (JSON: run, source, task, target, weight version, epsilon, how it ended, OR,
@@ -31,13 +32,15 @@ import json
 import os
 import time
 
+import foxglove
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from foxglove.channels import RawImageChannel
+from foxglove.messages import RawImage as FoxgloveRawImage
+from foxglove.messages import Timestamp
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import NonSeekingReader
-from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
 
 STEP_SCHEMA = {
     "title": "Step", "type": "object",
@@ -60,58 +63,50 @@ EPISODE_SCHEMA = {
 
 
 class McapEpisodeWriter:
-    """Appends episodes of one source to an MCAP file; flushes after each one."""
+    """Appends episodes of one source to an MCAP file; flushes after each one.
+
+    Written with the Foxglove SDK, whose writer (Rust) encodes and compresses the records:
+    ~2.3x cheaper per step than the pure-Python ``mcap`` writer (docs/BENCHMARKS.md).
+    Each writer has its own SDK context, so that its channels reach only its own file.
+    """
 
     def __init__(self, path: str, source: str):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.path, self.source = path, source
         self.episodes = 0
-        self._file = open(path, "wb")
-        self.writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library="target-stacking")
-        image_schema = self.writer.register_schema(
-            name=RawImage.DESCRIPTOR.full_name, encoding="protobuf",
-            data=build_file_descriptor_set(RawImage).SerializeToString(),
-        )
-        step_schema = self.writer.register_schema("Step", "jsonschema", json.dumps(STEP_SCHEMA).encode())
-        episode_schema = self.writer.register_schema("Episode", "jsonschema", json.dumps(EPISODE_SCHEMA).encode())
-        self.scene = self.writer.register_channel("/scene", "protobuf", image_schema)
-        self.goal = self.writer.register_channel("/goal", "protobuf", image_schema)
-        self.step = self.writer.register_channel("/step", "json", step_schema)
-        self.episode = self.writer.register_channel("/episode", "json", episode_schema)
+        # Kept: once the Python context is gone, its channels no longer reach the file.
+        self.context = context = foxglove.Context()
+        self.writer = foxglove.open_mcap(path, context=context, writer_options=foxglove.mcap.MCAPWriteOptions(
+            compression=foxglove.mcap.MCAPCompression.Zstd, compression_threads=0, profile=""))
+        self.scene = RawImageChannel("/scene", context=context)
+        self.goal = RawImageChannel("/goal", context=context)
+        self.step = foxglove.Channel("/step", schema=STEP_SCHEMA, context=context)
+        self.episode = foxglove.Channel("/episode", schema=EPISODE_SCHEMA, context=context)
 
-    def _image_bytes(self, image: np.ndarray, t_ns: int) -> bytes:
-        # A new message per image: protobuf (upb) keeps every value ever assigned to a reused
-        # message in that message's arena, so one RawImage reused for all frames grew the
-        # recorder by the size of every frame it wrote (~0.17 MB an episode, ~0.3 GB a minute).
-        raw = RawImage(encoding="mono8", frame_id=self.source, height=image.shape[0], width=image.shape[1],
-                       step=image.shape[1], data=image.tobytes())
-        raw.timestamp.FromNanoseconds(int(t_ns))
-        return raw.SerializeToString()
+    def _image(self, image: np.ndarray, t_ns: int) -> FoxgloveRawImage:
+        return FoxgloveRawImage(timestamp=Timestamp(sec=t_ns // 10**9, nsec=t_ns % 10**9), frame_id=self.source,
+                                encoding="mono8", height=image.shape[0], width=image.shape[1], step=image.shape[1],
+                                data=image.tobytes())
 
     def write(self, meta: dict, log: dict, action_names) -> None:
-        times = log["step_times"]
-        self.writer.add_message(self.goal, log_time=int(times[0]), publish_time=int(times[0]),
-                                data=self._image_bytes(log["goal"], times[0]))
-        for t, frame in enumerate(log["frames"]):
-            self.writer.add_message(self.scene, log_time=int(times[t]), publish_time=int(times[t]),
-                                    data=self._image_bytes(frame, times[t]))
-        for t, action in enumerate(log["actions"]):
-            step = {"episode": meta["episode"], "step": t + 1, "action": int(action), "action_name": action_names[int(action)],
-                    "reward": float(log["rewards"][t]), "q": [round(float(v), 5) for v in log["q"][t]]}
-            self.writer.add_message(self.step, log_time=int(times[t + 1]), publish_time=int(times[t + 1]),
-                                    data=json.dumps(step).encode())
-        self.writer.add_message(self.episode, log_time=int(times[-1]), publish_time=int(times[-1]),
-                                data=json.dumps(meta).encode())
-        self.writer.flush()  # a finished episode survives a SIGKILL from here on
-        self._file.flush()
+        times = np.asarray(log["step_times"], np.int64).tolist()
+        self.goal.log(self._image(np.asarray(log["goal"]), times[0]), log_time=times[0])
+        for t, frame in zip(times, log["frames"]):
+            self.scene.log(self._image(frame, t), log_time=t)
+        q = np.asarray(log["q"], np.float64).tolist()
+        for t, (action, reward, values) in enumerate(zip(np.asarray(log["actions"]).tolist(),
+                                                         np.asarray(log["rewards"], np.float64).tolist(), q)):
+            step = {"episode": meta["episode"], "step": t + 1, "action": action, "action_name": action_names[action],
+                    "reward": reward, "q": [round(v, 5) for v in values]}
+            self.step.log(json.dumps(step).encode(), log_time=times[t + 1])
+        self.episode.log(json.dumps(meta).encode(), log_time=times[-1])
+        self.writer.flush()  # the chunk is on disk: a finished episode survives a SIGKILL from here on
         self.episodes += 1
 
     def close(self) -> None:
-        if self._file is not None:
-            self.writer.finish()
-            self._file.close()
-            self._file = None
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 def _image_from(raw: RawImage) -> np.ndarray:

@@ -1,7 +1,7 @@
 """The recorder: every episode of every actor and of the evaluator, to MCAP and Rerun.
 
-Why a service of its own and not the actors: writing an episode costs ~30 us a step for
-MCAP (protobuf images, zstd) and a Rerun recording ~2-3 ms to open and close (measured in
+Why a service of its own and not the actors: writing an episode costs ~15 us a step for
+MCAP (the Foxglove SDK's writer) and a Rerun recording ~2-3 ms to open and close (measured in
 docs/BENCHMARKS.md), several times the 10% of an actor's step budget that logging may take.
 So each source's episodes share one Rerun recording (a new file every ``EPISODES_PER_RRD``
 episodes), sent in columns about once a second.

@@ -129,8 +129,9 @@ for n in range(4):
     meta = dict(episode=n, length=T)
     if n < 3:
         writer.write(meta, log, ("left", "right", "down"))
-    else:  # the episode in progress: written, not yet flushed
-        writer.writer.add_message(writer.scene, log_time=1, publish_time=1, data=b"partial")
+    else:  # the episode in progress: logged, not yet flushed
+        writer.goal.log(writer._image(np.zeros((8, 8), np.uint8), 1), log_time=1)
+        writer.scene.log(writer._image(np.zeros((8, 8), np.uint8), 1), log_time=1)
 open({marker!r}, "w").close()
 time.sleep(60)
 """

@@ -211,7 +211,9 @@ def run_and_watch_listeners(tmp_path, *flags) -> tuple[int, list, str]:
     run_dir = tmp_path / "run"
     log = open(tmp_path / "launcher.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "launcher", "--run-dir", str(run_dir), "--task", "stacking-2",
-                             "--total-steps", "3000", "--epoch-steps", "1000", "--test-steps", "200",
+                             # Long enough for both actors to act: the rate limiter's slack lets
+                             # the first one alone run ~2,000 steps ahead of the learner.
+                             "--total-steps", "12000", "--epoch-steps", "4000", "--test-steps", "200",
                              "--min-replay", "300", *flags], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
                             env=dict(os.environ, HOME=str(tmp_path)))
     seen, services = set(), set()
@@ -250,7 +252,7 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     assert code == 0, log
     assert "final test epoch 3" in log and "secure profile" in log
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["env_steps"] >= 3000 and summary["restarts"] == [] and summary["failed"] is None
+    assert summary["env_steps"] >= 12000 and summary["restarts"] == [] and summary["failed"] is None
     assert os.path.exists(tmp_path / "run" / "best.pt")
     # The only listener is the hub's TLS port.
     assert {(ip, p) for _, ip, p in seen} == {("127.0.0.1", port)}, seen

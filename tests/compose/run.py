@@ -195,8 +195,12 @@ def main(argv=None) -> int:
         sh(*compose, "build", "replay", env=env, timeout=1200)  # one image serves every service
 
         up = [*compose, "up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "monitor"]
-        short = "--task stacking-2 --total-steps 24000 --epoch-steps 8000 --test-steps 300 --min-replay 500"
-        env_a = dict(env, TGS_RUN="first", TGS_ARGS=short)
+        def run_args(total: int, epoch: int) -> str:
+            return f"--task stacking-2 --total-steps {total} --epoch-steps {epoch} --test-steps 300 --min-replay 500"
+
+        # Three epochs; after the first one the learner is killed, with ~10 s of training left
+        # at the ~2,500 steps/s of a default run here.
+        env_a = dict(env, TGS_RUN="first", TGS_ARGS=run_args(48000, 16000))
         say("run a: training with 2 actors; the learner's process is killed mid-run")
         log_a = open(os.path.join(runs, "up-a.log"), "w")
         proc = subprocess.Popen(up, cwd=ROOT, env=env_a, stdout=log_a, stderr=subprocess.STDOUT)
@@ -227,7 +231,7 @@ def main(argv=None) -> int:
         say(f"run b returned 0 in {time.monotonic() - started:.0f} s: the run is over, it says so")
 
         say("run c: a new run with --scale actor=4, stopped halfway (docker-compose stop, as Ctrl-C)")
-        env_c = dict(env, TGS_RUN="second", TGS_ARGS=short.replace("24000", "400000"))
+        env_c = dict(env, TGS_RUN="second", TGS_ARGS=run_args(400000, 16000))
         log_c = open(os.path.join(runs, "up-c.log"), "w")
         proc = subprocess.Popen([*up, "--scale", "actor=4"], cwd=ROOT, env=env_c, stdout=log_c, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 300
@@ -253,7 +257,7 @@ def main(argv=None) -> int:
         generate(secrets, "third", connect=f"tls/127.0.0.1:{port}", listen=f"tls/127.0.0.1:{port}", mount="/secrets",
                  owner=1000 if os.geteuid() == 0 else None)
         secure = [*compose[:-2], "-f", "docker-compose.secure.yml", "-f", TEST_FILE, "-f", TEST_SECURE_FILE]
-        env_d = dict(env, TGS_RUN="third", TGS_ARGS=short.replace("24000", "6000").replace("8000", "2000"),
+        env_d = dict(env, TGS_RUN="third", TGS_ARGS=run_args(6000, 2000),
                      TGS_SECRETS=secrets, TGS_SECURE_CONNECT=f"tls/127.0.0.1:{port}")
         result = sh(*secure, "up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "monitor",
                     env=env_d, check=False, timeout=420)
