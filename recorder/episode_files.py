@@ -192,11 +192,12 @@ class RerunEpisodeWriter:
     complete up to there. ``tools.view`` writes a one-episode file of any episode from MCAP.
     """
 
-    def __init__(self, path: str, recording_id: str, action_names, image_shape: tuple[int, int]):
+    def __init__(self, path: str, recording_id: str, action_names, image_shape: tuple[int, int],
+                 source_start: int | None = None):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.path, self.episodes, self.steps = path, 0, 0
         self.last_episode: int | None = None
-        self.source_start: int | None = None  # the recorder's: which run of the source this file holds
+        self.source_start = source_start  # which process of the source this file holds (it restarts from episode 0)
         self._pending: list[tuple[int, dict, dict]] = []
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         self.rec.save(path)

@@ -97,8 +97,7 @@ class Recorder:
             path = unused_path(os.path.join(self.root, source, "rrd", f"{name}.rrd"))
             renamed = os.path.splitext(os.path.basename(path))[0][len(name):]  # "" or "-2", "-3", ...
             writer = RerunEpisodeWriter(path, f"{self.run_name}-{source}-from-ep{episode}{renamed}", self.action_names,
-                                        self.contract.observation_shape)
-            writer.source_start = start
+                                        self.contract.observation_shape, source_start=start)
             while len(self.rrd_writers) >= MAX_OPEN_FILES:
                 self.rrd_writers.popitem(last=False)[1].close()
         self.rrd_writers[source] = writer
@@ -107,7 +106,12 @@ class Recorder:
     def flush_rrd(self) -> None:
         """Send the Rerun recordings' buffered episodes (the files are complete up to here)."""
         for writer in self.rrd_writers.values():
-            writer.flush()
+            try:
+                writer.flush()
+            except Exception as error:  # as in write_or_drop: count, log the first, go on
+                self.bus.dropped["write_failed"] += 1
+                if self.bus.dropped["write_failed"] == 1:
+                    log.exception("could not write episodes to %s: %s", writer.path, error)
         self._last_rrd_flush = time.monotonic()
 
     def write(self, message: dict) -> None:

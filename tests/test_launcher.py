@@ -25,6 +25,16 @@ def launch(tmp_path, port, *extra):
     return proc
 
 
+def wait_for_launcher(proc, tmp_path, timeout: float) -> tuple[int, str]:
+    """The launcher's exit code and the end of its log (killed if it outlives ``timeout``)."""
+    try:
+        code = proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return code, tail(str(tmp_path / "launcher.log"), 40)
+
+
 def check_run_dir(run):
     for name in ("config.json", "summary.json", "evaluations.jsonl", "training.rrd", "best.pt", "logs/learner.log"):
         assert (run / name).exists(), name
@@ -40,14 +50,9 @@ def check_run_dir(run):
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
 def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, task):
     # A small rate-limiter slack (in samples), so that its effect is visible at this budget.
-    proc = launch(tmp_path, port, "--task", task, "--total-steps", "3000", "--epoch-steps", "1000",
-                  "--test-steps", "200", "--min-replay", "300", "--no-episode-logs", "--rate-error-buffer", "640")
-    try:
-        code = proc.wait(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    log = tail(str(tmp_path / "launcher.log"), 40)
+    code, log = wait_for_launcher(launch(tmp_path, port, "--task", task, "--total-steps", "3000", "--epoch-steps", "1000",
+                                         "--test-steps", "200", "--min-replay", "300", "--no-episode-logs",
+                                         "--rate-error-buffer", "640"), tmp_path, 240)
     assert code == 0, log
     assert "final test epoch 3" in log and "best epoch" in log and "did not stop within" not in log
     evaluations = check_run_dir(tmp_path / "run")
@@ -98,13 +103,8 @@ def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
 def test_device_cuda_without_cuda_stops_the_run_at_once_with_the_reason(tmp_path, port):
-    proc = launch(tmp_path, port, "--task", "stacking-2", "--total-steps", "3000", "--device", "cuda", "--no-episode-logs")
-    try:
-        code = proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    log = tail(str(tmp_path / "launcher.log"), 40)
+    code, log = wait_for_launcher(launch(tmp_path, port, "--task", "stacking-2", "--total-steps", "3000", "--device", "cuda",
+                                         "--no-episode-logs"), tmp_path, 120)
     assert code != 0 and "learner refused its configuration" in log and "sees no CUDA device" in log, log
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["restarts"] == [] and "refused its configuration" in summary["failed"]

@@ -33,8 +33,10 @@ def finish(launcher, tmp_path, timeout):
 def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path, port):
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
-        # A budget that outlasts the seven kills and their recoveries (~2,500 steps/s between them).
-        "--task", "stacking-2", "--total-steps", "320000", "--epoch-steps", "10000", "--test-steps", "200",
+        # A budget that outlasts the seven kills and their recoveries (~2,500 steps/s between
+        # them), in epochs (~16 s) longer than the evaluator's restart (~8 s): no boundary
+        # passes unseen while it is away (at 10,000-step epochs one did, in CI).
+        "--task", "stacking-2", "--total-steps", "320000", "--epoch-steps", "40000", "--test-steps", "200",
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "100", "--hang-timeout", "15",
         # A restarted recorder gets the last episode_log_cache episodes of each source: in a cold
         # CI run its downtime came to ~74 of actor-1's short episodes, more than the default 64.
@@ -60,7 +62,7 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     reasons = {r["name"]: r["reason"] for r in summary["restarts"]}
     assert reasons.pop("actor-1").startswith("hung: no"), summary["restarts"]
     assert all("killed by signal 9" in reason for reason in reasons.values()), reasons
-    assert summary["epochs"] == list(range(1, 33)) and summary["skipped_epochs"] == [], summary["epochs"]
+    assert summary["epochs"] == list(range(1, 9)) and summary["skipped_epochs"] == [], summary["epochs"]
     assert summary["failed"] is None and summary["env_steps"] >= 320000
     assert "restarts:       7" in log
     run = tmp_path / "run"
