@@ -13,15 +13,13 @@ git worktree and the two trees run in alternating rounds, each in a fresh proces
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import subprocess
 import sys
-import tempfile
 
-from bench.common import machine
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from bench.common import ROOT, checked_out, machine
 
 CHILD = """
 import sys, threading, time
@@ -65,24 +63,17 @@ def main(argv=None) -> None:
     weights = os.path.abspath(args.weights) if args.weights else None
     if weights and not os.path.exists(weights):
         parser.error(f"--weights {args.weights}: no such file")
-    trees = {"this tree": ROOT}
-    worktree = None
-    if args.baseline:
-        worktree = tempfile.mkdtemp(prefix="tgs-acting-base-")
-        subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", "-f", worktree, args.baseline],
-                       check=True, capture_output=True)
-        trees = {args.baseline: worktree, **trees}
-    print(machine())
-    rates = {name: [] for name in trees}
-    try:
+    with contextlib.ExitStack() as stack:
+        trees = {"this tree": ROOT}
+        if args.baseline:
+            trees = {args.baseline: stack.enter_context(checked_out(args.baseline)), **trees}
+        print(machine())
+        rates = {name: [] for name in trees}
         for _ in range(args.rounds):
             for name, tree in trees.items():
                 rate, length = one_round(tree, weights, args.seconds)
                 rates[name].append(rate)
                 print(f"  {name}: {rate:,.0f} steps/s (mean episode length {length:.1f})", flush=True)
-    finally:
-        if worktree:
-            subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", worktree], capture_output=True)
     for name, values in rates.items():
         print(f"| {name} | {' / '.join(f'{v:,.0f}' for v in values)} | median {statistics.median(values):,.0f} steps/s |")
 

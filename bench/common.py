@@ -1,9 +1,12 @@
-"""Helpers shared by the benchmarks: machine description, a realistic transitions chunk."""
+"""Helpers shared by the benchmarks: machine description, a baseline checkout, a realistic
+transitions chunk."""
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import subprocess
+import tempfile
 
 import numpy as np
 
@@ -29,6 +32,20 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@contextlib.contextmanager
+def checked_out(commit: str):
+    """``commit`` in a temporary git worktree (its path), removed afterwards."""
+    worktree = tempfile.mkdtemp(prefix="tgs-baseline-")
+    subprocess.run(["git", "worktree", "add", "--detach", "-f", worktree, commit], cwd=ROOT, check=True, capture_output=True)
+    try:
+        yield worktree
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)
 
 
 def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:

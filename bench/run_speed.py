@@ -13,6 +13,7 @@ the median per tree; the ratio of medians is the figure to quote.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -22,9 +23,8 @@ import sys
 import tempfile
 import time
 
-from bench.common import free_port, machine
+from bench.common import ROOT, checked_out, free_port, machine
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def one_run(tree: str, flags: list[str]) -> tuple[float, int, float, str]:
@@ -56,28 +56,21 @@ def main(argv=None) -> None:
         parser.error("give one of --baseline COMMIT or --with-flags FLAGS")
     flags = ["--total-steps", str(args.total_steps), *flags]
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    worktree = None
-    if args.baseline:
-        worktree = tempfile.mkdtemp(prefix="tgs-baseline-")
-        subprocess.run(["git", "worktree", "add", "--detach", worktree, args.baseline], cwd=ROOT, check=True,
-                       capture_output=True)
-        variants = [(args.baseline, worktree, flags), (head, ROOT, flags)]
-    else:
-        variants = [(f"{head}", ROOT, flags), (f"{head} {args.with_flags}", ROOT, flags + args.with_flags.split())]
-    print(machine())
-    print(f"launcher flags: {' '.join(flags)}; " + " against ".join(name for name, _, _ in variants)
-          + " (+ uncommitted changes, if any)")
-    rates: dict[str, list[float]] = {name: [] for name, _, _ in variants}
-    try:
+    with contextlib.ExitStack() as stack:
+        if args.baseline:
+            variants = [(args.baseline, stack.enter_context(checked_out(args.baseline)), flags), (head, ROOT, flags)]
+        else:
+            variants = [(f"{head}", ROOT, flags), (f"{head} {args.with_flags}", ROOT, flags + args.with_flags.split())]
+        print(machine())
+        print(f"launcher flags: {' '.join(flags)}; " + " against ".join(name for name, _, _ in variants)
+              + " (+ uncommitted changes, if any)")
+        rates: dict[str, list[float]] = {name: [] for name, _, _ in variants}
         for k in range(args.rounds):
             for name, tree, variant_flags in variants:
                 rate, steps, wall, sr = one_run(tree, variant_flags)
                 rates[name].append(rate)
                 print(f"  round {k + 1}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s; "
                       f"test SR by epoch {sr}", flush=True)
-    finally:
-        if worktree:
-            subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)
     (first, _, _), (second, _, _) = variants
     base, this = statistics.median(rates[first]), statistics.median(rates[second])
     print(f"| {first} (baseline) | {base:,.0f} steps/s |\n| {second} | {this:,.0f} steps/s |\n"
