@@ -83,7 +83,19 @@ class TrainConfig:
         paper preset, 40 with the fast one).
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
         and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.
-    test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world).
+    test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world);
+        used when ``test_episodes_per_target`` is 0.
+    test_episodes_per_target: 0 = a test epoch is ``test_steps`` steps with random targets
+        (the paper's protocol; 10-25 episodes at 1,000 stacking steps, so SR moves by
+        0.2-0.4 between epochs); k > 0 = k episodes of every target of each test set, in a
+        fixed order, each run to its end (grid world: k episodes). See evaluator/testing.py.
+    heldout_targets: a second target set the evaluator tests on at every test epoch beside
+        the training targets (e.g. ``random-3-heldout``), reported as ``heldout``; it never
+        chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N``,
+        else ``none``.
+    final_test_episodes: after the final test epoch the evaluator tests the final agent and
+        the best one on at least this many episodes of each test set, spread evenly over the
+        targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
     actors: number of actor processes the launcher starts.
     send_every: an actor publishes its transitions in chunks of this many.
     episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
@@ -124,6 +136,9 @@ class TrainConfig:
     total_steps: int | None = None
     epoch_steps: int | None = None
     test_steps: int | None = None
+    test_episodes_per_target: int = 0
+    heldout_targets: str | None = None
+    final_test_episodes: int = 200
     actors: int = 2
     send_every: int = 32
     episode_log_cache: int = 64
@@ -151,19 +166,28 @@ class TrainConfig:
     def goal_conditioned(self) -> bool:
         return self.agent == "gdqn"
 
-    def env_id_and_kwargs(self) -> tuple[str, dict[str, Any]]:
+    @property
+    def test_sets(self) -> tuple[str, ...]:
+        """The target sets a test epoch covers: the training set first, then the held-out one
+        (the grid world has no target sets: its task name)."""
+        if self.is_grid:
+            return (self.task,)
+        return (self.target_set,) + (() if self.heldout_targets in (None, "none") else (self.heldout_targets,))
+
+    def env_id_and_kwargs(self, target_set: str | None = None) -> tuple[str, dict[str, Any]]:
         if self.is_grid:
             return "GoalGridWorld-v0", {"size": self.grid_size}
         return "TargetStacking-v0", {
-            "target_set": self.target_set,
+            "target_set": target_set or self.target_set,
             "reward": self.reward,
             "image_size": self.image_size,
         }
 
-    def make_env(self, **extra):
+    def make_env(self, target_set: str | None = None, **extra):
+        """The run's environment; ``target_set`` swaps the training targets for another set."""
         import envs
 
-        env_id, kwargs = self.env_id_and_kwargs()
+        env_id, kwargs = self.env_id_and_kwargs(target_set)
         return envs.make(env_id, **kwargs, **extra)
 
     @property
@@ -212,6 +236,21 @@ class TrainConfig:
 
             if c.target_set not in target_set_names():  # by name: building a random set runs physics
                 raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(target_set_names())}")
+        if c.heldout_targets is None:
+            random_set = re.fullmatch(r"random-(\d+)", "" if c.is_grid else c.target_set)
+            c.heldout_targets = f"{c.target_set}-heldout" if random_set else "none"
+        if c.heldout_targets != "none":
+            if c.is_grid:
+                raise ValueError(f"heldout_targets is for stacking tasks; the grid world has no target sets, "
+                                 f"got {c.heldout_targets!r}")
+            from envs.targets import target_set_names
+
+            if c.heldout_targets not in target_set_names():
+                raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, "
+                                 f"{', '.join(target_set_names())}")
+            if c.heldout_targets == c.target_set:
+                raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
+                                 "needs targets the agent does not train on")
         _choice("agent", c.agent, AGENTS)
         _choice("preset", c.preset, PRESETS)
         _choice("network", c.network, NETWORKS)
@@ -255,6 +294,9 @@ class TrainConfig:
                      "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
+        for name in ("test_episodes_per_target", "final_test_episodes"):
+            if getattr(c, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
         if not c.hidden or any(h < 1 for h in c.hidden):
             raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
         if c.replay_snapshot_every < 0:

@@ -68,9 +68,10 @@ class EnvironmentLoop:
         self.steps = 0  # environment steps so far
         self.obs: dict | None = None
 
-    def reset(self, seed: int | None = None) -> None:
-        """Start an episode (an unfinished one is dropped)."""
-        self.obs, _ = self.env.reset(seed=seed)
+    def reset(self, seed: int | None = None, options: dict | None = None) -> None:
+        """Start an episode (an unfinished one is dropped); ``options`` go to ``env.reset``
+        (``{"target": name}`` picks a stacking target)."""
+        self.obs, _ = self.env.reset(seed=seed, options=options)
         self._return, self._length = 0.0, 0
         for observer in self.observers:
             observer.begin(self.obs)

@@ -6,6 +6,9 @@ epsilon-greedily. Weights that do not fit (another architecture, tensors of othe
 shapes, NaN or inf, a bad checksum) are dropped and counted, and the policy keeps the weights
 it had. Weights are ordered by (incarnation, version): a restarted learner's count starts
 again from its checkpoint, under a newer incarnation (see learner/service.py).
+
+Without a bus (``bus=None``) a policy acts with the weights of a saved agent (``load_state``:
+``best.pt``, ``final.pt`` or a learner checkpoint), as ``python -m evaluator.evaluate`` does.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ log = logging.getLogger(__name__)
 
 
 class Policy:
-    def __init__(self, config, bus: Bus):
+    def __init__(self, config, bus: Bus | None):
         contract = DataContract.from_config(config)
         self.net = build_network(config, contract.observation_shape, contract.n_actions).eval()
         self.q = q_function(self.net)
@@ -32,7 +35,15 @@ class Policy:
         self.incarnation = -1
         self.updates = 0
         self.load_latency: float | None = None
-        self.inbox = bus.subscribe(bus.keys.weights, "weights", latest_only=True)
+        self.inbox = None if bus is None else bus.subscribe(bus.keys.weights, "weights", latest_only=True)
+
+    def load_state(self, state: dict) -> None:
+        """Act with a saved agent's weights (``state["online"]``, checked against ``state["arch"]``)."""
+        if state.get("arch") != self.net.arch:
+            raise ValueError(f"the saved agent is a {state.get('arch')}, this configuration builds a {self.net.arch}")
+        self.net.load_state_dict(state["online"])
+        self.q = q_function(self.net)
+        self.version = int(state.get("version", 0))
 
     def _load(self, message: dict) -> bool:
         if (message["incarnation"], message["version"]) <= (self.incarnation, self.version):
@@ -49,12 +60,14 @@ class Policy:
 
     def fetch_latest(self, timeout: float = 1.0) -> bool:
         """Ask the learner for its current weights (for a late joiner)."""
+        if self.bus is None:
+            return False
         message = self.bus.ask(self.bus.keys.weights_latest, "weights", timeout=timeout)
         return message is not None and self._load(message)
 
     def refresh(self) -> bool:
         """Load the newest broadcast weights, if any arrived; True when they changed."""
-        message = self.inbox.latest()
+        message = None if self.inbox is None else self.inbox.latest()
         return message is not None and self._load(message)
 
     def act(self, obs: np.ndarray, goal: np.ndarray, epsilon: float, rng: np.random.Generator):

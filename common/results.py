@@ -1,13 +1,90 @@
-"""A run's test-epoch results (``<run-dir>/evaluations.jsonl``): reading them, and the best one.
+"""A run's test results: success rates, reading ``evaluations.jsonl``, and the best epoch.
 
 The evaluator writes one JSON line per test epoch (fsynced before it is published); the
 launcher, the report and a restarted evaluator read them back here, so they all agree on
 which epoch is the best.
+
+Two success rates, because the paper and a step limit disagree on what an episode is:
+
+* **strict SR** (``SR``): successes / every episode that ended in the test, episodes cut off
+  at the step limit (``reason == "truncated"``) included, as failures. This is ours, and the
+  one that chooses the best agent.
+* **paper SR** (``SR_paper``): successes / episodes that *finished* (success, collision,
+  collapse, mismatch; in the grid world, reaching the goal). The paper counts success "over the
+  total number of episodes finished in the test epoch", and its stacking episodes have no
+  step limit, so an episode that loops never finishes and never counts. Always >= strict SR.
+
+An episode still running when a test epoch's step budget runs out counts in neither.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
+
+TRUNCATED = "truncated"  # the environments' reason for an episode cut off at the step limit
+
+
+def success_rates(episodes) -> dict:
+    """Strict and paper SR of ended episodes (dicts with ``success`` and ``reason``).
+
+    Returns ``SR``, ``SR_paper``, ``episodes`` (all ended), ``finished`` (not truncated) and
+    ``successes``; a rate with an empty denominator is 0.0.
+    """
+    n = finished = successes = 0
+    for e in episodes:
+        n += 1
+        successes += bool(e["success"])
+        finished += e["reason"] != TRUNCATED
+    return {"SR": successes / n if n else 0.0, "SR_paper": successes / finished if finished else 0.0,
+            "episodes": n, "finished": finished, "successes": successes}
+
+
+def paper_sr(result: dict) -> float:
+    """A test result's paper SR; recomputed from its reason counts for results written before
+    ``SR_paper`` was recorded."""
+    if "SR_paper" in result:
+        return result["SR_paper"]
+    n = result["episodes"]
+    finished = n - result.get("reasons", {}).get(TRUNCATED, 0)
+    return result["SR"] * n / finished if finished else 0.0
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95% at z = 1.96); (0, 1) when n = 0.
+
+    Unlike the normal approximation it stays inside [0, 1] and is sensible at SR 0 or 1.
+    """
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in 0..{n}, got {successes}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+FINAL_TEST_FILE = "final_test.json"
+
+
+def final_test_done(run_dir: str, final_epoch: int) -> bool:
+    """Whether ``<run-dir>/final_test.json`` holds the final test of a run whose final epoch is
+    ``final_epoch`` (a run continued with a larger budget ends later, and tests again)."""
+    try:
+        with open(os.path.join(run_dir, FINAL_TEST_FILE)) as f:
+            return json.load(f).get("epoch") == final_epoch
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def read_final_test(run_dir: str) -> dict | None:
+    try:
+        with open(os.path.join(run_dir, FINAL_TEST_FILE)) as f:
+            report = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return report if isinstance(report, dict) else None
 
 
 def read_evaluations(path: str) -> list[dict]:
@@ -37,3 +114,19 @@ def best_evaluation(results: list[dict]) -> dict | None:
         if best is None or rank(result) > rank(best):
             best = result
     return best
+
+
+def test_table(rows) -> list[str]:
+    """A Markdown table of tests: ``rows`` of (agent, target set, test result) with the fields
+    ``evaluator.testing.summarize`` gives."""
+    lines = ["| agent | targets | episodes | SR strict (95% CI) | SR paper (95% CI) | OR | step limit |",
+             "|---|---|---|---|---|---|---|"]
+    for agent, targets, t in rows:
+        n = t["episodes"]
+        truncated = t.get("reasons", {}).get(TRUNCATED, 0)
+        lo, hi = t["SR_CI"]
+        plo, phi = t["SR_paper_CI"]
+        lines.append(f"| {agent} | {targets} | {n} | {t['SR']:.3f} ({lo:.2f}-{hi:.2f}) | "
+                     f"{t['SR_paper']:.3f} ({plo:.2f}-{phi:.2f}) | "
+                     f"{'-' if t.get('OR') is None else format(t['OR'], '.3f')} | {truncated / n if n else 0:.0%} |")
+    return lines

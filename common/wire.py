@@ -41,8 +41,9 @@ episode_log  actors, evaluator -> recorder. The whole episode for the logs: the 
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
 stats        any service -> status/launcher. role str, source str, fields STATS_FIELDS[role]
              (a typed record for each of the project's roles; more keys may follow)
-evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, OR, episodes,
-             weight_version, best_epoch, best_SR, best_OR; more keys may follow)
+evaluation   evaluator -> anyone. fields EVALUATION_FIELDS (epoch, env_steps, SR, SR_paper, OR,
+             episodes, weight_version, best_epoch, best_SR, best_OR; more keys may follow:
+             heldout, a map of the held-out set's SR, SR_paper, OR, episodes, targets)
 control      launcher -> every service. command str ("stop")
 config       replay -> anyone (reply to a query on ``config``). The run's whole TrainConfig:
              json str. An actor started with no run flags takes its configuration from here.
@@ -89,7 +90,8 @@ class Record:
 
 EPISODE_FIELDS = Record(**{"return": float, "length": int, "success": bool, "OR": (float, None), "reason": str,
                            "target": str, "epsilon": float, "weight_version": int})
-EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, OR=(float, None), episodes=int, weight_version=int,
+EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, SR_paper=float, OR=(float, None), episodes=int,
+                           weight_version=int,
                            best_epoch=int, best_SR=float, best_OR=(float, None))
 # A service's stats, by role (what each service's ``stats()`` returns; ``dropped`` is added by
 # its heartbeat). Stats of other roles are free-form maps.

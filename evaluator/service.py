@@ -1,25 +1,33 @@
-"""The evaluator: test epochs with the current weights, and the run's best agent.
+"""The evaluator: test epochs with the current weights, the run's best agent, a final test.
 
 A training epoch is ``epoch_steps`` environment steps counted over all actors (the replay
-server's ``env_steps``, from ``flow``). At every epoch boundary, and at ``total_steps``, the evaluator runs a
-test epoch: ``test_steps`` environment steps with the newest weights at ``eval_epsilon``
-(0.05 by default, as DQN was tested; 0 is greedy). Only finished episodes count, as in the
-paper. It reports SR (success rate: exact reproduction, or the grid world's shortest path),
-OR (mean final overlap ratio, stacking only), the mean return and SR per target; appends the
-result to ``<run-dir>/evaluations.jsonl`` and publishes it on ``evaluation``.
+server's ``env_steps``, from ``flow``). At every epoch boundary, and at ``total_steps``, the
+evaluator runs a test epoch with the newest weights at ``eval_epsilon`` (0.05 by default, as
+DQN was tested; 0 is greedy): a test (evaluator/testing.py: ``test_steps`` steps, or a fixed
+number of episodes of every target) on the training targets and, when the run has a
+``heldout_targets`` set, one on those. It reports strict SR and the paper's SR (see
+common/results.py), OR (mean final overlap ratio, stacking only), the mean return and SR per
+target, the held-out set's under ``heldout``; appends the result to
+``<run-dir>/evaluations.jsonl`` and publishes it on ``evaluation``.
 
-The best epoch (highest SR, then OR) keeps its weights in ``<run-dir>/best.pt``: the paper
-reports its best agent. If training outruns evaluation, boundaries that passed during a test
-epoch are skipped (and logged); the next test epoch is for the newest boundary. After the
-final test epoch the evaluator publishes a control stop: the run is over.
+The best epoch (highest strict SR on the *training* targets, then OR; the held-out set never
+chooses) keeps its weights in ``<run-dir>/best.pt``: the paper reports its best agent. The
+final epoch's weights go to ``final.pt``. If training outruns evaluation, boundaries that
+passed during a test epoch are skipped (and logged); the next test epoch is for the newest
+boundary. After the final test epoch comes the final test: the final and the best agent on at
+least ``final_test_episodes`` episodes of each test set, with 95% intervals, in
+``<run-dir>/final_test.json``; the best epoch's SR is the maximum of many noisy tests and
+overstates its agent, which the final test measures without that bias. Then the evaluator
+publishes a control stop: the run is over.
 
 A restarted evaluator resumes: the epochs in ``evaluations.jsonl`` are done and the best of
-them is the best so far. One started after the final epoch publishes the stop again and ends
-(the launcher also ends the run by itself once it sees the final epoch).
+them is the best so far. One started after the final epoch runs the final test if
+``final_test.json`` lacks it, publishes the stop again and ends (the launcher also ends the
+run by itself once it sees the final epoch and the final test).
 """
 from __future__ import annotations
 
-import collections
+import dataclasses
 import json
 import logging
 import os
@@ -33,8 +41,9 @@ from common.config import TrainConfig
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer
 from common.policy import Policy
-from common.results import rank, read_evaluations
+from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
 from common.service import Heartbeat
+from evaluator.testing import episodes_per_target_for, run_test, summarize
 
 log = logging.getLogger(__name__)
 
@@ -42,13 +51,20 @@ log = logging.getLogger(__name__)
 class Evaluator:
     def __init__(self, config: TrainConfig, bus: Bus, run_dir: str, log_episodes: bool = True):
         self.config, self.bus, self.run_dir = config, bus, run_dir
-        self.env = config.make_env()
         self.policy = Policy(config, bus)
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.rng = np.random.default_rng(config.seed + 999)
-        self.episode_log = EpisodeBuffer() if log_episodes else None
-        self.loop = EnvironmentLoop(self.env, self.policy, self.rng, [self.episode_log], source_start=time.time_ns())
+        # One loop per test set, each with its own episode numbering: the held-out set's
+        # episodes are logged as another source, so their numbers never collide.
+        self.tests: dict[str, TestSet] = {}
+        for i, name in enumerate(config.test_sets):
+            env = config.make_env(target_set=None if config.is_grid else name)
+            episode_log = EpisodeBuffer() if log_episodes else None
+            loop = EnvironmentLoop(env, self.policy, self.rng, [episode_log], source_start=time.time_ns())
+            self.tests["train" if i == 0 else "heldout"] = TestSet(name, env, loop, episode_log,
+                                                                   "evaluator" if i == 0 else "evaluator-heldout")
         self.results_path = os.path.join(run_dir, "evaluations.jsonl")
+        self.final_test_path = os.path.join(run_dir, FINAL_TEST_FILE)
         self.best: dict | None = None
         self.last: dict | None = None
         self.done_epochs: set[int] = set()
@@ -73,35 +89,42 @@ class Evaluator:
             return c.final_epoch
         return env_steps // c.epoch_steps
 
+    def _beat(self) -> None:
+        self.heartbeat.beat(self.stats)
+
+    def _test(self, test: "TestSet", episodes_per_target: int, steps: int = 0, on_episode=None) -> dict:
+        targets = () if self.config.is_grid else tuple(t.name for t in test.env.unwrapped.targets)
+        episodes = run_test(test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
+                            episodes_per_target=episodes_per_target, targets=targets, on_episode=on_episode,
+                            tick=self._beat)
+        return dict(summarize(episodes, with_or=not self.config.is_grid), targets=test.name)
+
     def test_epoch(self, epoch: int, env_steps: int) -> dict:
+        """Every test set once with the newest weights; the training set's figures at the top
+        level (they choose the best agent), the held-out set's under ``heldout``."""
         if not self.policy.fetch_latest():  # ask: a broadcast may have gone by unseen
             self.policy.refresh()
         c = self.config
-        finished = []
-        self.loop.reset(seed=int(self.rng.integers(2**31)))  # an episode left over from the last epoch is dropped
-        for _ in range(c.test_steps):
-            result = self.loop.step(c.eval_epsilon)
-            if result is not None:  # only finished episodes count, as in the paper
+        sets = {}
+        for role, test in self.tests.items():
+            def publish(result, role=role, test=test):
                 result.extra["epoch"] = epoch
-                finished.append(result.fields())
-                publish_episode(self.bus, "evaluator", "evaluator", result, self.episode_log, c.episode_log_cache)
-                self.loop.reset()
-        n = len(finished)
-        per_target = collections.defaultdict(list)
-        for e in finished:
-            per_target[e["target"]].append(e["success"])
-        ors = [e["OR"] for e in finished if e["OR"] is not None]
-        return {
-            "epoch": epoch, "env_steps": env_steps, "weight_version": self.policy.version,
-            "learner_updates": self.policy.updates, "episodes": n,
-            "SR": sum(e["success"] for e in finished) / n if n else 0.0,
-            "OR": (sum(ors) / len(ors) if ors else 0.0) if not c.is_grid else None,
-            "mean_return": sum(e["return"] for e in finished) / n if n else 0.0,
-            "mean_length": sum(e["length"] for e in finished) / n if n else 0.0,
-            "reasons": dict(collections.Counter(e["reason"] for e in finished)),
-            "SR_by_target": {t: sum(v) / len(v) for t, v in sorted(per_target.items())},
-            "time": time.time(),
-        }
+                if role == "heldout":
+                    result.extra["test_set"] = test.name
+                publish_episode(self.bus, "evaluator", test.source, result, test.episode_log, c.episode_log_cache)
+            steps = 0 if c.test_episodes_per_target else c.test_steps
+            sets[role] = self._test(test, c.test_episodes_per_target, steps, publish)
+        result = {"epoch": epoch, "env_steps": env_steps, "weight_version": self.policy.version,
+                  "learner_updates": self.policy.updates, **sets["train"], "time": time.time()}
+        if "heldout" in sets:
+            result["heldout"] = sets["heldout"]
+        return result
+
+    def _agent_state(self, result: dict) -> dict:
+        return {"online": {k: v.clone() for k, v in self.policy.net.state_dict().items()},
+                "arch": self.policy.net.arch, "config": self.config.to_json(), "epoch": result["epoch"],
+                "env_steps": result["env_steps"], "SR": result["SR"], "OR": result["OR"] or 0.0,
+                "version": result["weight_version"]}
 
     def record(self, result: dict) -> None:
         with open(self.results_path, "a") as f:
@@ -111,27 +134,75 @@ class Evaluator:
         self.last = result
         if self._better(result):
             self.best = result
-            state = {"online": {k: v.clone() for k, v in self.policy.net.state_dict().items()},
-                     "arch": self.policy.net.arch, "config": self.config.to_json(),
-                     "epoch": result["epoch"], "SR": result["SR"], "OR": result["OR"] or 0.0,
-                     "version": result["weight_version"]}
-            checkpoint.save_atomic(os.path.join(self.run_dir, "best.pt"), state)
-        result = dict(result, best_epoch=self.best["epoch"], best_SR=self.best["SR"], best_OR=self.best["OR"])
-        self.bus.send(self.bus.keys.evaluation, "evaluation", fields=result)
-        log.info("epoch %d at %d steps: SR %.3f OR %s (%d episodes, weights v%d)", result["epoch"], result["env_steps"],
-                 result["SR"], None if result["OR"] is None else round(result["OR"], 3), result["episodes"],
-                 result["weight_version"])
+            checkpoint.save_atomic(os.path.join(self.run_dir, "best.pt"), self._agent_state(result))
+        if result["epoch"] >= self.config.final_epoch:  # the end-of-training agent, for the final test
+            checkpoint.save_atomic(os.path.join(self.run_dir, "final.pt"), self._agent_state(result))
+        message = dict(result, best_epoch=self.best["epoch"], best_SR=self.best["SR"], best_OR=self.best["OR"])
+        self.bus.send(self.bus.keys.evaluation, "evaluation", fields=message)
+        held = result.get("heldout")
+        log.info("epoch %d at %d steps: SR %.3f (paper %.3f) OR %s (%d episodes, weights v%d)%s", result["epoch"],
+                 result["env_steps"], result["SR"], result["SR_paper"],
+                 None if result["OR"] is None else round(result["OR"], 3), result["episodes"], result["weight_version"],
+                 "" if held is None else f"; held-out {held['targets']}: SR {held['SR']:.3f} (paper {held['SR_paper']:.3f})")
+
+    def final_test(self) -> dict:
+        """The final agent and the best one, each on every test set, at least
+        ``final_test_episodes`` episodes a set spread evenly over its targets; written to
+        ``final_test.json`` (atomically: a restarted evaluator that finds it does not rerun it)."""
+        c = self.config
+        agents = {}
+        for name in ("final", "best"):
+            path = os.path.join(self.run_dir, f"{name}.pt")
+            if not os.path.exists(path):
+                continue
+            state = checkpoint.load(path)
+            policy = Policy(c, bus=None)
+            policy.load_state(state)
+            tests = {}
+            for test in self.tests.values():
+                n_targets = 1 if c.is_grid else len(test.env.unwrapped.targets)
+                per_target = episodes_per_target_for(c.final_test_episodes, n_targets)
+                loop = EnvironmentLoop(test.env, policy, self.rng)
+                log.info("final test: the %s agent (epoch %d) on %s, %d episodes of each of %d targets", name,
+                         state["epoch"], test.name, per_target, n_targets)
+                tests[test.name] = self._test(dataclasses.replace(test, loop=loop), per_target)
+                tests[test.name]["episodes_per_target"] = per_target
+            agents[name] = {"epoch": int(state["epoch"]), "env_steps": int(state.get("env_steps", 0)),
+                            "weight_version": int(state["version"]), "tests": tests}
+        report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,
+                  "agents": agents, "time": time.time()}
+        tmp = self.final_test_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(report, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.final_test_path)
+        for name, agent in agents.items():
+            for set_name, t in agent["tests"].items():
+                log.info("final test, %s agent on %s: SR %.3f [%.3f, %.3f] (paper %.3f) over %d episodes", name,
+                         set_name, t["SR"], *t["SR_CI"], t["SR_paper"], t["episodes"])
+        return report
 
     def stats(self) -> dict:
-        return {"epochs": len(self.done_epochs), "best": self.best, "last": self.last,
+        return {"epochs": len(self.done_epochs), "best": _brief(self.best), "last": _brief(self.last),
                 "weight_version": self.policy.version}
+
+    def close(self) -> None:
+        for test in self.tests.values():
+            test.env.close()
+
+    def finish(self) -> None:
+        """After the final test epoch: the final test (unless done already), then stop the run."""
+        if self.config.final_test_episodes and not final_test_done(self.run_dir, self.config.final_epoch):
+            self.final_test()
+        self.bus.send(self.bus.keys.control, "control", command="stop")
 
     def run(self, stop, check_control=lambda: False) -> None:
         final = self.config.final_epoch
         if final in self.done_epochs:
             log.info("the final test epoch (%d) is already in %s: the run is over", final, self.results_path)
-            self.bus.send(self.bus.keys.control, "control", command="stop")
-            self.env.close()
+            self.finish()
+            self.close()
             return
         while not stop.is_set() and not check_control():
             flow = self.flow_inbox.latest()
@@ -145,10 +216,30 @@ class Evaluator:
                     self.record(self.test_epoch(epoch, steps))
                     self.done_epochs.add(epoch)
                     if epoch >= final:
-                        self.bus.send(self.bus.keys.control, "control", command="stop")
+                        self.finish()
                         break
             self.heartbeat.beat(self.stats)
             time.sleep(0.02)
-        self.env.close()
+        self.close()
 
 
+@dataclasses.dataclass
+class TestSet:
+    """A target set the evaluator tests on: its environment and acting loop, the episode log
+    observer, and the source name its logged episodes go under."""
+
+    name: str
+    env: object
+    loop: EnvironmentLoop
+    episode_log: EpisodeBuffer | None
+    source: str
+
+
+def _brief(result: dict | None) -> dict | None:
+    """A test result without its per-target map (stats go out every second; 200+ targets)."""
+    if result is None:
+        return None
+    brief = {k: v for k, v in result.items() if k != "SR_by_target"}
+    if isinstance(brief.get("heldout"), dict):
+        brief["heldout"] = _brief(brief["heldout"])
+    return brief

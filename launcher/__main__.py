@@ -39,7 +39,7 @@ from tqdm import tqdm
 from common.bus import Bus, ZenohConfigError, open_bus
 from common.config import add_config_arguments, config_from_args
 from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument
-from common.results import best_evaluation, read_evaluations
+from common.results import best_evaluation, final_test_done, read_evaluations, read_final_test, test_table
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
 from launcher.supervisor import Supervisor
@@ -240,7 +240,7 @@ class Launcher:
             self.failed = failure
         return failure is not None
 
-    def run_over(self, monitor: Monitor) -> bool:
+    def final_epoch_in(self, monitor: Monitor) -> bool:
         """The final test epoch is in: seen on the bus, or in evaluations.jsonl (the
         evaluator writes it before it publishes it, so a lost message does not matter)."""
         if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
@@ -250,6 +250,11 @@ class Launcher:
             results = read_evaluations(os.path.join(self.run_dir, "evaluations.jsonl"))
             return any(r["epoch"] >= self.config.final_epoch for r in results)
         return False
+
+    def run_over(self, monitor: Monitor) -> bool:
+        """The final test epoch is in, and the final test after it (when the run has one)."""
+        return self.final_epoch_in(monitor) and (self.config.final_test_episodes == 0
+                                                 or final_test_done(self.run_dir, self.config.final_epoch))
 
     def stop_all(self, bus: Bus | None) -> None:
         if bus is not None:
@@ -321,6 +326,8 @@ def main(argv=None) -> int:
                                         "children": len(launcher.supervisor.running())})
                 bar.n = min(monitor.env_steps, c.total_steps)
                 postfix = monitor.postfix()
+                if launcher.final_epoch_in(monitor):
+                    postfix["final_test"] = "running"
                 if restarts:
                     postfix["restarts"] = len(restarts)
                 if not bus.connected():
@@ -385,7 +392,14 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
         print(f"best epoch {best['epoch']}: SR {best['SR']:.3f}" + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
     else:
         print("no test epoch finished")
-    print(f"checkpoints:    {os.path.join(d, 'checkpoints')} (best agent: {os.path.join(d, 'best.pt')})")
+    report = read_final_test(d) if final_test_done(d, launcher.config.final_epoch) else None
+    if report:
+        print(f"final test ({os.path.join(d, 'final_test.json')}): strict SR counts step-limit episodes as failures, the paper's SR leaves them out")
+        rows = [(f"{name} (epoch {agent['epoch']})", targets, t) for name, agent in report["agents"].items()
+                for targets, t in agent["tests"].items()]
+        print("\n".join(test_table(rows)))
+    print(f"checkpoints:    {os.path.join(d, 'checkpoints')} (best agent: {os.path.join(d, 'best.pt')}, "
+          f"final: {os.path.join(d, 'final.pt')}; python -m evaluator.evaluate {d} tests them again)")
     print(f"evaluations:    {os.path.join(d, 'evaluations.jsonl')}")
     print(f"episode logs:   {os.path.join(d, 'episodes')} (make view RUN={d})")
     print(f"curves:         {os.path.join(d, 'training.rrd')} (rerun {os.path.join(d, 'training.rrd')})")

@@ -2,7 +2,8 @@
 
 One recording (id ``<run>-training``) saved to ``<run-dir>/training.rrd`` and, with
 ``--rerun-connect URL``, streamed live to a Rerun viewer. Timeline ``env_steps``. Curves:
-test-epoch SR and OR (and the best so far), learner loss and mean Q, actors' epsilon, replay
+test-epoch SR (strict and the paper's), OR, the best SR so far and the held-out set's SR and OR
+where the run has one, learner loss and mean Q, actors' epsilon, replay
 size, weight version, training-episode success. A blueprint lays them out as a grid of plots.
 """
 from __future__ import annotations
@@ -14,7 +15,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 PLOTS = (
-    ("eval", "Test epochs: SR and OR"),
+    ("eval", "Test epochs: SR (strict, paper), OR, held-out"),
     ("train", "Training episodes: success (moving mean)"),
     ("learner/loss", "Learner loss"),
     ("learner/q_mean", "Mean Q"),
@@ -62,8 +63,14 @@ class TrainingCurves:
     def evaluation(self, fields: dict) -> None:
         self._at(fields["env_steps"])
         self._scalar("eval/SR", fields["SR"])
+        self._scalar("eval/SR_paper", fields.get("SR_paper"))
         self._scalar("eval/OR", fields.get("OR"))
         self._scalar("eval/best_SR", fields.get("best_SR"))
+        held = fields.get("heldout")
+        if isinstance(held, dict):
+            self._scalar("eval/heldout_SR", held.get("SR"))
+            self._scalar("eval/heldout_SR_paper", held.get("SR_paper"))
+            self._scalar("eval/heldout_OR", held.get("OR"))
 
     def episode(self, fields: dict) -> None:
         self._successes = self._successes[-99:] + [float(fields["success"])]

@@ -17,6 +17,7 @@ import json
 import time
 
 from common.bus import Bus
+from common.results import paper_sr
 
 MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 
@@ -88,8 +89,12 @@ class Monitor:
         }
         if last:
             out["SR"] = round(last["SR"], 2)
+            out["SR_paper"] = round(paper_sr(last), 2)
             if last.get("OR") is not None:
                 out["OR"] = round(last["OR"], 2)
+            held = last.get("heldout")
+            if isinstance(held, dict) and isinstance(held.get("SR"), (int, float)):
+                out["heldout_SR"] = round(held["SR"], 2)
         return out
 
 

@@ -1,8 +1,11 @@
 """Tables and learning curves from a sweep directory (see reproduce/__main__.py).
 
 Per run: the *best* test epoch (highest SR, then OR), which is what the paper reports, and
-the mean of the *last three* test epochs, which says whether the policy stayed good. Per
-cell: the mean over seeds with the spread (min-max) beside it.
+the mean of the *last three* test epochs, which says whether the policy stayed good; SR both
+strict and as the paper counts it (common/results.py; the paper's *best* is the highest
+paper SR of any test epoch); and, where the run has one, the final agent's strict SR on its
+final test (``final_test.json``, hundreds of episodes). Per cell: the mean over seeds with
+the spread (min-max) beside it.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import statistics
 
 import matplotlib
 
-from common.results import best_evaluation, read_evaluations
+from common.results import best_evaluation, paper_sr, read_evaluations, read_final_test
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -29,9 +32,15 @@ def load_run(run_dir: str) -> dict | None:
             meta = json.load(f)
     best = best_evaluation(evals)  # the evaluator's choice: highest SR, then OR; ties to the earlier
     last = evals[-3:]
+    final = (read_final_test(run_dir) or {}).get("agents", {}).get("final", {}).get("tests", {})
+    final_train = next(iter(final.values()), None)  # the training set comes first
     return {
         "evals": evals, "best_SR": best["SR"], "best_OR": best["OR"], "best_epoch": best["epoch"],
+        "best_SR_paper": max(paper_sr(e) for e in evals),
         "last3_SR": statistics.mean(e["SR"] for e in last),
+        "last3_SR_paper": statistics.mean(paper_sr(e) for e in last),
+        "final_SR": final_train["SR"] if final_train else None,
+        "final_SR_CI": final_train["SR_CI"] if final_train else None,
         "last3_OR": statistics.mean(e["OR"] for e in last) if last[0]["OR"] is not None else None,
         "wall_s": meta.get("wall_s"), "command": meta.get("command"), "env_steps": evals[-1]["env_steps"],
         # How many test episodes ran into the step limit (greedy loops), over the whole run.
@@ -59,26 +68,34 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
     lines = [f"# Results: profile `{profile}`, seeds {', '.join(map(str, seeds))}", "",
              "Each cell: mean over seeds, (min–max) beside it. *best* = the best test epoch of a run (the paper's",
              "figure); *last 3* = mean of its last three test epochs; *step limit* = share of all test",
-             "episodes that ran into the step limit (greedy loops).", ""]
+             "episodes that ran into the step limit (greedy loops). *strict* SR counts those as failures;",
+             "*paper* SR leaves them out, as the paper counts success over finished episodes (its best: the",
+             "highest paper SR of any test epoch). *final*: the end-of-training agent's strict SR on its final",
+             "test of 200+ episodes (mean over seeds).", ""]
     lines += ["## Grid world: shortest-path success ratio", "",
-              "| grid | paper DQN | ours DQN best | ours DQN last 3 | paper GDQN | ours GDQN best | ours GDQN last 3 |",
-              "|---|---|---|---|---|---|---|"]
+              "| grid | agent | paper | ours best (strict) | ours best (paper) | ours last 3 (strict) | ours last 3 (paper) | final (strict) |",
+              "|---|---|---|---|---|---|---|---|"]
     for size in ("grid-5", "grid-7"):
-        d, g = runs.get(f"{size}-dqn", []), runs.get(f"{size}-gdqn", [])
-        lines.append(f"| {size[5:]}x{size[5:]} | {paper_grid[size]['dqn']:.2f} | {_agg(r['best_SR'] for r in d)} | "
-                     f"{_agg(r['last3_SR'] for r in d)} | {paper_grid[size]['gdqn']:.2f} | {_agg(r['best_SR'] for r in g)} | "
-                     f"{_agg(r['last3_SR'] for r in g)} |")
+        for agent in ("dqn", "gdqn"):
+            rs = runs.get(f"{size}-{agent}", [])
+            lines.append(f"| {size[5:]}x{size[5:]} | {agent.upper()} | {paper_grid[size][agent]:.2f} | "
+                         f"{_agg(r['best_SR'] for r in rs)} | {_agg(r['best_SR_paper'] for r in rs)} | "
+                         f"{_agg(r['last3_SR'] for r in rs)} | {_agg(r['last3_SR_paper'] for r in rs)} | "
+                         f"{_agg(r['final_SR'] for r in rs)} |")
     lines += ["", "## Target stacking: overlap ratio (OR) and success rate (SR)", "",
-              "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best | ours OR last 3 | ours SR last 3 | step limit | steps | wall |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best (strict) | ours SR best (paper) | "
+              "ours OR last 3 | ours SR last 3 (strict) | ours SR last 3 (paper) | final SR (strict) | step limit | steps | wall |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for n in (2, 3, 4):
         for column, (p_or, p_sr) in paper_stacking[n].items():
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             rs = runs.get(name, [])
             steps = f"{rs[0]['env_steps']:,}" if rs else "–"
             wall = f"{statistics.mean(r['wall_s'] for r in rs if r['wall_s']) / 60:.1f} min" if rs and all(r["wall_s"] for r in rs) else "–"
-            lines.append(f"| {n} | {column} | {p_or:.2f} | {p_sr:.2f} | {_agg(r['best_OR'] for r in rs)} | {_agg(r['best_SR'] for r in rs)} | "
+            lines.append(f"| {n} | {column} | {p_or:.2f} | {p_sr:.2f} | {_agg(r['best_OR'] for r in rs)} | "
+                         f"{_agg(r['best_SR'] for r in rs)} | {_agg(r['best_SR_paper'] for r in rs)} | "
                          f"{_agg(r['last3_OR'] for r in rs)} | {_agg(r['last3_SR'] for r in rs)} | "
+                         f"{_agg(r['last3_SR_paper'] for r in rs)} | {_agg(r['final_SR'] for r in rs)} | "
                          f"{_percent(r['truncated'] for r in rs)} | {steps} | {wall} |")
     lines += ["", "## Commands", ""]
     for c in cells:

@@ -1,50 +1,13 @@
 """`make run` end to end with a tiny budget, and Ctrl-C."""
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 
 import psutil
 import pytest
 import torch
 
-from common import checkpoint
-from common.results import best_evaluation
-from tests.helpers import ROOT, tail, wait_for
-
-
-def launch(tmp_path, port, *extra):
-    env = dict(os.environ, HOME=str(tmp_path / "home"), PYTHONUNBUFFERED="1")
-    log = open(tmp_path / "launcher.log", "wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{port}", "--run-dir", str(tmp_path / "run"), *extra],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-    log.close()
-    return proc
-
-
-def wait_for_launcher(proc, tmp_path, timeout: float) -> tuple[int, str]:
-    """The launcher's exit code and the end of its log (killed if it outlives ``timeout``)."""
-    try:
-        code = proc.wait(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    return code, tail(str(tmp_path / "launcher.log"), 40)
-
-
-def check_run_dir(run):
-    for name in ("config.json", "summary.json", "evaluations.jsonl", "training.rrd", "best.pt", "logs/learner.log"):
-        assert (run / name).exists(), name
-    evaluations = [json.loads(line) for line in (run / "evaluations.jsonl").read_text().splitlines()]
-    newest = checkpoint.newest_checkpoint(str(run / "checkpoints"))
-    state = checkpoint.load(newest)
-    assert state["updates"] > 0 and "online" in state
-    best = checkpoint.load(str(run / "best.pt"))
-    assert best["epoch"] == best_evaluation(evaluations)["epoch"]  # the best, not just one of them
-    return evaluations
+from tests.helpers import check_run_dir, launch, tail, wait_for, wait_for_launcher
 
 
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])

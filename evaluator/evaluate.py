@@ -1,0 +1,147 @@
+"""python -m evaluator.evaluate: test saved agents on any target sets and print a table.
+
+    python -m evaluator.evaluate runs/RUN                      # its best.pt and final.pt
+    python -m evaluator.evaluate runs/RUN/best.pt --targets random-2-heldout paper-2
+    python -m evaluator.evaluate runs/RUN/checkpoints/learner-00012000.pt --episodes-per-target 20
+
+An agent is ``best.pt`` or ``final.pt`` (the evaluator's), a learner checkpoint, or a run
+directory (its ``best.pt`` and ``final.pt``). Each agent carries the configuration it was
+trained with; the test uses it (reward, image size, network), on the target sets named by
+``--targets`` (default: the set it trained on, and the held-out set of the same block count,
+``random-N-heldout``). Every target of a set gets the same number of episodes
+(``--episodes-per-target``, or enough for ``--episodes`` a set), at the run's test
+exploration unless ``--epsilon`` says otherwise. No bus, no other process: this runs on its
+own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
+intervals; ``--json`` also writes every figure, per target included.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+
+import numpy as np
+
+
+def agent_paths(arguments: list[str]) -> list[str]:
+    """Saved-agent files from the command line: run directories become their best.pt and final.pt."""
+    paths = []
+    for argument in arguments:
+        if os.path.isdir(argument):
+            found = [os.path.join(argument, name) for name in ("best.pt", "final.pt")
+                     if os.path.exists(os.path.join(argument, name))]
+            if not found:
+                raise SystemExit(f"error: {argument} is a directory without best.pt or final.pt")
+            paths += found
+        elif os.path.isfile(argument):
+            paths.append(argument)
+        else:
+            raise SystemExit(f"error: no saved agent at {argument!r} (a .pt file or a run directory)")
+    return paths
+
+
+def default_target_sets(config) -> list[str]:
+    """The set the agent trained on and the held-out set of its block count."""
+    n_blocks = re.search(r"(\d+)", config.target_set)
+    sets = [config.target_set]
+    if n_blocks and f"random-{n_blocks.group(1)}-heldout" not in sets:
+        from envs.targets import target_set_names
+
+        heldout = f"random-{n_blocks.group(1)}-heldout"
+        if heldout in target_set_names():
+            sets.append(heldout)
+    return sets
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(prog="python -m evaluator.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("agents", nargs="+", metavar="AGENT", help="best.pt, final.pt, a checkpoint, or a run directory")
+    parser.add_argument("--targets", nargs="+", default=None, metavar="SET",
+                        help="target sets to test on (default: the training set and random-N-heldout)")
+    count = parser.add_mutually_exclusive_group()
+    count.add_argument("--episodes-per-target", type=int, default=None, help="episodes of every target")
+    count.add_argument("--episodes", type=int, default=200,
+                       help="at least this many episodes a set, spread evenly over its targets (default 200)")
+    parser.add_argument("--epsilon", type=float, default=None, help="exploration during the test (default: the run's eval_epsilon)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the test's environments and exploration")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write every result to this JSON file")
+    args = parser.parse_args(argv)
+    if args.episodes_per_target is not None and args.episodes_per_target < 1:
+        parser.error(f"--episodes-per-target must be >= 1, got {args.episodes_per_target}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.epsilon is not None and not 0 <= args.epsilon <= 1:
+        parser.error(f"--epsilon must be in [0, 1], got {args.epsilon}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    paths = agent_paths(args.agents)
+    import torch
+    from tqdm import tqdm
+
+    from common import checkpoint
+    from common.config import TrainConfig
+    from common.environment_loop import EnvironmentLoop
+    from common.policy import Policy
+    from common.results import test_table
+    from envs.targets import target_set_names
+    from evaluator.testing import episodes_per_target_for, run_test, summarize
+
+    torch.set_num_threads(1)
+    for name in args.targets or ():
+        if name not in target_set_names():
+            raise SystemExit(f"error: unknown target set {name!r}; allowed: {', '.join(target_set_names())}")
+    rows, results, interrupted = [], [], False
+    try:
+        for path in paths:
+            try:
+                state = checkpoint.load(path)
+                config = TrainConfig.from_json(state["config"]).resolve()
+            except Exception as error:  # a file that is not a saved agent: say which, go on with none
+                raise SystemExit(f"error: {path} is not a saved agent ({type(error).__name__}: {error})") from None
+            if config.is_grid and args.targets:
+                raise SystemExit(f"error: {path} is a grid-world agent; --targets is for stacking agents")
+            policy = Policy(config, bus=None)
+            try:
+                policy.load_state(state)
+            except (ValueError, RuntimeError) as error:
+                raise SystemExit(f"error: {path}: {error}") from None
+            epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
+            label = f"{os.path.basename(path)} (epoch {state['epoch']})" if "epoch" in state else os.path.basename(path)
+            for set_name in ([config.task] if config.is_grid else args.targets or default_target_sets(config)):
+                env = config.make_env(target_set=None if config.is_grid else set_name)
+                try:
+                    targets = () if config.is_grid else tuple(t.name for t in env.unwrapped.targets)
+                    per_target = args.episodes_per_target or episodes_per_target_for(args.episodes, max(1, len(targets)))
+                    total = per_target * max(1, len(targets))
+                    loop = EnvironmentLoop(env, policy, np.random.default_rng(args.seed))
+                    with tqdm(total=total, unit="episode", desc=f"{os.path.basename(path)} on {set_name}",
+                              leave=False, dynamic_ncols=True) as bar:
+                        episodes = run_test(loop, epsilon, seed=args.seed, episodes_per_target=per_target,
+                                            targets=targets, tick=lambda: bar.update(1))
+                finally:
+                    env.close()
+                summary = dict(summarize(episodes, with_or=not config.is_grid), episodes_per_target=per_target)
+                rows.append((label, set_name, summary))
+                results.append({"agent": path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
+                                "seed": args.seed, **summary})
+    except KeyboardInterrupt:
+        print("interrupted: the table holds the tests that finished", file=sys.stderr)
+        interrupted = True
+    print("\n".join(test_table(rows)))
+    print("strict SR: successes / every episode, step-limit ones included; paper SR: successes / episodes "
+          "that finished (not cut off by the step limit)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+        print(f"every figure: {args.json}")
+    return 130 if interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""What a test measures: strict and paper SR, tests by episodes per target, the held-out set,
+the final test and the saved-agent evaluation command."""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from common import checkpoint
+from common.config import TrainConfig
+from common.environment_loop import EnvironmentLoop
+from common.policy import Policy
+from common.results import paper_sr, success_rates, wilson_interval
+from evaluator import evaluate
+from evaluator.testing import episodes_per_target_for, run_test, summarize
+from tests.helpers import check_run_dir, launch, wait_for_launcher
+
+
+def outcome(reason: str) -> dict:
+    return {"success": reason == "success", "reason": reason}
+
+
+def test_strict_and_paper_success_rates_on_hand_made_outcomes():
+    episodes = [outcome(r) for r in ("success", "success", "truncated", "collision", "mismatch", "truncated",
+                                     "collapse", "success")]
+    rates = success_rates(episodes)
+    # strict: 3 successes over all 8 ended episodes; the paper's: over the 6 not cut off.
+    assert rates == {"SR": 3 / 8, "SR_paper": 3 / 6, "episodes": 8, "finished": 6, "successes": 3}
+    assert success_rates([outcome("truncated")] * 4) == {"SR": 0.0, "SR_paper": 0.0, "episodes": 4, "finished": 0,
+                                                         "successes": 0}
+    assert success_rates([])["SR"] == 0.0
+    # Grid world: reaching the goal is finishing; the step limit is "truncated" there too.
+    assert success_rates([{"success": False, "reason": "reached"}, {"success": True, "reason": "reached"},
+                          {"success": False, "reason": "truncated"}])["SR_paper"] == 0.5
+
+
+def test_paper_sr_of_a_result_written_before_it_was_recorded():
+    old = {"SR": 0.25, "episodes": 20, "reasons": {"success": 5, "truncated": 10, "collision": 5}}
+    assert paper_sr(old) == pytest.approx(5 / 10)
+    assert paper_sr({"SR": 0.0, "episodes": 3, "reasons": {"truncated": 3}}) == 0.0
+    assert paper_sr(dict(old, SR_paper=0.4)) == 0.4
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson_interval(200, 200)
+    assert hi == 1.0 and 0.98 < lo < 1.0
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes must be in 0..4, got 5"):
+        wilson_interval(5, 4)
+
+
+def test_episodes_per_target_covers_the_minimum_evenly():
+    assert episodes_per_target_for(200, 39) == 6 and episodes_per_target_for(200, 204) == 1
+    assert episodes_per_target_for(10, 5) == 2
+    with pytest.raises(ValueError):
+        episodes_per_target_for(0, 5)
+
+
+class RandomPolicy:
+    version = 0
+
+    def act(self, obs, goal, epsilon, rng):
+        return int(rng.integers(3)), np.zeros(3, np.float32)
+
+
+def test_a_test_by_episodes_runs_every_target_the_same_number_of_times_in_order():
+    config = TrainConfig(task="stacking-2").resolve()
+    env = config.make_env()
+    try:
+        names = tuple(t.name for t in env.unwrapped.targets)
+        loop = EnvironmentLoop(env, RandomPolicy(), np.random.default_rng(0))
+        ticks = []
+        episodes = run_test(loop, 1.0, seed=3, episodes_per_target=2, targets=names, tick=lambda: ticks.append(1))
+        assert [e["target"] for e in episodes] == [n for n in names for _ in range(2)]
+        assert len(ticks) == len(episodes) == 2 * len(names)
+        summary = summarize(episodes, with_or=True)
+        assert summary["episodes"] == 10 and set(summary["SR_by_target"]) == set(names)
+        assert sum(summary["reasons"].values()) == 10 and 0 <= summary["OR"] <= 1
+        assert summary["SR_CI"][0] <= summary["SR"] <= summary["SR_CI"][1]
+        # The same seeds (environment and exploration) give the same test.
+        again = run_test(EnvironmentLoop(env, RandomPolicy(), np.random.default_rng(0)), 1.0, seed=3,
+                         episodes_per_target=2, targets=names)
+        assert [(e["reason"], e["length"]) for e in again] == [(e["reason"], e["length"]) for e in episodes]
+        # By steps: only episodes that ended count (their lengths fit in the budget).
+        by_steps = run_test(loop, 1.0, seed=3, steps=100)
+        assert sum(e["length"] for e in by_steps) <= 100
+        with pytest.raises(ValueError, match="give steps or episodes_per_target"):
+            run_test(loop, 1.0, seed=0, steps=10, episodes_per_target=1, targets=names)
+    finally:
+        env.close()
+
+
+def test_the_held_out_set_defaults_and_is_checked():
+    assert TrainConfig(task="stacking:random-3").resolve().heldout_targets == "random-3-heldout"
+    assert TrainConfig(task="stacking:random-3").resolve().test_sets == ("random-3", "random-3-heldout")
+    assert TrainConfig(task="stacking-2").resolve().heldout_targets == "none"
+    assert TrainConfig(task="stacking-2").resolve().test_sets == ("paper-2",)
+    assert TrainConfig(task="stacking-2", heldout_targets="random-2-heldout").resolve().test_sets == (
+        "paper-2", "random-2-heldout")
+    with pytest.raises(ValueError, match="unknown heldout_targets 'random-9-heldout'"):
+        TrainConfig(task="stacking-2", heldout_targets="random-9-heldout").resolve()
+    with pytest.raises(ValueError, match="is the training set"):
+        TrainConfig(task="stacking:random-2", heldout_targets="random-2").resolve()
+    with pytest.raises(ValueError, match="grid world has no target sets"):
+        TrainConfig(task="grid-5", heldout_targets="random-2-heldout").resolve()
+    with pytest.raises(ValueError, match="test_episodes_per_target must be >= 0, got -1"):
+        TrainConfig(test_episodes_per_target=-1).resolve()
+    with pytest.raises(ValueError, match="final_test_episodes must be >= 0, got -2"):
+        TrainConfig(final_test_episodes=-2).resolve()
+
+
+def saved_agent(path, task="stacking-2", epoch=3):
+    """An untrained agent saved as the evaluator saves best.pt (the test needs weights, not skill)."""
+    config = TrainConfig(task=task).resolve()
+    policy = Policy(config, bus=None)
+    checkpoint.save_atomic(str(path), {"online": policy.net.state_dict(), "arch": policy.net.arch,
+                                       "config": config.to_json(), "epoch": epoch, "SR": 0.0, "OR": 0.0, "version": 7})
+    return config
+
+
+def test_the_evaluation_command_tests_a_saved_agent_on_any_target_set(tmp_path, capsys):
+    saved_agent(tmp_path / "best.pt")
+    out = tmp_path / "results.json"
+    code = evaluate.main([str(tmp_path / "best.pt"), "--targets", "paper-2", "random-2-heldout",
+                          "--episodes-per-target", "2", "--epsilon", "1", "--json", str(out)])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "| best.pt (epoch 3) | paper-2 | 10 |" in table and "| best.pt (epoch 3) | random-2-heldout |" in table
+    results = json.loads(out.read_text())
+    assert [r["targets"] for r in results] == ["paper-2", "random-2-heldout"]
+    paper, held = results
+    assert paper["episodes"] == 10 and paper["episodes_per_target"] == 2 and len(paper["SR_by_target"]) == 5
+    assert held["episodes"] == 2 * len(held["SR_by_target"]) and held["epsilon"] == 1.0
+    for r in results:
+        assert r["SR"] <= r["SR_paper"] and r["finished"] <= r["episodes"]
+
+
+def test_the_evaluation_command_takes_a_run_directory_and_defaults_to_train_and_held_out(tmp_path, capsys):
+    saved_agent(tmp_path / "best.pt", task="stacking:random-2")
+    assert evaluate.main([str(tmp_path), "--episodes", "5", "--json", str(tmp_path / "r.json")]) == 0
+    results = json.loads((tmp_path / "r.json").read_text())
+    assert [r["targets"] for r in results] == ["random-2", "random-2-heldout"]
+    assert results[0]["episodes_per_target"] == 1 and results[0]["episodes"] == len(results[0]["SR_by_target"])
+
+
+def test_the_evaluation_command_names_what_is_wrong(tmp_path):
+    with pytest.raises(SystemExit, match="no saved agent at"):
+        evaluate.main([str(tmp_path / "missing.pt")])
+    with pytest.raises(SystemExit, match="without best.pt or final.pt"):
+        evaluate.main([str(tmp_path)])
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="junk.pt is not a saved agent"):
+        evaluate.main([str(tmp_path / "junk.pt")])
+    saved_agent(tmp_path / "best.pt")
+    with pytest.raises(SystemExit, match="unknown target set 'paper-9'"):
+        evaluate.main([str(tmp_path / "best.pt"), "--targets", "paper-9"])
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path / "best.pt"), "--episodes-per-target", "0"])
+    # Weights of another architecture: the message names both.
+    config = dataclasses.replace(TrainConfig(task="stacking-2"), hidden=(8,)).resolve()
+    state = checkpoint.load(str(tmp_path / "best.pt"))
+    state["config"] = config.to_json()
+    checkpoint.save_atomic(str(tmp_path / "other.pt"), state)
+    with pytest.raises(SystemExit, match="mlp-64x64.*mlp-8"):
+        evaluate.main([str(tmp_path / "other.pt")])
+
+
+def test_a_run_tests_on_its_held_out_set_chooses_on_its_training_set_and_ends_with_a_final_test(tmp_path, port):
+    code, log = wait_for_launcher(launch(tmp_path, port, "--task", "stacking-2", "--heldout-targets", "random-2-heldout",
+                                         "--total-steps", "3000", "--epoch-steps", "1500", "--test-episodes-per-target", "1",
+                                         "--final-test-episodes", "40", "--min-replay", "300"), tmp_path, 300)
+    assert code == 0, log
+    run = tmp_path / "run"
+    evaluations = check_run_dir(run)  # best.pt is the best on the training targets
+    assert [e["epoch"] for e in evaluations][-1] == 2
+    for e in evaluations:
+        assert e["targets"] == "paper-2" and e["episodes"] == 5 and len(e["SR_by_target"]) == 5  # 1 per target
+        held = e["heldout"]
+        assert held["targets"] == "random-2-heldout" and held["episodes"] == 39 == len(held["SR_by_target"])
+        for result in (e, held):
+            assert result["SR"] <= result["SR_paper"] and result["SR_CI"][0] <= result["SR"] <= result["SR_CI"][1]
+    report = json.loads((run / "final_test.json").read_text())
+    assert report["epoch"] == 2 and set(report["agents"]) == {"final", "best"}
+    assert report["agents"]["final"]["epoch"] == 2
+    for agent in report["agents"].values():
+        paper, held = agent["tests"]["paper-2"], agent["tests"]["random-2-heldout"]
+        assert (paper["episodes"], paper["episodes_per_target"]) == (40, 8)
+        assert (held["episodes"], held["episodes_per_target"]) == (78, 2)
+    assert checkpoint.load(str(run / "final.pt"))["epoch"] == 2
+    assert "| final (epoch 2) | random-2-heldout | 78 |" in log
+    # The held-out episodes are logged beside the training set's, as their own source.
+    assert (run / "episodes" / "evaluator-heldout").is_dir() and (run / "episodes" / "evaluator").is_dir()
