@@ -36,6 +36,10 @@ class TrainConfig:
         ``paper`` (1-step DQN targets, the paper's protocol).
     network: ``mlp`` (the paper's 2 hidden layers of 64 ReLU units) or ``cnn`` (Nature DQN).
     hidden: hidden layer sizes of the MLP.
+    egocentric: the MLP sees state and goal shifted sideways so that the moving block's left
+        column is always the same input (the outside of the scene marked as wall): one set of
+        weights for every column, which is what lets a policy reach targets it never trained on
+        (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).
     pool: the MLP averages the image over ``pool`` x ``pool`` pixel squares first (4 brings a
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
         1 for the grid world.
@@ -113,6 +117,7 @@ class TrainConfig:
     preset: str = "fast"
     network: str = "mlp"
     hidden: tuple[int, ...] = (64, 64)
+    egocentric: bool = False
     pool: int | None = None
     image_size: int = 64
     gamma: float | None = None
@@ -258,6 +263,8 @@ class TrainConfig:
         if c.reward is None:
             c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
         _choice("reward", c.reward, REWARD_MODES)
+        if c.egocentric and (c.is_grid or c.network != "mlp"):
+            raise ValueError("egocentric is for the MLP on stacking tasks (it centres the view on the moving block)")
         if c.is_grid and c.her:
             raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
         if c.is_grid and c.reward != "sparse":

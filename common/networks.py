@@ -7,6 +7,9 @@ uint8 images (B, H, W); they are scaled to [0, 1] inside the network.
 Replay holds frames at the network's input resolution (``pool_frames``: the MLP's pooling done
 once by the actor, before the wire): the learner's batches are 16x smaller, and the stacking
 frames are grid-aligned, so pooling before or inside the network gives the same input.
+
+The egocentric view (``egocentric``, MLP only) re-centres every input on the moving block
+before the first layer: ``egocentric_view``.
 """
 from __future__ import annotations
 
@@ -26,16 +29,20 @@ class QNetwork(nn.Module):
     kind: ``mlp`` (hidden layers of ReLU units) or ``cnn`` (the Nature DQN torso).
     pool: the MLP first averages pool x pool pixel squares (a 64x64 view at pool 4 becomes
         16x16, one input per grid cell), which keeps the first layer small.
+    egocentric: the MLP sees its (pooled) images shifted sideways so that the moving block's
+        left column is always the same input column (``egocentric_view``).
     """
 
     def __init__(self, image_shape, n_actions: int, goal_conditioned: bool, kind: str = "mlp",
-                 hidden=(64, 64), pool: int = 1):
+                 hidden=(64, 64), pool: int = 1, egocentric: bool = False):
         super().__init__()
         height, width = image_shape
-        self.goal_conditioned, self.kind, self.pool = goal_conditioned, kind, pool
+        if egocentric and kind != "mlp":
+            raise ValueError(f"the egocentric view is for the MLP, not the {kind}")
+        self.goal_conditioned, self.kind, self.pool, self.egocentric = goal_conditioned, kind, pool, egocentric
         self.arch = (
-            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}-{'gdqn' if goal_conditioned else 'dqn'}"
-            f"-{height}x{width}-a{n_actions}"
+            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}"
+            f"-{'gdqn' if goal_conditioned else 'dqn'}-{height}x{width}-a{n_actions}"
         )
         channels = 2 if goal_conditioned else 1
         # What prepare() feeds the body, per image: pooled for the MLP.
@@ -44,7 +51,7 @@ class QNetwork(nn.Module):
         if kind == "mlp":
             if height % pool or width % pool:
                 raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
-            layers, size = [], channels * (height // pool) * (width // pool)
+            layers, size = [], channels * (height // pool) * (width // pool) * (2 if egocentric else 1)
             for h in hidden:
                 layers += [nn.Linear(size, h), nn.ReLU()]
                 size = h
@@ -76,7 +83,11 @@ class QNetwork(nn.Module):
             if goal is None:
                 raise ValueError("GDQN needs a goal image")
             images.append(goal)
-        x = torch.stack([self._pooled(i.float()) for i in images], dim=1) / 255.0
+        pooled = [self._pooled(i.float()) for i in images]
+        if self.egocentric:
+            shift = moving_block_column(pooled[0].round())  # as pool_frames rounds the actors' frames
+            pooled = [egocentric_view(image, shift, WALL if i == 0 else 0.0) for i, image in enumerate(pooled)]
+        x = torch.stack(pooled, dim=1) / 255.0
         return x.flatten(1) if self.kind == "mlp" else x
 
     def _pooled(self, images: torch.Tensor) -> torch.Tensor:
@@ -89,6 +100,43 @@ class QNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         return self.body(self.prepare(obs, goal))
+
+
+MOVING_BLOCK = 128  # the moving block's grey level in a stacking observation (envs/stacking.py)
+WALL = 64.0  # what the egocentric view shows outside the scene, in the observation
+
+
+def moving_block_column(obs):
+    """Left column of the moving block in each pooled observation (..., H, W): the first
+    column holding a ``MOVING_BLOCK`` cell; the middle column when there is none (a final
+    observation, or the grid world). Torch or numpy, as given."""
+    width = obs.shape[-1]
+    column = (obs == MOVING_BLOCK).any(-2)
+    if isinstance(obs, torch.Tensor):
+        found = column.any(-1)
+        return torch.where(found, column.float().argmax(-1), torch.full_like(found, width // 2, dtype=torch.long))
+    return int(column.argmax()) if column.any() else width // 2
+
+
+def egocentric_view(images, shift, pad: float):
+    """Images (B, H, W) (torch, with one shift per image) or (H, W) (numpy, one int) moved
+    sideways onto a canvas twice as wide, so that column ``shift`` lands on column W; the
+    canvas outside the image holds ``pad``.
+
+    Why: a policy for "move left until the block is over its place in the goal, then down"
+    is then the same weights at every column, and the walls (``WALL`` in the observation)
+    stay visible where they are relative to the block. A plain MLP has to learn it again
+    for each column, and does not carry it to targets it never trained on.
+    """
+    width = images.shape[-1]
+    if isinstance(images, torch.Tensor):
+        columns = torch.arange(2 * width, device=images.device)[None, :] - width + shift[:, None]  # (B, 2W)
+        inside = (columns >= 0) & (columns < width)
+        index = columns.clamp(0, width - 1)[:, None, :].expand(images.shape[0], images.shape[1], 2 * width)
+        return torch.where(inside[:, None, :], images.gather(2, index), torch.full_like(index, pad, dtype=images.dtype))
+    canvas = np.full(images.shape[:-1] + (2 * width,), pad, np.float32)
+    canvas[..., width - shift:2 * width - shift] = images
+    return canvas
 
 
 def pool_frames(images: np.ndarray, pool: int) -> np.ndarray:
@@ -114,7 +162,8 @@ def _summing_matrix(size: int, pool: int) -> np.ndarray:
 
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:
-    return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool)
+    return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool,
+                    config.egocentric)
 
 
 def export_weights(net: nn.Module) -> dict[str, np.ndarray]:
@@ -158,22 +207,31 @@ def q_function(net: QNetwork):
     # The first layer splits into an observation part and a goal part. The goal stays the same
     # for a whole episode, so its part (goal weights times the pooled goal, plus the bias) is
     # computed once per goal: each step then pools and multiplies only the observation.
+    # With the egocentric view the goal's part depends on the block's column too: one term per
+    # column, kept for the current goal.
     (first_weight, first_bias), rest = layers[0], layers[1:]
-    obs_inputs = int(np.prod(net.input_shape))
+    obs_inputs = int(np.prod(net.input_shape)) * (2 if net.egocentric else 1)
     obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:]
-    goal_cache: list = [None, first_bias]  # [the goal image, its part of the first layer]
+    goal_cache: list = [None, {}]  # [the goal image, {block column: its part of the first layer}]
 
-    def goal_term(goal: np.ndarray) -> np.ndarray:
+    def goal_term(goal: np.ndarray, shift: int) -> np.ndarray:
         if not net.goal_conditioned:
             return first_bias
         if goal_cache[0] is None or not np.array_equal(goal_cache[0], goal):
-            pooled = pool_frames(goal, net.pool).reshape(-1).astype(np.float32) / 255.0
-            goal_cache[:] = [np.array(goal), pooled @ goal_weight + first_bias]
-        return goal_cache[1]
+            goal_cache[:] = [np.array(goal), {}]
+        terms = goal_cache[1]
+        if shift not in terms:
+            pooled = pool_frames(goal, net.pool).astype(np.float32)
+            if net.egocentric:
+                pooled = egocentric_view(pooled, shift, 0.0)
+            terms[shift] = pooled.reshape(-1) / 255.0 @ goal_weight + first_bias
+        return terms[shift]
 
     def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        x = pool_frames(obs, net.pool).reshape(-1).astype(np.float32) / 255.0
-        x = x @ obs_weight + goal_term(goal)
+        pooled = pool_frames(obs, net.pool)
+        shift = moving_block_column(pooled) if net.egocentric else 0
+        x = (egocentric_view(pooled.astype(np.float32), shift, WALL) if net.egocentric else pooled).reshape(-1)
+        x = x.astype(np.float32) / 255.0 @ obs_weight + goal_term(goal, shift)
         for weight, bias in rest:
             x = np.maximum(x, 0.0) @ weight + bias
         return x

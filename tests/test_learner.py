@@ -144,12 +144,13 @@ def test_adder_publishes_pooled_frames_and_goals():
     assert chunk["hindsight_goals"].shape == (0, 4, 4)
 
 
-@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden", [
-    ("mlp", True, 64, 4, (64, 64)), ("mlp", False, 64, 4, (64, 64)), ("mlp", True, 7, 1, (64, 64)), ("mlp", True, 16, 4, ()),
-    ("cnn", True, 40, 1, (64, 64))])
-def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden):
+@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden, egocentric", [
+    ("mlp", True, 64, 4, (64, 64), False), ("mlp", False, 64, 4, (64, 64), False), ("mlp", True, 7, 1, (64, 64), False),
+    ("mlp", True, 16, 4, (), False), ("cnn", True, 40, 1, (64, 64), False), ("mlp", True, 64, 4, (64, 64), True),
+    ("mlp", False, 64, 4, (8,), True)])
+def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden, egocentric):
     torch.manual_seed(0)
-    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden).eval()
+    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden, egocentric=egocentric).eval()
     q = q_function(net)  # one function for every call: its per-goal cache must follow goal changes
     rng = np.random.default_rng(1)
 
@@ -167,6 +168,34 @@ def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, siz
     q(aligned, goal_in_place)
     goal_in_place[:] = 255 - goal_in_place  # the same array, changed: must not be served from the cache
     np.testing.assert_allclose(q(aligned, goal_in_place), torch_q(aligned, goal_in_place), rtol=1e-5, atol=1e-6)
+    if egocentric:  # the same goal with the moving block at other columns: one cached term per column
+        for x in (0, 5, 11, 3):
+            state = aligned.copy()
+            state[:pool, x * pool:(x + 5) * pool] = 128
+            np.testing.assert_allclose(q(state, aligned), torch_q(state, aligned), rtol=1e-5, atol=1e-6)
+
+
+def test_the_egocentric_view_puts_the_moving_block_at_one_column_and_marks_the_walls():
+    from common.networks import WALL, egocentric_view, moving_block_column
+
+    obs = np.zeros((4, 6), np.float32)
+    obs[0, 2:4] = 128  # the moving block, left column 2
+    obs[3, :] = 255  # a structure across the floor
+    assert moving_block_column(obs) == 2 and moving_block_column(np.zeros((4, 6))) == 3
+    view = egocentric_view(obs, 2, WALL)
+    assert view.shape == (4, 12)
+    np.testing.assert_array_equal(view[0, 6:8], [128, 128])  # block's left column on column W = 6
+    np.testing.assert_array_equal(view[:, :4], WALL)  # left of the scene's left wall
+    np.testing.assert_array_equal(view[:, 10:], WALL)  # right of its right wall
+    np.testing.assert_array_equal(view[3, 4:10], 255)
+    batch = torch.from_numpy(np.stack([obs, np.roll(obs, 1, axis=1)]))
+    shifts = moving_block_column(batch)
+    assert shifts.tolist() == [2, 3]
+    torch_view = egocentric_view(batch, shifts, WALL)
+    np.testing.assert_array_equal(torch_view[0].numpy(), view)
+    np.testing.assert_array_equal(torch_view[1, 0].numpy(), egocentric_view(np.roll(obs, 1, axis=1), 3, WALL)[0])
+    with pytest.raises(ValueError, match="egocentric view is for the MLP"):
+        QNetwork((40, 40), 3, True, kind="cnn", egocentric=True)
 
 
 def test_device_choice():
