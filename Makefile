@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce compose-tool compose-test compose-secrets wheelhouse clean
+.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool compose-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,11 @@ status: $(STAMP)
 
 view: $(STAMP)
 	$(PY) -m tools.view $(RUN) $(if $(EPISODE),--episode $(EPISODE)) $(ARGS)
+
+# A saved agent (best.pt, final.pt, a checkpoint, or a run directory) on any target sets.
+evaluate: $(STAMP)
+	@test -n "$(AGENT)" || { echo 'usage: make evaluate AGENT=runs/<run>[/best.pt] [ARGS="--targets random-2-heldout"]'; exit 2; }
+	$(PY) -m evaluator.evaluate $(AGENT) $(ARGS)
 
 reproduce: $(STAMP)
 	$(PY) -m reproduce --profile $(or $(PROFILE),quick) $(ARGS)
