@@ -39,7 +39,7 @@ from tqdm import tqdm
 from common.bus import Bus, ZenohConfigError, open_bus
 from common.config import add_config_arguments, config_from_args
 from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument
-from common.results import best_evaluation, final_test_done, read_evaluations, read_final_test, test_table
+from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
 from launcher.supervisor import Supervisor
@@ -390,6 +390,11 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
               f"over {last['episodes']} episodes (weights v{last['weight_version']})")
         best = best_evaluation(evaluations)
         print(f"best epoch {best['epoch']}: SR {best['SR']:.3f}" + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
+        last3 = evaluations[-3:]
+        print(f"last {len(last3)} test epochs: mean SR {sum(e['SR'] for e in last3) / len(last3):.3f} "
+              f"(paper's SR {sum(paper_sr(e) for e in last3) / len(last3):.3f})"
+              + "".join(f", held-out {e['heldout']['targets']} {sum(x['heldout']['SR'] for x in last3) / len(last3):.3f}"
+                        for e in last3[-1:] if all(isinstance(x.get("heldout"), dict) for x in last3)))
     else:
         print("no test epoch finished")
     report = read_final_test(d) if final_test_done(d, launcher.config.final_epoch) else None

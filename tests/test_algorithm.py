@@ -196,7 +196,7 @@ def test_evaluator_keeps_the_best_epoch_and_its_weights_ties_go_to_the_earlier(o
     try:
         def epoch(n, sr, fill):
             assert evaluator.policy._load(_weights_message(evaluator.policy.net, n, fill))
-            evaluator.record({"epoch": n, "env_steps": n * 100, "weight_version": n, "SR": sr, "OR": None,
+            evaluator.record({"epoch": n, "env_steps": n * 100, "weight_version": n, "SR": sr, "SR_paper": sr, "OR": None,
                               "episodes": 4, "learner_updates": n * 10})
 
         epoch(1, 0.5, 0.01)
@@ -211,22 +211,27 @@ def test_evaluator_keeps_the_best_epoch_and_its_weights_ties_go_to_the_earlier(o
         assert [r["epoch"] for r in results] == [1, 2, 3, 4] and best_evaluation(results)["epoch"] == 3
         assert rank({"SR": 0.5, "OR": 0.9}) > rank({"SR": 0.5, "OR": 0.8}) > rank({"SR": 0.4, "OR": 1.0})
     finally:
-        evaluator.env.close()
+        evaluator.close()
 
 
 def test_report_figures_from_a_hand_made_evaluations_file(tmp_path):
     from reproduce.report import _agg, load_run
 
-    rows = [(1, 0.2, 0.5, 1, 10), (2, 0.9, 0.8, 0, 10), (3, 0.9, 0.95, 5, 10), (4, 0.4, 0.6, 2, 10), (5, 0.6, 0.7, 2, 10)]
+    rows = [(1, 0.2, 0.5, 1, 10), (2, 0.9, 0.8, 0, 10), (3, 0.9, 0.95, 1, 10), (4, 0.4, 0.6, 2, 10), (5, 0.6, 0.7, 2, 10)]
     with open(tmp_path / "evaluations.jsonl", "w") as f:
         for epoch, sr, orr, truncated, episodes in rows:
+            successes = round(sr * episodes)
             f.write(json.dumps({"epoch": epoch, "env_steps": epoch * 1000, "SR": sr, "OR": orr, "episodes": episodes,
-                                "reasons": {"truncated": truncated, "success": episodes - truncated}}) + "\n")
+                                "reasons": {"truncated": truncated, "success": successes,
+                                            "collision": episodes - truncated - successes}}) + "\n")
         f.write('{"epoch": 6, "SR": 0.')  # a line cut short by a crash is ignored
     run = load_run(str(tmp_path))
     assert run["best_epoch"] == 3 and run["best_SR"] == 0.9 and run["best_OR"] == 0.95  # OR breaks the SR tie
     assert run["last3_SR"] == pytest.approx((0.9 + 0.4 + 0.6) / 3) and run["last3_OR"] == pytest.approx(0.75)
-    assert run["truncated"] == pytest.approx(10 / 50) and run["env_steps"] == 5000
+    assert run["truncated"] == pytest.approx(6 / 50) and run["env_steps"] == 5000
+    # The paper's SR, from the reason counts (these results predate SR_paper): 2/9, 9/10, 9/9, 4/8, 6/8.
+    assert run["best_SR_paper"] == pytest.approx(1.0) and run["last3_SR_paper"] == pytest.approx((1.0 + 0.5 + 0.75) / 3)
+    assert run["final_SR"] is None  # no final_test.json
     assert _agg([0.5, 0.7, 0.9]) == "0.70 (0.50–0.90)" and _agg([0.25]) == "0.25" and _agg([None]) == "–"
     assert math.isclose(float(_agg([0.1, 0.2]).split()[0]), 0.15)
 

@@ -98,7 +98,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     log = dict(role="actor", source="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
                goal=np.zeros((64, 64), np.uint8), actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 3), np.float32), step_times=np.arange(3, dtype=np.int64))
-    evaluation = dict(epoch=1, env_steps=10, SR=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
+    evaluation = dict(epoch=1, env_steps=10, SR=0.5, SR_paper=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
     well_formed = [
         (k.transitions, wire.encode("transitions", **dict(chunk, rewards=np.array([np.nan, np.inf], np.float32)))),
         (k.transitions, wire.encode("transitions", **dict(chunk, actions=np.array([9, 200], np.uint8)))),

@@ -6,7 +6,7 @@ from common import wire
 
 
 V = wire.SCHEMA_VERSION
-EVALUATION = dict(epoch=1, env_steps=10, SR=0.5, OR=None, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=None)
+EVALUATION = dict(epoch=1, env_steps=10, SR=0.5, SR_paper=0.6, OR=None, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=None)
 
 
 def _chunk(**overrides):
