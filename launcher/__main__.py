@@ -391,10 +391,14 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
         best = best_evaluation(evaluations)
         print(f"best epoch {best['epoch']}: SR {best['SR']:.3f}" + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
         last3 = evaluations[-3:]
-        print(f"last {len(last3)} test epochs: mean SR {sum(e['SR'] for e in last3) / len(last3):.3f} "
-              f"(paper's SR {sum(paper_sr(e) for e in last3) / len(last3):.3f})"
-              + "".join(f", held-out {e['heldout']['targets']} {sum(x['heldout']['SR'] for x in last3) / len(last3):.3f}"
-                        for e in last3[-1:] if all(isinstance(x.get("heldout"), dict) for x in last3)))
+
+        def mean(value) -> float:
+            return sum(value(e) for e in last3) / len(last3)
+
+        line = f"last {len(last3)} test epochs: mean SR {mean(lambda e: e['SR']):.3f} (paper's SR {mean(paper_sr):.3f})"
+        if all(isinstance(e.get("heldout"), dict) for e in last3):
+            line += f", held-out {last3[-1]['heldout']['targets']} SR {mean(lambda e: e['heldout']['SR']):.3f}"
+        print(line)
     else:
         print("no test epoch finished")
     report = read_final_test(d) if final_test_done(d, launcher.config.final_epoch) else None
