@@ -95,8 +95,8 @@ class TrainConfig:
         fixed order, each run to its end (grid world: k episodes). See evaluator/testing.py.
     heldout_targets: a second target set the evaluator tests on at every test epoch beside
         the training targets (e.g. ``random-3-heldout``), reported as ``heldout``; it never
-        chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N``,
-        else ``none``.
+        chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N`` or
+        ``random-N-more``, else ``none``.
     final_test_episodes: after the final test epoch the evaluator tests the final agent and
         the best one on at least this many episodes of each test set, spread evenly over the
         targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
@@ -242,8 +242,8 @@ class TrainConfig:
             if c.target_set not in target_set_names():  # by name: building a random set runs physics
                 raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(target_set_names())}")
         if c.heldout_targets is None:
-            random_set = re.fullmatch(r"random-(\d+)", "" if c.is_grid else c.target_set)
-            c.heldout_targets = f"{c.target_set}-heldout" if random_set else "none"
+            random_set = re.fullmatch(r"random-(\d+)(-more)?", "" if c.is_grid else c.target_set)
+            c.heldout_targets = f"random-{random_set.group(1)}-heldout" if random_set else "none"
         if c.heldout_targets != "none":
             if c.is_grid:
                 raise ValueError(f"heldout_targets is for stacking tasks; the grid world has no target sets, "

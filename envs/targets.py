@@ -19,6 +19,10 @@ after each placement, and removes duplicates. The held-out split is fixed by the
 itself, not by the order it was generated in: a target is held out when the CRC32 of its
 occupancy grid is divisible by 5 (about 20% of targets). Named sets ``random-N`` (training)
 and ``random-N-heldout`` come from a fixed pool (seed 0) so that every process agrees on them.
+``random-N-more`` is a larger training set: every structure that is not held out from a
+second pool of ``MORE_POOL_ATTEMPTS`` attempts (4-5x the targets of ``random-N``; it shares
+no target with any held-out set, since the split is by structure). Building it runs the
+physics check on each (about 2 s for 2 blocks, 5-10 s for 3, once per process).
 """
 from __future__ import annotations
 
@@ -138,6 +142,7 @@ PAPER_TARGETS: dict[int, tuple[Target, ...]] = {
 
 RANDOM_POOL_SEED = 0
 RANDOM_POOL_ATTEMPTS = 400
+MORE_POOL_ATTEMPTS = 2000
 RANDOM_BLOCK_COUNTS = (2, 3, 4, 5, 6)
 
 
@@ -206,15 +211,21 @@ def _random_pool(n_blocks: int) -> tuple[Target, ...]:
     return tuple(random_targets(n_blocks, RANDOM_POOL_ATTEMPTS, RANDOM_POOL_SEED + n_blocks))
 
 
+@functools.lru_cache(maxsize=None)
+def _more_pool(n_blocks: int) -> tuple[Target, ...]:
+    found = random_targets(n_blocks, MORE_POOL_ATTEMPTS, RANDOM_POOL_SEED + 100 + n_blocks)
+    return tuple(dataclasses.replace(t, name=f"r{n_blocks}m-{i:04d}") for i, t in enumerate(found) if not is_held_out(t))
+
+
 def target_set_names() -> list[str]:
     names = [f"paper-{n}" for n in PAPER_TARGETS]
     for n in RANDOM_BLOCK_COUNTS:
-        names += [f"random-{n}", f"random-{n}-heldout"]
+        names += [f"random-{n}", f"random-{n}-heldout", f"random-{n}-more"]
     return names
 
 
 def get_target_set(name: str) -> tuple[Target, ...]:
-    """Targets of a named set: ``paper-2|3|4``, ``random-N`` or ``random-N-heldout``."""
+    """Targets of a named set: ``paper-2|3|4``, ``random-N``, ``random-N-heldout`` or ``random-N-more``."""
     if name.startswith("paper-") and name[6:].isdigit() and int(name[6:]) in PAPER_TARGETS:
         return PAPER_TARGETS[int(name[6:])]
     parts = name.split("-")
@@ -223,8 +234,10 @@ def get_target_set(name: str) -> tuple[Target, ...]:
         and parts[0] == "random"
         and parts[1].isdigit()
         and int(parts[1]) in RANDOM_BLOCK_COUNTS
-        and (len(parts) == 2 or parts[2] == "heldout")
+        and (len(parts) == 2 or parts[2] in ("heldout", "more"))
     ):
+        if len(parts) == 3 and parts[2] == "more":
+            return _more_pool(int(parts[1]))
         held_out = len(parts) == 3
         return tuple(t for t in _random_pool(int(parts[1])) if is_held_out(t) == held_out)
     raise ValueError(f"unknown target set {name!r}; allowed: {', '.join(target_set_names())}")
