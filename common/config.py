@@ -88,11 +88,12 @@ class TrainConfig:
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
         and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.
     test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world);
-        used when ``test_episodes_per_target`` is 0.
-    test_episodes_per_target: 0 = a test epoch is ``test_steps`` steps with random targets
-        (the paper's protocol; 10-25 episodes at 1,000 stacking steps, so SR moves by
-        0.2-0.4 between epochs); k > 0 = k episodes of every target of each test set, in a
-        fixed order, each run to its end (grid world: k episodes). See evaluator/testing.py.
+        used when ``test_episodes`` is 0.
+    test_episodes: 0 = a test epoch is ``test_steps`` steps with random targets (the paper's
+        protocol; 10-25 episodes at 1,000 stacking steps, so SR moves by 0.2-0.4 between
+        epochs); E > 0 = each test set gets the same number of episodes of every one of its
+        targets, ceil(E / targets), in a fixed order, each run to its end (grid world: E
+        episodes). See evaluator/testing.py.
     heldout_targets: a second target set the evaluator tests on at every test epoch beside
         the training targets (e.g. ``random-3-heldout``), reported as ``heldout``; it never
         chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N`` or
@@ -141,7 +142,7 @@ class TrainConfig:
     total_steps: int | None = None
     epoch_steps: int | None = None
     test_steps: int | None = None
-    test_episodes_per_target: int = 0
+    test_episodes: int = 0
     heldout_targets: str | None = None
     final_test_episodes: int = 200
     actors: int = 2
@@ -301,7 +302,7 @@ class TrainConfig:
                      "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
-        for name in ("test_episodes_per_target", "final_test_episodes"):
+        for name in ("test_episodes", "final_test_episodes"):
             if getattr(c, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
         if not c.hidden or any(h < 1 for h in c.hidden):

@@ -92,12 +92,16 @@ class Evaluator:
     def _beat(self) -> None:
         self.heartbeat.beat(self.stats)
 
-    def _test(self, test: "TestSet", episodes_per_target: int, steps: int = 0, on_episode=None) -> dict:
+    def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None) -> dict:
+        """One test of a set: ``steps`` steps, or at least ``episodes`` spread evenly over its targets."""
         targets = () if self.config.is_grid else tuple(t.name for t in test.env.unwrapped.targets)
-        episodes = run_test(test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
-                            episodes_per_target=episodes_per_target, targets=targets, on_episode=on_episode,
-                            tick=self._beat)
-        return dict(summarize(episodes, with_or=not self.config.is_grid), targets=test.name)
+        per_target = episodes_per_target_for(episodes, max(1, len(targets))) if episodes else 0
+        ended = run_test(test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
+                         episodes_per_target=per_target, targets=targets, on_episode=on_episode, tick=self._beat)
+        result = dict(summarize(ended, with_or=not self.config.is_grid), targets=test.name)
+        if per_target:
+            result["episodes_per_target"] = per_target
+        return result
 
     def test_epoch(self, epoch: int, env_steps: int) -> dict:
         """Every test set once with the newest weights; the training set's figures at the top
@@ -112,8 +116,7 @@ class Evaluator:
                 if role == "heldout":
                     result.extra["test_set"] = test.name
                 publish_episode(self.bus, "evaluator", test.source, result, test.episode_log, c.episode_log_cache)
-            steps = 0 if c.test_episodes_per_target else c.test_steps
-            sets[role] = self._test(test, c.test_episodes_per_target, steps, publish)
+            sets[role] = self._test(test, c.test_episodes, 0 if c.test_episodes else c.test_steps, publish)
         result = {"epoch": epoch, "env_steps": env_steps, "weight_version": self.policy.version,
                   "learner_updates": self.policy.updates, **sets["train"], "time": time.time()}
         if "heldout" in sets:
@@ -160,13 +163,9 @@ class Evaluator:
             policy.load_state(state)
             tests = {}
             for test in self.tests.values():
-                n_targets = 1 if c.is_grid else len(test.env.unwrapped.targets)
-                per_target = episodes_per_target_for(c.final_test_episodes, n_targets)
+                log.info("final test: the %s agent (epoch %d) on %s", name, state["epoch"], test.name)
                 loop = EnvironmentLoop(test.env, policy, self.rng)
-                log.info("final test: the %s agent (epoch %d) on %s, %d episodes of each of %d targets", name,
-                         state["epoch"], test.name, per_target, n_targets)
-                tests[test.name] = self._test(dataclasses.replace(test, loop=loop), per_target)
-                tests[test.name]["episodes_per_target"] = per_target
+                tests[test.name] = self._test(dataclasses.replace(test, loop=loop), c.final_test_episodes)
             agents[name] = {"epoch": int(state["epoch"]), "env_steps": int(state.get("env_steps", 0)),
                             "weight_version": int(state["version"]), "tests": tests}
         report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,

@@ -107,8 +107,8 @@ def test_the_held_out_set_defaults_and_is_checked():
         TrainConfig(task="stacking:random-2", heldout_targets="random-2").resolve()
     with pytest.raises(ValueError, match="grid world has no target sets"):
         TrainConfig(task="grid-5", heldout_targets="random-2-heldout").resolve()
-    with pytest.raises(ValueError, match="test_episodes_per_target must be >= 0, got -1"):
-        TrainConfig(test_episodes_per_target=-1).resolve()
+    with pytest.raises(ValueError, match="test_episodes must be >= 0, got -1"):
+        TrainConfig(test_episodes=-1).resolve()
     with pytest.raises(ValueError, match="final_test_episodes must be >= 0, got -2"):
         TrainConfig(final_test_episodes=-2).resolve()
 
@@ -171,16 +171,18 @@ def test_the_evaluation_command_names_what_is_wrong(tmp_path):
 
 def test_a_run_tests_on_its_held_out_set_chooses_on_its_training_set_and_ends_with_a_final_test(tmp_path, port):
     code, log = wait_for_launcher(launch(tmp_path, port, "--task", "stacking-2", "--heldout-targets", "random-2-heldout",
-                                         "--total-steps", "3000", "--epoch-steps", "1500", "--test-episodes-per-target", "1",
+                                         "--total-steps", "3000", "--epoch-steps", "1500", "--test-episodes", "10",
                                          "--final-test-episodes", "40", "--min-replay", "300"), tmp_path, 300)
     assert code == 0, log
     run = tmp_path / "run"
     evaluations = check_run_dir(run)  # best.pt is the best on the training targets
     assert [e["epoch"] for e in evaluations][-1] == 2
-    for e in evaluations:
-        assert e["targets"] == "paper-2" and e["episodes"] == 5 and len(e["SR_by_target"]) == 5  # 1 per target
+    for e in evaluations:  # at least 10 episodes a set, the same number of every target
+        assert e["targets"] == "paper-2" and (e["episodes"], e["episodes_per_target"]) == (10, 2)
+        assert len(e["SR_by_target"]) == 5
         held = e["heldout"]
-        assert held["targets"] == "random-2-heldout" and held["episodes"] == 39 == len(held["SR_by_target"])
+        assert held["targets"] == "random-2-heldout" and (held["episodes"], held["episodes_per_target"]) == (39, 1)
+        assert len(held["SR_by_target"]) == 39
         for result in (e, held):
             assert result["SR"] <= result["SR_paper"] and result["SR_CI"][0] <= result["SR"] <= result["SR_CI"][1]
     report = json.loads((run / "final_test.json").read_text())
