@@ -255,6 +255,11 @@ def test_random_targets_are_seeded_stable_and_split():
     env = make(target_set="random-3-heldout")
     for i in range(min(4, len(held))):
         assert build(env, seed=i, target=i)[0]["success"]
+    # The larger training set: more targets, none held out, none the same structure as a held-out one.
+    more = get_target_set("random-2-more")
+    held_2 = {t.occupancy().tobytes() for t in get_target_set("random-2-heldout")}
+    assert len(more) > 1.5 * len(get_target_set("random-2")) and len({t.name for t in more}) == len(more)
+    assert not any(is_held_out(t) or t.occupancy().tobytes() in held_2 for t in more)
 
 
 def _walk_to_goal(env):
