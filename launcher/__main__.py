@@ -386,10 +386,11 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     last = evaluations[-1] if evaluations else None
     if last:
         orr = "" if last.get("OR") is None else f", OR {last['OR']:.3f}"
-        print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}{orr} "
-              f"over {last['episodes']} episodes (weights v{last['weight_version']})")
+        print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f} "
+              f"(paper's SR {paper_sr(last):.3f}){orr} over {last['episodes']} episodes (weights v{last['weight_version']})")
         best = best_evaluation(evaluations)
-        print(f"best epoch {best['epoch']}: SR {best['SR']:.3f}" + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
+        print(f"best epoch {best['epoch']}: SR {best['SR']:.3f} (paper's SR {paper_sr(best):.3f})"
+              + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
         last3 = evaluations[-3:]
 
         def mean(value) -> float:
