@@ -5,7 +5,7 @@ import signal
 import subprocess
 import sys
 
-from common.results import best_evaluation, read_evaluations
+from common.results import best_evaluation, paper_sr, read_evaluations
 from tests.helpers import ROOT, wait_for
 
 # Five epoch boundaries: the grid world trains at thousands of steps/s, and an evaluator that
@@ -22,14 +22,18 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     first = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
     results = (out / "results.md").read_text()
-    row = next(line for line in results.splitlines() if line.startswith("| 5x5 "))
+    row = next(line for line in results.splitlines() if line.startswith("| 5x5 | GDQN "))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    # Our cells are this run's figures: its best epoch's SR and the mean of its last three.
+    # Our cells are this run's figures: its best epoch's SR, the mean of its last three (both
+    # strict and as the paper counts), and its final agent's final test.
     evaluations = read_evaluations(str(out / "grid-5-gdqn-s0" / "evaluations.jsonl"))
     assert len(evaluations) >= 2
-    assert cells[5] == f"{best_evaluation(evaluations)['SR']:.2f}"
-    assert cells[6] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
-    assert cells[4] == "0.97"  # the paper's GDQN, beside them
+    assert cells[3] == f"{best_evaluation(evaluations)['SR']:.2f}"
+    assert cells[4] == f"{max(paper_sr(e) for e in evaluations):.2f}"
+    assert cells[5] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
+    final = json.loads((out / "grid-5-gdqn-s0" / "final_test.json").read_text())["agents"]["final"]["tests"]["grid-5"]
+    assert cells[7] == f"{final['SR']:.2f}" and final["episodes"] >= 200
+    assert cells[2] == "0.97"  # the paper's GDQN, beside them
     assert (out / "curves-grid.png").stat().st_size > 10_000
     assert (out / "grid-5-gdqn-s0" / "evaluations.jsonl").exists()
     assert "python -m launcher --task grid-5 --agent gdqn" in results
