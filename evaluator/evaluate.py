@@ -7,8 +7,8 @@
 An agent is ``best.pt`` or ``final.pt`` (the evaluator's), a learner checkpoint, or a run
 directory (its ``best.pt`` and ``final.pt``). Each agent carries the configuration it was
 trained with; the test uses it (reward, image size, network), on the target sets named by
-``--targets`` (default: the set it trained on, and the held-out set of the same block count,
-``random-N-heldout``). Every target of a set gets the same number of episodes
+``--targets`` (default: the set it trained on, and its run's held-out set or else the one of its block
+count, ``random-N-heldout``). Every target of a set gets the same number of episodes
 (``--episodes-per-target``, or enough for ``--episodes`` a set), at the run's test
 exploration unless ``--epsilon`` says otherwise. No bus, no other process: this runs on its
 own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
@@ -43,16 +43,15 @@ def agent_paths(arguments: list[str]) -> list[str]:
 
 
 def default_target_sets(config) -> list[str]:
-    """The set the agent trained on and the held-out set of its block count."""
-    n_blocks = re.search(r"(\d+)", config.target_set)
-    sets = [config.target_set]
-    if n_blocks and f"random-{n_blocks.group(1)}-heldout" not in sets:
-        from envs.targets import target_set_names
+    """The set the agent trained on, and a held-out one: its run's, else ``random-N-heldout``
+    of its block count."""
+    from envs.targets import target_set_names
 
-        heldout = f"random-{n_blocks.group(1)}-heldout"
-        if heldout in target_set_names():
-            sets.append(heldout)
-    return sets
+    heldout = config.heldout_targets
+    if heldout == "none":
+        n_blocks = re.search(r"\d+", config.target_set)
+        heldout = f"random-{n_blocks.group()}-heldout" if n_blocks else "none"
+    return [config.target_set] + ([heldout] if heldout in target_set_names() and heldout != config.target_set else [])
 
 
 def parse(argv):
