@@ -54,6 +54,28 @@ def default_target_sets(config) -> list[str]:
     return [config.target_set] + ([heldout] if heldout in target_set_names() and heldout != config.target_set else [])
 
 
+def load_agent(path: str, targets_given: bool):
+    """(path, label, config, policy) of a saved agent; exits with a message naming what is wrong."""
+    from common import checkpoint
+    from common.config import TrainConfig
+    from common.policy import Policy
+
+    try:
+        state = checkpoint.load(path)
+        config = TrainConfig.from_json(state["config"]).resolve()
+    except Exception as error:  # anything that is not a saved agent of this project
+        raise SystemExit(f"error: {path} is not a saved agent ({type(error).__name__}: {error})") from None
+    if config.is_grid and targets_given:
+        raise SystemExit(f"error: {path} is a grid-world agent; --targets is for stacking agents")
+    policy = Policy(config, bus=None)
+    try:
+        policy.load_state(state)
+    except (ValueError, RuntimeError) as error:
+        raise SystemExit(f"error: {path}: {error}") from None
+    label = os.path.basename(path) + (f" (epoch {state['epoch']})" if "epoch" in state else "")
+    return path, label, config, policy
+
+
 def parse(argv):
     parser = argparse.ArgumentParser(prog="python -m evaluator.evaluate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -83,10 +105,7 @@ def main(argv=None) -> int:
     import torch
     from tqdm import tqdm
 
-    from common import checkpoint
-    from common.config import TrainConfig
     from common.environment_loop import EnvironmentLoop
-    from common.policy import Policy
     from common.results import test_table
     from envs.targets import target_set_names
     from evaluator.testing import episodes_per_target_for, run_test, summarize
@@ -95,23 +114,11 @@ def main(argv=None) -> int:
     for name in args.targets or ():
         if name not in target_set_names():
             raise SystemExit(f"error: unknown target set {name!r}; allowed: {', '.join(target_set_names())}")
+    agents = [load_agent(path, bool(args.targets)) for path in paths]  # every one checked before any test runs
     rows, results, interrupted = [], [], False
     try:
-        for path in paths:
-            try:
-                state = checkpoint.load(path)
-                config = TrainConfig.from_json(state["config"]).resolve()
-            except Exception as error:  # a file that is not a saved agent: say which, go on with none
-                raise SystemExit(f"error: {path} is not a saved agent ({type(error).__name__}: {error})") from None
-            if config.is_grid and args.targets:
-                raise SystemExit(f"error: {path} is a grid-world agent; --targets is for stacking agents")
-            policy = Policy(config, bus=None)
-            try:
-                policy.load_state(state)
-            except (ValueError, RuntimeError) as error:
-                raise SystemExit(f"error: {path}: {error}") from None
+        for path, label, config, policy in agents:
             epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
-            label = f"{os.path.basename(path)} (epoch {state['epoch']})" if "epoch" in state else os.path.basename(path)
             for set_name in ([config.task] if config.is_grid else args.targets or default_target_sets(config)):
                 env = config.make_env(target_set=None if config.is_grid else set_name)
                 try:
