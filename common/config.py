@@ -265,7 +265,8 @@ class TrainConfig:
             c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
         _choice("reward", c.reward, REWARD_MODES)
         if c.egocentric and (c.is_grid or c.network != "mlp"):
-            raise ValueError("egocentric is for the MLP on stacking tasks (it centres the view on the moving block)")
+            raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
+                             f"got task {c.task!r} with network {c.network!r}")
         if c.is_grid and c.her:
             raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
         if c.is_grid and c.reward != "sparse":
