@@ -130,10 +130,11 @@ def egocentric_view(images, shift, pad: float):
     """
     width = images.shape[-1]
     if isinstance(images, torch.Tensor):
-        columns = torch.arange(2 * width, device=images.device)[None, :] - width + shift[:, None]  # (B, 2W)
-        inside = (columns >= 0) & (columns < width)
-        index = columns.clamp(0, width - 1)[:, None, :].expand(images.shape[0], images.shape[1], 2 * width)
-        return torch.where(inside[:, None, :], images.gather(2, index), torch.full_like(index, pad, dtype=images.dtype))
+        # Canvas column c shows image column c - W + shift, i.e. column c + shift of the image
+        # padded by W on both sides: one window of 2W columns per image, picked by its shift.
+        padded = F.pad(images, (width, width), value=pad)  # (B, H, 3W)
+        windows = padded.unfold(2, 2 * width, 1)  # (B, H, W + 1, 2W), a view
+        return windows[torch.arange(images.shape[0], device=images.device), :, shift]
     canvas = np.full(images.shape[:-1] + (2 * width,), pad, np.float32)
     canvas[..., width - shift:2 * width - shift] = images
     return canvas
@@ -213,6 +214,15 @@ def q_function(net: QNetwork):
     obs_inputs = int(np.prod(net.input_shape)) * (2 if net.egocentric else 1)
     obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:]
     goal_cache: list = [None, {}]  # [the goal image, {block column: its part of the first layer}]
+    if net.egocentric:
+        # The observation fills W of the canvas's 2W columns; the rest is wall. So per block
+        # column: the weights of the W columns it lands on (contiguous, for one H*W product)
+        # and the wall's constant part, instead of a 2W-wide canvas every step.
+        height, width = net.input_shape
+        canvas_weight = obs_weight.reshape(height, 2 * width, -1)
+        window = [canvas_weight[:, width - s:2 * width - s] for s in range(width)]
+        obs_weights = [w.reshape(height * width, -1).copy() for w in window]
+        wall_terms = [(canvas_weight.sum((0, 1)) - w.sum((0, 1))) * (WALL / 255.0) for w in window]
 
     def goal_term(goal: np.ndarray, shift: int) -> np.ndarray:
         if not net.goal_conditioned:
@@ -229,9 +239,12 @@ def q_function(net: QNetwork):
 
     def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         pooled = pool_frames(obs, net.pool)
-        shift = moving_block_column(pooled) if net.egocentric else 0
-        x = (egocentric_view(pooled.astype(np.float32), shift, WALL) if net.egocentric else pooled).reshape(-1)
-        x = x.astype(np.float32) / 255.0 @ obs_weight + goal_term(goal, shift)
+        x = pooled.reshape(-1).astype(np.float32) / 255.0
+        if net.egocentric:
+            shift = moving_block_column(pooled)
+            x = x @ obs_weights[shift] + wall_terms[shift] + goal_term(goal, shift)
+        else:
+            x = x @ obs_weight + goal_term(goal, 0)
         for weight, bias in rest:
             x = np.maximum(x, 0.0) @ weight + bias
         return x
