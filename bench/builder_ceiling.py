@@ -19,7 +19,7 @@ from common.environment_loop import EnvironmentLoop
 from common.results import test_table
 from envs import make
 from envs.builder import builder_action
-from evaluator.testing import episodes_per_target_for, run_test, summarize
+from evaluator.testing import episodes_per_target_for, run_test, summarize, target_names
 
 
 class BuilderPolicy:
@@ -49,7 +49,7 @@ def main(argv=None) -> None:
         for name in args.targets:
             env = make("TargetStacking-v0", target_set=name)
             try:
-                targets = tuple(t.name for t in env.unwrapped.targets)
+                targets = target_names(env)
                 loop = EnvironmentLoop(env, BuilderPolicy(env), np.random.default_rng(args.seed))
                 episodes = run_test(loop, epsilon, seed=args.seed, targets=targets,
                                     episodes_per_target=episodes_per_target_for(args.episodes, len(targets)))

@@ -7,6 +7,7 @@ import os
 import platform
 import subprocess
 import tempfile
+import time
 
 import numpy as np
 
@@ -24,6 +25,16 @@ def machine() -> str:
     except (OSError, StopIteration):
         model = platform.processor() or platform.machine()
     return f"commit {commit}; {model}; {os.cpu_count()} cores; python {platform.python_version()}"
+
+
+def calls_per_second(call, n: int, warmup: int = 0) -> float:
+    """Rate of ``call(i)`` over ``n`` timed calls, after ``warmup`` untimed ones."""
+    for i in range(warmup):
+        call(i)
+    start = time.perf_counter()
+    for i in range(n):
+        call(i)
+    return n / (time.perf_counter() - start)
 
 
 def free_port() -> int:

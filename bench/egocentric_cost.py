@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import numpy as np
 import torch
 
-from bench.common import machine
+from bench.common import calls_per_second, machine
 from common.config import TrainConfig
 from common.networks import QNetwork, q_function
 from learner.gdqn import GDQNLearner
@@ -53,17 +52,9 @@ def main(argv=None) -> None:
     print(machine())
     for _ in range(args.rounds):
         for ego, learner in learners.items():
-            for _ in range(10):
-                learner.update(batch)
-            start = time.perf_counter()
-            for _ in range(args.updates):
-                learner.update(batch)
-            updates[ego].append(args.updates / (time.perf_counter() - start))
+            updates[ego].append(calls_per_second(lambda _: learner.update(batch), args.updates, warmup=10))
             q = q_function(learner.online)
-            start = time.perf_counter()
-            for i in range(args.calls):
-                q(acting_obs[i % len(acting_obs)], goal)
-            calls[ego].append(args.calls / (time.perf_counter() - start))
+            calls[ego].append(calls_per_second(lambda i: q(acting_obs[i % len(acting_obs)], goal), args.calls))
     print("| network | learner updates/s (batch 128) | acting Q-calls/s |\n|---|---|---|")
     for ego in (False, True):
         print(f"| {'egocentric' if ego else 'plain'} MLP 2x64 | {statistics.median(updates[ego]):,.0f} | "

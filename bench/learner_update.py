@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from bench.common import machine
+from bench.common import calls_per_second, machine
 from common.config import TrainConfig
 from common.networks import QNetwork, pool_frames
 from learner.gdqn import GDQNLearner
@@ -84,12 +83,7 @@ def main(argv=None) -> None:
     for _ in range(args.rounds):
         for name, (loss, optimizer, batch) in variants.items():
             learner.loss, learner.optimizer = loss.__get__(learner), optimizer
-            for _ in range(20):
-                learner.update(batch)
-            start = time.perf_counter()
-            for _ in range(args.updates):
-                learner.update(batch)
-            results[name].append(args.updates / (time.perf_counter() - start))
+            results[name].append(calls_per_second(lambda _: learner.update(batch), args.updates, warmup=20))
     base = statistics.median(results["per call, 64x64"])
     print("| variant | updates/s | vs first |\n|---|---|---|")
     for name, values in results.items():

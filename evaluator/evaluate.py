@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     from common.environment_loop import EnvironmentLoop
     from common.results import test_table
     from envs.targets import target_set_names
-    from evaluator.testing import episodes_per_target_for, run_test, summarize
+    from evaluator.testing import episodes_per_target_for, run_test, summarize, target_names
 
     torch.set_num_threads(1)
     for name in args.targets or ():
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
             for set_name in ([config.task] if config.is_grid else args.targets or default_target_sets(config)):
                 env = config.make_env(target_set=None if config.is_grid else set_name)
                 try:
-                    targets = () if config.is_grid else tuple(t.name for t in env.unwrapped.targets)
+                    targets = target_names(env)
                     per_target = args.episodes_per_target or episodes_per_target_for(args.episodes, max(1, len(targets)))
                     total = per_target * max(1, len(targets))
                     loop = EnvironmentLoop(env, policy, np.random.default_rng(args.seed))

@@ -43,7 +43,7 @@ from common.episode_buffer import EpisodeBuffer
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
 from common.service import Heartbeat
-from evaluator.testing import episodes_per_target_for, run_test, summarize
+from evaluator.testing import episodes_per_target_for, run_test, summarize, target_names
 
 log = logging.getLogger(__name__)
 
@@ -92,11 +92,12 @@ class Evaluator:
     def _beat(self) -> None:
         self.heartbeat.beat(self.stats)
 
-    def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None) -> dict:
-        """One test of a set: ``steps`` steps, or at least ``episodes`` spread evenly over its targets."""
-        targets = () if self.config.is_grid else tuple(t.name for t in test.env.unwrapped.targets)
+    def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None, loop=None) -> dict:
+        """One test of a set: ``steps`` steps, or at least ``episodes`` spread evenly over its
+        targets; with the set's own loop unless ``loop`` (another policy's) is given."""
+        targets = target_names(test.env)
         per_target = episodes_per_target_for(episodes, max(1, len(targets))) if episodes else 0
-        ended = run_test(test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
+        ended = run_test(loop or test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
                          episodes_per_target=per_target, targets=targets, on_episode=on_episode, tick=self._beat)
         result = dict(summarize(ended, with_or=not self.config.is_grid), targets=test.name)
         if per_target:
@@ -165,7 +166,7 @@ class Evaluator:
             for test in self.tests.values():
                 log.info("final test: the %s agent (epoch %d) on %s", name, state["epoch"], test.name)
                 loop = EnvironmentLoop(test.env, policy, self.rng)
-                tests[test.name] = self._test(dataclasses.replace(test, loop=loop), c.final_test_episodes)
+                tests[test.name] = self._test(test, c.final_test_episodes, loop=loop)
             agents[name] = {"epoch": int(state["epoch"]), "env_steps": int(state.get("env_steps", 0)),
                             "weight_version": int(state["version"]), "tests": tests}
         report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,

@@ -27,6 +27,11 @@ from common.environment_loop import EnvironmentLoop, EpisodeResult
 from common.results import success_rates, wilson_interval
 
 
+def target_names(env) -> tuple[str, ...]:
+    """The names of a stacking environment's targets, in order; () for the grid world (no named targets)."""
+    return tuple(t.name for t in getattr(env.unwrapped, "targets", ()))
+
+
 def episodes_per_target_for(episodes: int, n_targets: int) -> int:
     """Episodes per target so that a test of every target holds at least ``episodes``."""
     if episodes < 1 or n_targets < 1:
