@@ -9,14 +9,28 @@ Frames are numbered within the episode; each is sent once. ``chunk()`` returns t
 fields of everything not yet sent: the new frames, the transitions that became complete, and
 the goal in the episode's first chunk.
 
-Hindsight relabelling (``relabel``, stacking only). At episode end, each block's moves are
-also stored with a second goal: the structure as it stood right after that block was placed
-(HER's "future" strategy, restricted to placements). The adder reads placements and goals
+Priorities. When ``add`` is given the Q-values the policy acted on (Q(s_t, g, ·) for the
+frame the step started from), each transition also carries its |TD error| under the
+actor's network, |R_t + γ_t max_a Q(s_{t+k}, g, a) - Q(s_t, g, a_t)| (Ape-X's initial
+priority, computed with the actor's own Q-values instead of a second pass of the learner):
+known once the frame t+k has been acted on, or at once when the step terminated the
+episode. Where it is not known when the chunk goes out (the newest transition of a chunk,
+the last one of a truncated episode, relabelled ones), the priority is -1: replay gives
+those its largest priority seen.
+
+Hindsight relabelling (``relabel``, stacking only): HER's "future" strategy. At episode end
+every step t is also stored under up to ``her_goals`` (k) more goals, each a structure the
+episode achieved later: the structure right after a placement at step p >= t (drawn without
+replacement from those placements when there are more than k; HER's k = 4 takes every later
+structure at 2 to 5 blocks). Under the goal reached at step p the steps t..p are a
+successful episode of their own: rewards come from the environment's own
+``compute_reward(achieved_goal, desired_goal, infos)`` (the completion reward at p, the
+shaping terms at every step), and p is terminal. Only structures are goals: between two
+placements the achieved goal does not change, and a goal equal to the structure a step
+starts from, which no real episode asks for, is never used. A placement that completed the
+real target is not relabelled (it would repeat itself). The adder reads placements and goals
 from the environment's ``achieved_goal`` (a placement is a step after which the achieved
-structure has grown) and gets the rewards under the new goal from the environment's own
-``compute_reward(achieved_goal, desired_goal, infos)``, so it knows nothing of how the
-environment draws its images. The placement is terminal under its goal. A placement that
-completed the real target is not relabelled (it would repeat itself).
+structure has grown), so it knows nothing of how the environment draws its images.
 
 Frames and goals go on the wire pooled by ``pool`` (``common.networks.pool_frames``: replay
 stores them at the network's input resolution); the adder itself keeps full-size frames, so
@@ -35,12 +49,16 @@ def nstep_return(rewards, gamma: float) -> float:
 
 
 class NStepAdder:
-    def __init__(self, n: int, gamma: float, relabel=None, pool: int = 1):
+    def __init__(self, n: int, gamma: float, relabel=None, pool: int = 1, her_goals: int = 4,
+                 rng: np.random.Generator | None = None):
         if n < 1:
             raise ValueError(f"n-step length must be >= 1, got {n}")
         if pool < 1:
             raise ValueError(f"pool must be >= 1, got {pool}")
-        self.n, self.gamma, self.relabel, self.pool = n, gamma, relabel, pool
+        if her_goals < 1:
+            raise ValueError(f"her_goals must be >= 1, got {her_goals}")
+        self.n, self.gamma, self.relabel, self.pool, self.her_goals = n, gamma, relabel, pool, her_goals
+        self.rng = rng or np.random.default_rng(0)
         self.episode = -1
 
     def reset(self, first_obs: np.ndarray, goal: np.ndarray, achieved_goal: np.ndarray | None = None) -> None:
@@ -52,6 +70,7 @@ class NStepAdder:
         self.frames = [first_obs]
         self.actions: list[int] = []
         self.rewards: list[float] = []
+        self.q: list[np.ndarray] = []  # Q(s_t, g, ·) the policy acted on, per step (priorities)
         self.emitted = 0  # transitions complete so far (they are for steps 0..emitted-1)
         self.ready: list[tuple[int, int, int, float, float, int]] = []
         self.hindsight_goals: list[np.ndarray] = []
@@ -71,24 +90,29 @@ class NStepAdder:
     def _relabel_episode(self) -> None:
         achieved = np.stack(self.achieved)
         built = (achieved > 0).reshape(len(achieved), -1).sum(axis=1)
-        placements = np.flatnonzero(built[1:] > built[:-1])  # step p placed a block
-        start = 0
-        for p in placements:
+        placements = [int(p) for p in np.flatnonzero(built[1:] > built[:-1])  # step p placed a block
+                      if not np.array_equal(achieved[p + 1] > 0, self.goal > 0)]
+        rewards, refs = {}, {}
+        for p in placements:  # each later structure is a goal; its rewards for steps 0..p, once
             goal = achieved[p + 1]
-            if not np.array_equal(goal > 0, self.goal > 0):
-                ref = len(self.hindsight_goals)
-                self.hindsight_goals.append(goal)
-                steps = np.arange(start, p + 1)
-                rewards = self.relabel(achieved[steps + 1], np.broadcast_to(goal, achieved[steps + 1].shape),
-                                       [self.infos[t] for t in steps])
-                for t in steps:
-                    self.ready.append(self._transition(t, p + 1, rewards[t - start:], True, ref))
-            start = p + 1
+            refs[p] = len(self.hindsight_goals)
+            self.hindsight_goals.append(goal)
+            rewards[p] = self.relabel(achieved[1 : p + 2], np.broadcast_to(goal, achieved[1 : p + 2].shape),
+                                      self.infos[: p + 1])
+        for t in range(len(self.rewards)):
+            later = [p for p in placements if p >= t]
+            if len(later) > self.her_goals:
+                later = sorted(self.rng.choice(later, self.her_goals, replace=False).tolist())
+            for p in later:
+                self.ready.append(self._transition(t, p + 1, rewards[p][t:], True, refs[p]))
 
     def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool,
-            achieved_goal: np.ndarray | None = None, info: dict | None = None) -> None:
+            achieved_goal: np.ndarray | None = None, info: dict | None = None, q: np.ndarray | None = None) -> None:
         """One step. With relabelling on, ``achieved_goal`` and ``info`` (as the environment
-        returned them) are needed for ``compute_reward``."""
+        returned them) are needed for ``compute_reward``; ``q`` (the Q-values the action was
+        chosen from) gives the transitions their priorities."""
+        if q is not None and len(self.q) == len(self.actions):
+            self.q.append(np.asarray(q, np.float32))
         self.actions.append(action)
         self.rewards.append(float(reward))
         self.frames.append(next_obs)
@@ -107,6 +131,14 @@ class NStepAdder:
         elif len(self.rewards) - self.emitted >= self.n:
             self._emit(self.emitted, False)
             self.emitted += 1
+
+    def _priority(self, row: tuple) -> float:
+        """|TD error| of a ready transition under the actor's Q-values; -1 when not known."""
+        t, end, action, ret, discount, goal_ref = row
+        if goal_ref != -1 or t >= len(self.q) or (discount > 0 and end >= len(self.q)):
+            return -1.0
+        bootstrap = discount * float(self.q[end].max()) if discount > 0 else 0.0
+        return abs(ret + bootstrap - float(self.q[t][action]))
 
     @property
     def pending(self) -> int:
@@ -135,6 +167,7 @@ class NStepAdder:
             "last": self.done,
             "hindsight_goals": wire_images(hindsight) if hindsight else empty,
             "goal_ref": np.array([r[5] for r in ready], np.int32),
+            "priorities": np.array([self._priority(r) for r in ready], np.float32),
         }
         self.frames_sent = len(self.frames)
         self.chunks_sent += 1

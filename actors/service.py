@@ -48,7 +48,7 @@ class ChunkPublisher:
 
     def step(self, step) -> None:
         self.adder.add(step.action, step.reward, step.next_obs["observation"], step.terminated, step.truncated,
-                       step.next_obs.get("achieved_goal"), step.info)
+                       step.next_obs.get("achieved_goal"), step.info, step.q)
         if step.terminated or step.truncated or self.adder.pending >= self.send_every:
             self.publish(self.adder.chunk)
 
@@ -64,7 +64,8 @@ class ActorService:
         self.policy = Policy(config, bus)
         # Hindsight relabelling takes its rewards from the environment's own compute_reward.
         self.adder = NStepAdder(config.n_step, config.gamma, self.env.compute_reward if config.her else None,
-                                pool=frame_pool(config))
+                                pool=frame_pool(config), her_goals=config.her_goals,
+                                rng=np.random.default_rng(config.actor_seed(index) + 1))
         contract = DataContract.from_config(config).tag
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(bus.keys.transitions, "transitions", contract=contract,
                                                                    **chunk(self.source)), config.send_every)

@@ -41,7 +41,7 @@ def main(argv=None) -> None:
     obs = frames(rng, 128)
     batch = {"obs": obs, "next_obs": frames(rng, 128), "goals": frames(rng, 4) // 128 * 255,
              "goal_index": rng.integers(0, 4, 128), "actions": rng.integers(0, 3, 128).astype(np.uint8),
-             "rewards": rng.normal(size=128).astype(np.float32), "discounts": np.full(128, 0.95, np.float32)}
+             "rewards": rng.normal(size=128).astype(np.float32), "discounts": np.full(128, 0.95, np.float32), "ids": np.arange(128), "weights": np.ones(128, np.float32)}
     config = TrainConfig(batch_size=128).resolve()
     learners = {ego: GDQNLearner(QNetwork((64, 64), 3, True, pool=4, egocentric=ego), config, torch.device("cpu"))
                 for ego in (False, True)}

@@ -70,7 +70,7 @@ def bare_updates_per_second(seconds: float, config: TrainConfig) -> float:
     obs = rng.integers(0, 2, (n, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames
     batch = {"obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:4], "goal_index": rng.integers(0, 4, n),
              "actions": rng.integers(0, 3, n).astype(np.uint8), "rewards": rng.random(n, np.float32),
-             "discounts": np.full(n, 0.97, np.float32)}
+             "discounts": np.full(n, 0.97, np.float32), "ids": np.arange(n), "weights": np.ones(n, np.float32)}
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         learner.update(batch)

@@ -67,7 +67,7 @@ def main(argv=None) -> None:
     obs = np.kron(rng.integers(0, 2, (32, 16, 16), dtype=np.uint8) * 255, np.ones((4, 4), np.uint8))
     full = {"obs": obs, "next_obs": np.roll(obs, 4, axis=2), "goals": obs[:3], "goal_index": rng.integers(0, 3, 32),
             "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.normal(size=32).astype(np.float32),
-            "discounts": np.full(32, 0.97, np.float32)}
+            "discounts": np.full(32, 0.97, np.float32), "ids": np.arange(32), "weights": np.ones(32, np.float32)}
     pooled = dict(full, **{k: pool_frames(full[k], 4) for k in ("obs", "next_obs", "goals")})
     learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), TrainConfig(double_dqn=True).resolve(), torch.device("cpu"))
     fused, stock = learner.optimizer, torch.optim.Adam(learner.online.parameters(), lr=learner.config.lr)

@@ -43,6 +43,7 @@ class Keys:
         self.transitions = f"{p}/transitions"
         self.sample = f"{p}/replay/sample"
         self.flow = f"{p}/replay/flow"
+        self.priorities = f"{p}/replay/priorities"
         self.weights = f"{p}/weights"
         self.weights_latest = f"{p}/weights/latest"
         self.episodes = f"{p}/episodes"

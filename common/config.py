@@ -51,11 +51,14 @@ class TrainConfig:
         path and a steeper discount separates it from detours.
     n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
     double_dqn: pick the bootstrap action with the online network, value it with the target.
-    her: hindsight relabelling (stacking): the actors also store each block's moves with the
-        structure as it stood after that block's placement as the goal, rewards recomputed
-        and the placement terminal (HER's "future" strategy, at placements). Relabelled
-        transitions count as inserts for the rate limiter, not as environment steps (the
-        budget, epoch boundaries and epsilon follow environment steps).
+    her: hindsight relabelling (stacking), HER's "future" strategy: the actors also store
+        every step under up to ``her_goals`` structures the episode built later (the
+        structure right after a later placement), rewards from the environment's
+        ``compute_reward`` and that placement terminal (actors/adder.py). Relabelled
+        transitions count as inserts for the rate limiter, so the learner trains more per
+        environment step; the budget, epoch boundaries and epsilon follow environment steps.
+    her_goals: k, the most relabelled goals per step (HER's 4: every later structure at up to
+        5 blocks).
     lr: Adam learning rate.
     batch_size: transitions per learner update. Default 128 for stacking with the fast
         preset: at 8 samples per insert that is one update per 16 environment steps, which
@@ -70,6 +73,13 @@ class TrainConfig:
     grad_clip: gradient norm clip.
     samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
         (batch 32 at 8 per insert = one update every 4 environment steps).
+    prioritized: prioritized replay (Schaul et al., distributed as in Ape-X): replay samples
+        transition i with probability p_i^α / Σ p^α, p its last |TD error| (first the actor's,
+        from its own Q-values, then the learner's after each update, sent back over the bus),
+        and the learner weighs its loss by importance weights (replay/priorities.py).
+    priority_exponent: α of prioritized replay (0 = uniform; Ape-X and Schaul: 0.6).
+    importance_exponent: β of the importance weights (N P(i))^-β, normalised by the batch's
+        largest (1 = full correction; Ape-X: 0.4).
     min_replay: transitions in replay before the learner may sample.
     replay_capacity: replay ring size; default the epsilon annealing length (the paper).
     rate_error_buffer: slack of the rate limiter, in samples (Reverb's ``error_buffer``).
@@ -125,11 +135,15 @@ class TrainConfig:
     n_step: int | None = None
     double_dqn: bool | None = None
     her: bool = False
+    her_goals: int = 4
     lr: float = 5e-4
     batch_size: int | None = None
     target_update_every: int | None = None
     grad_clip: float = 10.0
     samples_per_insert: float = 8.0
+    prioritized: bool = False
+    priority_exponent: float = 0.6
+    importance_exponent: float = 0.4
     min_replay: int = 1000
     replay_capacity: int | None = None
     rate_error_buffer: float | None = None
@@ -300,7 +314,7 @@ class TrainConfig:
             c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
         for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
                      "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
-                     "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache"):
+                     "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache", "her_goals"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
         for name in ("test_episodes", "final_test_episodes"):
@@ -308,6 +322,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
         if not c.hidden or any(h < 1 for h in c.hidden):
             raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
+        for name in ("priority_exponent", "importance_exponent"):
+            if not 0 <= getattr(c, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
         if c.replay_snapshot_every < 0:
             raise ValueError(f"replay_snapshot_every must be >= 0, got {c.replay_snapshot_every}")
         for name in ("lr", "samples_per_insert", "grad_clip", "rate_error_buffer"):

@@ -110,11 +110,14 @@ class DataContract:
         self._actions(chunk["actions"])
         self._finite("rewards", chunk["rewards"])
         self._discounts(chunk["discounts"])
+        priorities = chunk["priorities"]
+        if len(priorities) and not (np.isfinite(priorities).all() and ((priorities >= 0) | (priorities == -1)).all()):
+            raise WireError("bad_priority", "a priority that is neither >= 0 nor -1 (not known)")
 
     def check_batch(self, batch: dict) -> None:
         """A decoded ``batch`` reply, before the learner trains on it."""
         n = len(batch["actions"])
-        for name in ("obs", "next_obs", "goal_index", "rewards", "discounts"):
+        for name in ("obs", "next_obs", "goal_index", "rewards", "discounts", "ids", "weights"):
             if len(batch[name]) != n:
                 raise WireError("bad_batch", f"{name} has {len(batch[name])} rows, actions {n}")
         for name in ("obs", "next_obs", "goals"):
@@ -124,6 +127,9 @@ class DataContract:
         self._actions(batch["actions"])
         self._finite("rewards", batch["rewards"])
         self._discounts(batch["discounts"])
+        weights = batch["weights"]
+        if n and not (np.isfinite(weights).all() and weights.min() > 0 and weights.max() <= 1):
+            raise WireError("bad_batch", "an importance weight outside (0, 1]")
 
     def check_episode_log(self, log: dict) -> None:
         """A decoded ``episode_log`` message, before the recorder writes it."""

@@ -18,11 +18,15 @@ transitions  actor -> replay. One chunk of an episode's n-step transitions, stam
              goal A[u1,2] | None, obs_index A[i4,1], next_index A[i4,1], actions A[u1,1],
              rewards A[f4,1], discounts A[f4,1] (gamma^k, 0 after a terminal step), last bool,
              hindsight_goals A[u1,3] (relabelled goals, often none), goal_ref A[i4,1] (per
-             transition: -1 = the episode's goal, i = hindsight_goals[i])
+             transition: -1 = the episode's goal, i = hindsight_goals[i]), priorities A[f4,1]
+             (per transition: |TD error| under the actor's Q-values, -1 = not known)
 sample_request learner -> replay (query payload). batch_size int
 batch        replay -> learner (reply). obs A[u1,3], next_obs A[u1,3], goals A[u1,3] (distinct
              goals of the batch), goal_index A[i8,1], actions A[u1,1], rewards A[f4,1],
-             discounts A[f4,1]
+             discounts A[f4,1], ids A[i8,1] (the transitions' global ids), weights A[f4,1]
+             (importance-sampling weights in (0, 1]; all 1 when sampling is uniform)
+priorities   learner -> replay, with prioritized replay. ids A[i8,1], priorities A[f4,1] (>= 0,
+             the learner's |TD errors| of those transitions), a few updates' worth at a time
 refused      replay -> learner (reply). reason str ("min_size" | "rate_limited"), size int
 flow         replay -> actors, evaluator. The rate limiter's insert allowance and the run's
              clock: inserts int (transitions inserted so far, relabelled ones included),
@@ -57,7 +61,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _DTYPES = {"u1": np.uint8, "i4": np.int32, "i8": np.int64, "f4": np.float32}
 
@@ -115,13 +119,15 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "frames": A("u1", 3), "goal": A("u1", 2, optional=True),
         "obs_index": A("i4", 1), "next_index": A("i4", 1), "actions": A("u1", 1),
         "rewards": A("f4", 1), "discounts": A("f4", 1), "last": bool,
-        "hindsight_goals": A("u1", 3), "goal_ref": A("i4", 1),
+        "hindsight_goals": A("u1", 3), "goal_ref": A("i4", 1), "priorities": A("f4", 1),
     },
     "sample_request": {"batch_size": int},
     "batch": {
         "obs": A("u1", 3), "next_obs": A("u1", 3), "goals": A("u1", 3), "goal_index": A("i8", 1),
         "actions": A("u1", 1), "rewards": A("f4", 1), "discounts": A("f4", 1),
+        "ids": A("i8", 1), "weights": A("f4", 1),
     },
+    "priorities": {"ids": A("i8", 1), "priorities": A("f4", 1)},
     "refused": {"reason": str, "size": int},
     "flow": {"inserts": int, "env_steps": int, "credit": int, "actors": int},
     "weights": {"incarnation": int, "version": int, "updates": int, "arch": str, "checksum": str, "sent_at": float, "tensors": dict},
@@ -223,6 +229,7 @@ def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[
 
 
 MAX_BATCH = 4096
+MAX_PRIORITY_UPDATES = 64 * MAX_BATCH
 # Well-typed messages that still make no sense; receivers would otherwise act on them.
 _VALUE_CHECKS = {
     "flow": lambda m: min(m["inserts"], m["env_steps"], m["credit"]) >= 0 and m["actors"] >= 1,
@@ -230,6 +237,8 @@ _VALUE_CHECKS = {
     "sample_request": lambda m: 1 <= m["batch_size"] <= MAX_BATCH,
     "control": lambda m: m["command"] == "stop",
     "refused": lambda m: m["size"] >= 0,
+    "priorities": lambda m: (len(m["ids"]) == len(m["priorities"]) <= MAX_PRIORITY_UPDATES
+                             and bool(np.isfinite(m["priorities"]).all() and (m["priorities"] >= 0).all())),
 }
 
 

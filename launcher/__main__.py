@@ -358,6 +358,7 @@ def main(argv=None) -> int:
         "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
         "skipped_epochs": sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
         "restarts": restarts, "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
+        "final_stats": dict(monitor.stats) if monitor else {},  # each service's last stats message
     }
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)

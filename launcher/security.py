@@ -48,13 +48,13 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
     },
     "replay": {
         "publish": ["flow", "stats/replay/*"],
-        "subscribe": ["transitions", "control"],
+        "subscribe": ["transitions", "priorities", "control"],
         "answer": ["sample", "config"],
         "token": ["alive/replay/*"],
         "watch": ["alive/replay/*"],  # its container's healthcheck
     },
     "learner": {
-        "publish": ["weights", "stats/learner/*"],
+        "publish": ["weights", "priorities", "stats/learner/*"],
         "subscribe": ["control"],
         "answer": ["weights_latest"],
         "ask": ["sample", "config"],

@@ -10,6 +10,11 @@ with the Huber loss in place of the square (as DQN does) and, with ``double_dqn`
 bootstrap action chosen by the online network and valued by the target network. The target
 network θ⁻ is a copy of θ taken every ``target_update_every`` updates. DQN is the same with
 the goal input removed (the network ignores it).
+
+With prioritized replay each transition's loss is weighed by its importance weight w_i (the
+batch's ``weights``, all 1 with uniform sampling: then this is the plain mean), and the
+update's |δ_i| = |y_i - Q(s_i, g_i, a_i)| are the transitions' new priorities
+(replay/priorities.py).
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tenso
         "action": as_tensor(batch["actions"].astype(np.int64)),
         "reward": as_tensor(batch["rewards"]),
         "discount": as_tensor(batch["discounts"]),
+        "weight": as_tensor(batch["weights"]),
     }
 
 
@@ -59,18 +65,21 @@ class GDQNLearner:
             next_value = next_target.max(1).values
         return reward + discount * next_value
 
-    def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(importance-weighted mean Huber loss, Q(s, g, a), |δ|)."""
         # Inputs are prepared (scaled, pooled) once and shared by both networks: pooling
         # 64x64 images is a good part of an update's cost on a CPU.
         x, x_next = self.online.prepare(b["obs"], b["goal"]), self.online.prepare(b["next_obs"], b["goal"])
         q = self.online.body(x).gather(1, b["action"].unsqueeze(1)).squeeze(1)
         y = self.td_target(x_next, b["reward"], b["discount"])
-        return F.smooth_l1_loss(q, y), q
+        loss = (F.smooth_l1_loss(q, y, reduction="none") * b["weight"]).mean()
+        return loss, q, (y - q).detach().abs()
 
-    def update(self, batch: dict) -> dict[str, float]:
-        """One gradient step on a decoded batch; returns metrics."""
+    def update(self, batch: dict) -> dict:
+        """One gradient step on a decoded batch; returns metrics, and with prioritized replay
+        ``td_abs`` (numpy, per transition: the new priorities)."""
         b = batch_to_tensors(batch, self.device)
-        loss, q = self.loss(b)
+        loss, q, td_abs = self.loss(b)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.grad_clip)
@@ -78,7 +87,10 @@ class GDQNLearner:
         self.updates += 1
         if self.updates % self.config.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": float(grad_norm)}
+        metrics = {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": float(grad_norm)}
+        if self.config.prioritized:
+            metrics["td_abs"] = td_abs.cpu().numpy()
+        return metrics
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state(self) -> dict:

@@ -13,6 +13,11 @@ message therefore carries the learner's ``incarnation`` (its start time in ns, a
 above the checkpoint's): receivers order weights by (incarnation, version), and a restarted
 learner's first broadcast replaces whatever they had.
 
+Priorities. With prioritized replay the learner sends each trained-on transition's new
+priority (its |TD error|) back to the replay server on ``replay/priorities``, the updates of
+``PRIORITY_FLUSH_EVERY`` batches in one message, so the bus carries a few small messages a
+second; a transition sampled again before its update arrives is drawn by its older priority.
+
 Batches are checked against the run's data contract before training on them; a bad one is
 dropped and counted, and the next is asked for.
 """
@@ -23,6 +28,7 @@ import logging
 import os
 import time
 
+import numpy as np
 import torch
 import zenoh
 
@@ -36,6 +42,7 @@ from common.service import Heartbeat
 from learner.gdqn import GDQNLearner
 
 log = logging.getLogger(__name__)
+PRIORITY_FLUSH_EVERY = 4  # updates per priorities message
 
 
 def pick_device(name: str) -> torch.device:
@@ -71,6 +78,7 @@ class LearnerService:
         self.wait_seconds = 0.0
         self.heartbeat = Heartbeat(bus, "learner", "0")
         self._rate = _Rate()
+        self._priorities: list[tuple] = []  # (ids, |δ|) not yet sent
 
     def publish_weights(self) -> None:
         self.version += 1
@@ -86,6 +94,13 @@ class LearnerService:
         state.update(version=self.version, incarnation=self.incarnation, arch=self.learner.online.arch,
                      config=self.config.to_json())
         return checkpoint.save_checkpoint(self.checkpoint_dir, self.learner.updates, state)
+
+    def _send_priorities(self, force: bool = False) -> None:
+        if self._priorities and (force or len(self._priorities) >= PRIORITY_FLUSH_EVERY):
+            ids = np.concatenate([i for i, _ in self._priorities])
+            priorities = np.concatenate([p for _, p in self._priorities]).astype(np.float32)
+            self._priorities.clear()
+            self.bus.send(self.bus.keys.priorities, "priorities", ids=ids, priorities=priorities)
 
     def _request(self):
         return self.bus.request(self.bus.keys.sample, wire.encode("sample_request", batch_size=self.config.batch_size), timeout=5.0)
@@ -140,13 +155,18 @@ class LearnerService:
                     continue
                 self.wait_seconds += time.monotonic() - waited
                 pending = self._request()  # prefetch the next batch while this one trains
-                self.metrics.append(self.learner.update(answer))
+                metrics = self.learner.update(answer)
+                if "td_abs" in metrics:
+                    self._priorities.append((answer["ids"], metrics.pop("td_abs")))
+                    self._send_priorities()
+                self.metrics.append(metrics)
                 updates = self.learner.updates
                 if updates % self.config.publish_every == 0:
                     self.publish_weights()
                 if updates % self.config.checkpoint_every == 0:
                     self.save()
         finally:
+            self._send_priorities(force=True)
             if self.learner.updates:
                 path = self.save()
                 self.publish_weights()

@@ -1,4 +1,4 @@
-"""Uniform experience replay of n-step transitions, with each frame stored once.
+"""Experience replay of n-step transitions, with each frame stored once; uniform or prioritized.
 
 What is stored. Actors send their episodes in chunks (see ``common.wire``, kind
 ``transitions``). Every observation ("frame") and the episode's goal image goes once into a
@@ -11,8 +11,15 @@ transition whose frames have been overwritten is evicted too, so with very short
 (more than one frame in three being a goal or first frame) fewer than ``capacity``
 transitions stay. Memory is bounded by ``frame_capacity`` images plus the index rows.
 
-Sampling is uniform over the stored transitions, with replacement. A batch carries each
-distinct goal once plus an index per transition ("goals by reference").
+Sampling is with replacement, uniform over the stored transitions, or, with
+``prioritized``, in proportion to priority^α with importance-sampling weights
+(``replay.priorities`` says what both mean). Every stored transition has a priority: the
+one its actor sent (``priorities`` of the chunk, its |TD error| under the actor's own
+Q-values; -1 where the actor could not compute one, which gets the largest priority seen so
+far, as Schaul et al. give new transitions), later replaced by the learner's
+(``update_priorities``). A batch carries each distinct goal once plus an index per
+transition ("goals by reference"), each transition's global id (what priority updates refer
+to) and its importance weight (1 when sampling is uniform).
 
 Malformed input (a frame gap, indices out of range, mismatched lengths or image sizes)
 raises ``ValueError``; a chunk that continues an episode whose start this buffer never saw
@@ -28,12 +35,18 @@ a stream of made-up actor names) cannot grow it. A restarted actor's first chunk
 its predecessor's open episode; the transitions already inserted from it stay, since each
 is a complete n-step transition.
 
+Ids. Transition ids are global: the i-th transition ever inserted has id i, and is stored
+while ``tail <= i < head``. A priority update for an id no longer stored (evicted while the
+learner trained on it) is ignored and counted as stale.
+
 Clock. ``env_steps`` counts the environment steps behind the stored data (new frames, less
 each episode's first): relabelled transitions add inserts but no steps.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from replay.priorities import MIN_PRIORITY, SumTree
 
 
 class OrphanChunk(ValueError):
@@ -42,12 +55,16 @@ class OrphanChunk(ValueError):
 
 class ReplayBuffer:
     # Arrays and counters that make up the buffer's state (``state()`` / ``restore()``).
-    ROWS = ("_obs", "_next", "_goal", "_oldest", "_action", "_reward", "_discount")
+    ROWS = ("_obs", "_next", "_goal", "_oldest", "_action", "_reward", "_discount", "_priority")
     COUNTERS = ("frames_written", "head", "tail", "episodes_completed", "env_steps")
 
-    def __init__(self, capacity: int, frame_capacity: int | None = None, max_open_episodes: int = 1024):
+    def __init__(self, capacity: int, frame_capacity: int | None = None, max_open_episodes: int = 1024,
+                 prioritized: bool = False, priority_exponent: float = 0.6, importance_exponent: float = 0.4):
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+        if priority_exponent < 0 or importance_exponent < 0:
+            raise ValueError(f"priority and importance exponents must be >= 0, got {priority_exponent}, "
+                             f"{importance_exponent}")
         self.capacity = capacity
         self.frame_capacity = frame_capacity or capacity + capacity // 2 + 1024
         if self.frame_capacity < 4:
@@ -62,6 +79,12 @@ class ReplayBuffer:
         self._action = np.zeros(c, np.uint8)
         self._reward = np.zeros(c, np.float32)
         self._discount = np.zeros(c, np.float32)
+        self._priority = np.zeros(c, np.float32)  # p: |TD error| + floor (before the exponent)
+        self.max_priority = 1.0
+        self.tree = SumTree(c) if prioritized else None  # p^α per slot
+        self.priority_exponent, self.importance_exponent = priority_exponent, importance_exponent
+        self.priority_updates = 0  # priorities the learner set ...
+        self.stale_priority_updates = 0  # ... and ones for transitions no longer stored
         self.head = 0  # transitions ever inserted (global id of the next one)
         self.tail = 0  # global id of the oldest stored transition
         self._episodes: dict[str, tuple[int, list[int]]] = {}  # actor -> (episode, frame ids)
@@ -74,7 +97,7 @@ class ReplayBuffer:
 
     @property
     def nbytes(self) -> int:
-        rows = sum(a.nbytes for a in (self._obs, self._next, self._goal, self._oldest, self._action, self._reward, self._discount))
+        rows = sum(getattr(self, name).nbytes for name in self.ROWS) + (self.tree.tree.nbytes if self.tree else 0)
         return rows + (self.frames.nbytes if self.frames is not None else 0)
 
     def _add_frames(self, images: np.ndarray) -> range:
@@ -96,7 +119,7 @@ class ReplayBuffer:
         """Insert one decoded ``transitions`` message; return how many transitions went in."""
         actor, episode = chunk["source"], chunk["episode"]
         n = len(chunk["actions"])
-        for name in ("obs_index", "next_index", "rewards", "discounts", "goal_ref"):
+        for name in ("obs_index", "next_index", "rewards", "discounts", "goal_ref", "priorities"):
             if len(chunk[name]) != n:
                 raise ValueError(f"{name} has {len(chunk[name])} entries, actions {n}")
         frames = chunk["frames"]
@@ -140,6 +163,8 @@ class ReplayBuffer:
         self._action[slots] = chunk["actions"]
         self._reward[slots] = chunk["rewards"]
         self._discount[slots] = chunk["discounts"]
+        priorities = np.asarray(chunk["priorities"], np.float32)
+        self._set_priorities(slots, np.where(priorities < 0, self.max_priority, priorities))
         self.head += n
         self.env_steps += len(frames) - (1 if chunk["chunk"] == 0 and len(frames) else 0)
         self._episodes.pop(actor, None)  # re-inserted last: the dict's order is recency
@@ -156,11 +181,36 @@ class ReplayBuffer:
     def open_episodes(self) -> int:
         return len(self._episodes)
 
+    # -- priorities -------------------------------------------------------------------------------
+    def _set_priorities(self, slots: np.ndarray, priorities: np.ndarray) -> None:
+        priorities = np.maximum(priorities, MIN_PRIORITY).astype(np.float32)
+        self._priority[slots] = priorities
+        if len(priorities):
+            self.max_priority = max(self.max_priority, float(priorities.max()))
+        if self.tree is not None:
+            self.tree.set(slots, self._priority[slots].astype(np.float64) ** self.priority_exponent)
+
+    def update_priorities(self, ids: np.ndarray, priorities: np.ndarray) -> int:
+        """New priorities (the learner's |TD errors|) for transitions by global id; those no
+        longer stored are skipped (counted in ``stale_priority_updates``). Returns how many
+        applied. Raises ValueError on mismatched lengths or values that are not finite and >= 0."""
+        ids, priorities = np.asarray(ids, np.int64), np.asarray(priorities, np.float32)
+        if ids.shape != priorities.shape or ids.ndim != 1:
+            raise ValueError(f"{ids.shape} ids for {priorities.shape} priorities")
+        if not (np.isfinite(priorities).all() and (priorities >= 0).all()):
+            raise ValueError("priorities must be finite and >= 0")
+        stored = (ids >= self.tail) & (ids < self.head)
+        self.stale_priority_updates += int(len(ids) - stored.sum())
+        self.priority_updates += int(stored.sum())
+        self._set_priorities(ids[stored] % self.capacity, priorities[stored])
+        return int(stored.sum())
+
     # -- state, for snapshots ---------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
         """Plain arrays of everything stored (open episodes are not part of it)."""
         state = {name.lstrip("_"): getattr(self, name) for name in self.ROWS}
         state.update({name: np.int64(getattr(self, name)) for name in self.COUNTERS})
+        state["max_priority"] = np.float64(self.max_priority)
         state["capacity"] = np.int64(self.capacity)
         state["frame_capacity"] = np.int64(self.frame_capacity)
         used = min(self.frames_written, self.frame_capacity)
@@ -173,12 +223,16 @@ class ReplayBuffer:
             if int(state[name]) != getattr(self, name):
                 raise ValueError(f"the snapshot's {name} is {int(state[name])}, this buffer's {getattr(self, name)}")
         for name in self.ROWS:
+            if name == "_priority" and "priority" not in state:  # a snapshot from before priorities
+                self._priority[:] = 1.0
+                continue
             array = state[name.lstrip("_")]
             if array.shape != getattr(self, name).shape or array.dtype != getattr(self, name).dtype:
                 raise ValueError(f"the snapshot's {name.lstrip('_')} is {array.dtype}{array.shape}")
             getattr(self, name)[:] = array
         for name in self.COUNTERS:
             setattr(self, name, int(state[name]))
+        self.max_priority = float(state.get("max_priority", 1.0))
         frames = state["frames"]
         if len(frames) != min(self.frames_written, self.frame_capacity) or not 0 <= self.tail <= self.head:
             raise ValueError("the snapshot's frames and counters disagree")
@@ -187,21 +241,39 @@ class ReplayBuffer:
             self.frames = np.empty((self.frame_capacity,) + frames.shape[1:], np.uint8)
             self.frames[: len(frames)] = frames
         self._episodes.clear()
+        if self.tree is not None:  # only stored rows can be drawn
+            stored = np.zeros(self.capacity, bool)
+            stored[np.arange(self.tail, self.head) % self.capacity] = True
+            self.tree.rebuild(np.where(stored, self._priority.astype(np.float64) ** self.priority_exponent, 0.0))
 
     def _evict(self) -> None:
+        before = self.tail
         self.tail = max(self.tail, self.head - self.capacity)
         oldest_frame = self.frames_written - self.frame_capacity
         # Rows are evicted oldest first, by capacity or once a frame they need is overwritten.
         while self.tail < self.head and self._oldest[self.tail % self.capacity] < oldest_frame:
             self.tail += 1
+        if self.tree is not None:
+            # evicted rows whose slot no newer row has taken over must not be drawn
+            gone = np.arange(max(before, self.head - self.capacity), self.tail)
+            self.tree.set(gone % self.capacity, np.zeros(len(gone)))
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """A uniform batch (with replacement). Raises ValueError when empty."""
+        """A batch (with replacement), uniform or prioritized. Raises ValueError when empty."""
         if len(self) == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        slots = (self.tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
+        if self.tree is None:
+            ids = self.tail + rng.integers(0, len(self), size=batch_size)
+            slots = ids % self.capacity
+            weights = np.ones(batch_size, np.float32)
+        else:
+            slots = self.tree.sample(batch_size, rng)
+            ids = self.tail + (slots - self.tail) % self.capacity
+            probability = self.tree.values(slots) / self.tree.total
+            weights = (len(self) * probability) ** -self.importance_exponent
+            weights = (weights / weights.max()).astype(np.float32)
         f = self.frame_capacity
         goal_ids, goal_index = np.unique(self._goal[slots], return_inverse=True)
         return {
@@ -212,4 +284,6 @@ class ReplayBuffer:
             "actions": self._action[slots],
             "rewards": self._reward[slots],
             "discounts": self._discount[slots],
+            "ids": ids.astype(np.int64),
+            "weights": weights,
         }

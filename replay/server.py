@@ -2,6 +2,7 @@
 
 * subscribes to ``transitions``; each chunk is checked against the run's data contract
   (``common.contract``) and inserted into a ``ReplayBuffer``;
+* with prioritized replay, takes the learner's new priorities from ``replay/priorities``;
 * answers ``replay/sample`` queries with a ``batch`` when the ``SampleToInsertRatio``
   limiter allows it, else with ``refused`` (``min_size`` or ``rate_limited``); the learner
   retries;
@@ -40,13 +41,16 @@ class ReplayServer:
     def __init__(self, config: TrainConfig, bus: Bus, source: str = "0", run_dir: str | None = None):
         self.config, self.bus, self.source = config, bus, source
         self.contract = DataContract.from_config(config)
-        self.buffer = ReplayBuffer(config.replay_capacity)
+        self.buffer = ReplayBuffer(config.replay_capacity, prioritized=config.prioritized,
+                                   priority_exponent=config.priority_exponent,
+                                   importance_exponent=config.importance_exponent)
         self.limiter = SampleToInsertRatio(config.samples_per_insert, config.min_replay, config.rate_error_buffer)
         self.rng = np.random.default_rng(config.seed + 7)
         self.snapshot_path = os.path.join(run_dir, snapshot.FILE) if run_dir else None
         self.snapshot_info: dict = {}
         self._restore()
         self.inbox = bus.subscribe(bus.keys.transitions, "transitions", capacity=512)
+        self.priority_inbox = bus.subscribe(bus.keys.priorities, "priorities", capacity=256)
         self.queries = bus.queryable(bus.keys.sample)
         self.config_queries = bus.queryable(bus.keys.config, capacity=16)
         self._config_reply = wire.encode("config", json=config.to_json())
@@ -112,6 +116,11 @@ class ReplayServer:
         while len(self.actor_seen) > MAX_TRACKED_ACTORS:
             self.actor_seen.popitem(last=False)
 
+    def update_priorities(self, message: dict) -> None:
+        """The learner's new |TD errors| (``priorities``); ignored with uniform sampling."""
+        if self.buffer.tree is not None:
+            self.buffer.update_priorities(message["ids"], message["priorities"])
+
     # -- batches out ----------------------------------------------------------------------------
     def serve(self, query) -> None:
         try:
@@ -152,6 +161,7 @@ class ReplayServer:
             "open_episodes": self.buffer.open_episodes, "credit": self.limiter.insert_credit(),
             "actors": self.active_actors(), "memory_mb": round(self.buffer.nbytes / 2**20, 1),
             "refused": dict(self.refusals), "snapshot": self.snapshot_info,
+            "priority_updates": self.buffer.priority_updates, "stale_priority_updates": self.buffer.stale_priority_updates,
         }
 
     def run(self, stop, check_control=lambda: False) -> None:
@@ -162,6 +172,9 @@ class ReplayServer:
                 busy = False
                 for _, message in self.inbox.poll(64):
                     self.insert(message)
+                    busy = True
+                for _, message in self.priority_inbox.poll(16):
+                    self.update_priorities(message)
                     busy = True
                 for _ in range(64):
                     query = self.queries.try_recv()

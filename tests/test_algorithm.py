@@ -72,12 +72,16 @@ def test_loss_is_huber_of_q_taken_at_the_action_minus_the_target():
     learner.online.prepare = lambda images, goal=None: images.float().flatten(1)  # inputs are one-hot already
     obs = torch.tensor([[[1, 0]], [[0, 1]]])  # online Q: state 0 [1, 5, 2], state 1 [9, 0, 0]
     batch = {"obs": obs, "next_obs": obs, "goal": obs, "action": torch.tensor([1, 0]),
-             "reward": torch.tensor([0.5, 0.0]), "discount": torch.tensor([0.9, 0.0])}
-    loss, q = learner.loss(batch)
+             "reward": torch.tensor([0.5, 0.0]), "discount": torch.tensor([0.9, 0.0]), "weight": torch.ones(2)}
+    loss, q, td_abs = learner.loss(batch)
     assert q.tolist() == [5.0, 9.0]
     y = [0.5 + 0.9 * 4.0, 0.0]  # 4.1, 0
     huber = lambda d: 0.5 * d * d if abs(d) < 1 else abs(d) - 0.5  # noqa: E731
     assert loss.item() == pytest.approx((huber(5.0 - y[0]) + huber(9.0 - y[1])) / 2)  # (0.405 + 8.5) / 2
+    np.testing.assert_allclose(td_abs.numpy(), [0.9, 9.0], rtol=1e-6)  # |y - Q|: the new priorities
+    # Importance weights scale each transition's term of the mean (prioritized replay).
+    weighted, _, _ = learner.loss(dict(batch, weight=torch.tensor([1.0, 0.25])))
+    assert weighted.item() == pytest.approx((huber(5.0 - y[0]) + 0.25 * huber(9.0 - y[1])) / 2)
     # One step lowers Q at the taken action towards y, and does not move the target network.
     before = learner.target.body.weight.clone()
     learner.optimizer = torch.optim.SGD(learner.online.parameters(), lr=0.1)

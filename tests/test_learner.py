@@ -14,7 +14,7 @@ def fixed_batch(rng, n=32, size=16):
     return {
         "obs": obs, "next_obs": np.roll(obs, 1, axis=2), "goals": obs[:3], "goal_index": rng.integers(0, 3, n),
         "actions": rng.integers(0, 3, n).astype(np.uint8), "rewards": rng.normal(size=n).astype(np.float32),
-        "discounts": np.full(n, 0.9, np.float32),
+        "discounts": np.full(n, 0.9, np.float32), "ids": np.arange(n), "weights": np.ones(n, np.float32),
     }
 
 

@@ -140,9 +140,10 @@ def test_rate_limiter_keeps_updates_per_step_whatever_the_speeds():
         assert abs(ratio - 8) < 1.5, (actor_speed, learner_speed, ratio)
 
 
-def test_hindsight_relabelling_makes_each_placement_a_goal():
-    """Block 1 is placed at step 2, block 2 at step 5: steps 0..2 are relabelled with the
-    structure after step 2 as goal, steps 3..5 with the structure after step 5."""
+def test_hindsight_relabelling_future_strategy_uses_every_later_structure():
+    """Block 1 is placed at step 2, block 2 at step 5 (HER "future"): steps 0..2 are relabelled
+    with both later structures (after step 2 and after step 5), steps 3..5 with the one after
+    step 5; each relabelled episode ends, terminal, at the placement that built its goal."""
     from envs import shaping
 
     goal = np.zeros((4, 4), np.uint8)
@@ -154,23 +155,34 @@ def test_hindsight_relabelling_makes_each_placement_a_goal():
     frames[6][2, 2:4] = 255  # second block placed by step 5
     # the environment's compute_reward, sparse: 1 where the achieved structure is the goal
     relabel = lambda achieved, desired, infos: shaping.completed(achieved, desired).astype(np.float32)  # noqa: E731
-    adder = NStepAdder(2, 0.5, relabel=relabel)
-    adder.reset(frames[0], goal, achieved_goal=frames[0])
-    for t in range(6):  # here the frames show only the structure, so they are the achieved goals too
-        adder.add(2, 0.0, frames[t + 1], t == 5, False, achieved_goal=frames[t + 1], info={})
-    chunk = adder.chunk("a")
+
+    def run(her_goals):
+        adder = NStepAdder(2, 0.5, relabel=relabel, her_goals=her_goals, rng=np.random.default_rng(1))
+        adder.reset(frames[0], goal, achieved_goal=frames[0])
+        for t in range(6):  # here the frames show only the structure, so they are the achieved goals too
+            adder.add(2, 0.0, frames[t + 1], t == 5, False, achieved_goal=frames[t + 1], info={})
+        return adder.chunk("a")
+
+    chunk = run(her_goals=4)
     hindsight = chunk["goal_ref"] >= 0
-    assert hindsight.sum() == 6 and len(chunk["hindsight_goals"]) == 2
+    assert hindsight.sum() == 9 and len(chunk["hindsight_goals"]) == 2
     np.testing.assert_array_equal(chunk["hindsight_goals"][0], frames[3])
+    np.testing.assert_array_equal(chunk["hindsight_goals"][1], frames[6])
     ref, obs, nxt = chunk["goal_ref"][hindsight], chunk["obs_index"][hindsight], chunk["next_index"][hindsight]
     rewards, discounts = chunk["rewards"][hindsight], chunk["discounts"][hindsight]
-    assert ref.tolist() == [0, 0, 0, 1, 1, 1]
-    assert obs.tolist() == [0, 1, 2, 3, 4, 5] and nxt.tolist() == [2, 3, 3, 5, 6, 6]
-    np.testing.assert_allclose(rewards, [0, 0.5, 1, 0, 0.5, 1])
-    np.testing.assert_allclose(discounts, [0.25, 0, 0, 0.25, 0, 0])
+    assert ref.tolist() == [0, 1, 0, 1, 0, 1, 1, 1, 1]
+    assert obs.tolist() == [0, 0, 1, 1, 2, 2, 3, 4, 5] and nxt.tolist() == [2, 2, 3, 3, 3, 4, 5, 6, 6]
+    np.testing.assert_allclose(rewards, [0, 0, 0.5, 0, 1, 0, 0, 0.5, 1])
+    np.testing.assert_allclose(discounts, [0.25, 0.25, 0, 0.25, 0, 0.25, 0.25, 0, 0])
+    assert (chunk["priorities"][hindsight] == -1).all()  # the actor has no Q-values under these goals
+    # k = 1: one later structure per step, drawn from those still to come
+    one = run(her_goals=1)
+    relabelled = one["goal_ref"] >= 0
+    assert sorted(one["obs_index"][relabelled].tolist()) == [0, 1, 2, 3, 4, 5]
+    assert (one["goal_ref"][relabelled][3:] == 1).all()  # after step 2 only the second structure is left
     # the replay stores the relabelled goals and serves them by reference
     buffer = ReplayBuffer(100)
     buffer.insert_chunk(wire.decode(wire.encode("transitions", contract="t", **chunk)))
-    assert len(buffer) == 12
+    assert len(buffer) == 15
     batch = buffer.sample(400, np.random.default_rng(0))
     assert len(batch["goals"]) == 3  # the real target and the two hindsight goals

@@ -92,7 +92,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
                  goal=frames[0], obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
                  actions=np.array([1, 2], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
                  discounts=np.array([0.9, 0.0], np.float32), last=True, hindsight_goals=np.zeros((0, 16, 16), np.uint8),
-                 goal_ref=np.array([-1, -1], np.int32))
+                 goal_ref=np.array([-1, -1], np.int32), priorities=np.array([-1, -1], np.float32))
     episode_fields = {"return": 1.0, "length": 2, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
                       "weight_version": 1}
     log = dict(role="actor", source="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
@@ -110,6 +110,10 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         (k.weights, wire.encode("weights", incarnation=1, version=10**9, updates=0, arch="mlp-evil", checksum="0", sent_at=0.0,
                                 tensors=good_tensors)),
         (k.flow, wire.encode("flow", inserts=-5, env_steps=-1, credit=-10, actors=0)),
+        (k.priorities, wire.encode("priorities", ids=np.array([0, 1]), priorities=np.array([np.nan, -3.0], np.float32))),
+        (k.priorities, wire.encode("priorities", ids=np.array([0, 1, 2]), priorities=np.array([1.0], np.float32))),
+        # well formed, for transitions that were never stored: skipped and counted as stale
+        (k.priorities, wire.encode("priorities", ids=np.array([10**12, -7]), priorities=np.array([1e30, 2.0], np.float32))),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, actions=np.array([7, 250], np.uint8)))),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, frames=np.zeros((3, 8, 8), np.uint8)))),
         (k.episode_logs + "/actor/evil", wire.encode("episode_log", **dict(log, source="../../../tmp/evil"))),
@@ -123,7 +127,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         (k.control, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "control", "command": "explode"})),
     ]
     out = []
-    keys = [k.transitions, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
+    keys = [k.transitions, k.priorities, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
             k.stats_of("learner", "0"), k.control]
     for key, payload in well_formed:
         out.append((key, payload))
@@ -141,6 +145,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
         "--task", "stacking-2", "--total-steps", "16000", "--epoch-steps", "4000", "--test-steps", "200", "--min-replay", "300",
+        "--prioritized", "true",  # so that the priorities key has a listener that acts on it
     ], str(tmp_path / "launcher.out"))
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     rng = np.random.default_rng(0)
@@ -169,6 +174,9 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     for reason in ("not_finite", "bad_action", "bad_discount", "wrong_contract", "wrong_shape", "bad_name"):
         assert dropped["replay/0"].get(reason), (reason, dropped["replay/0"])
     assert dropped["actor/actor-0"].get("bad_weights") or dropped["actor/actor-0"].get("bad_value")
+    # the learner's priority updates arrived and applied; the made-up ones were skipped
+    replay = summary["final_stats"]["replay/0"]
+    assert replay["priority_updates"] > 1000 and replay["stale_priority_updates"] > 0, replay
 
 
 def test_an_unreachable_router_is_reported_by_name_and_the_launcher_gives_up(tmp_path):

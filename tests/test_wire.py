@@ -16,6 +16,7 @@ def _chunk(**overrides):
         actions=np.array([2, 0], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
         discounts=np.array([0.99, 0.0], np.float32), last=True,
         hindsight_goals=np.zeros((0, 8, 8), np.uint8), goal_ref=np.array([-1, -1], np.int32),
+        priorities=np.array([0.25, -1.0], np.float32),
     )
     fields.update(overrides)
     return fields
