@@ -56,12 +56,9 @@ class SumTree:
             raise ValueError("sum tree values must be finite and >= 0")
         nodes = self.leaves + slots
         self.tree[nodes] = values
-        nodes = np.unique(nodes >> 1)
-        while nodes[0] >= 1:
+        for _ in range(self.depth):  # parents repeat when siblings change together: same sum, no harm
+            nodes >>= 1
             self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
-            if nodes[0] == 1:
-                break
-            nodes = np.unique(nodes >> 1)
 
     def rebuild(self, values: np.ndarray) -> None:
         """Set every slot at once (a restored snapshot)."""
