@@ -17,6 +17,8 @@ Profiles:
          1,000 / 100 steps, MLP 2x64, 1-step targets (preset paper).
   quick  the fast preset (3-step double DQN), shorter: grid 20 epochs of the paper's size,
          stacking 15 (2 blocks) or 25 (3, 4 blocks) epochs of 10,000 steps; one actor each.
+Cells beyond the paper, run only when --only names them: stacking-N-gdqn-per (sparse GDQN
+with prioritized replay) and stacking-N-gdqn-her (sparse GDQN with hindsight relabelling).
 Runs start longest first, so the sweep does not end on one long run beside an idle core.
 """
 from __future__ import annotations
@@ -45,6 +47,9 @@ PAPER_STACKING = {  # (OR, SR)
     4: {"DQN": (0.03, 0.0), "GDQN": (0.41, 0.17), "GDQN+OR": (0.73, 0.55), "GDQN+DT": (0.79, 0.56)},
 }
 VARIANTS = {"DQN": ("dqn", "sparse"), "GDQN": ("gdqn", "sparse"), "GDQN+OR": ("gdqn", "overlap"), "GDQN+DT": ("gdqn", "distance")}
+# Beyond the paper, run only when --only names them: sparse GDQN with prioritized replay or
+# with hindsight relabelling (HER's "future" strategy).
+SPARSE_VARIANTS = {"GDQN+PER": ["--prioritized", "true"], "GDQN+HER": ["--her", "true"]}
 
 
 @dataclasses.dataclass
@@ -56,6 +61,7 @@ class Cell:
     reward: str
     column: str
     flags: list
+    optional: bool = False  # run only when named with --only
 
     @property
     def total_steps(self) -> int:
@@ -78,6 +84,9 @@ def cells(profile: str) -> list[Cell]:
             flags = ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             out.append(Cell(name, "stacking", f"stacking-{n}", agent, reward, column, flags))
+        for column, extra in SPARSE_VARIANTS.items():
+            name = f"stacking-{n}-{column.lower().replace('+', '-')}"
+            out.append(Cell(name, "stacking", f"stacking-{n}", "gdqn", "sparse", column, flags + extra, optional=True))
     return out
 
 
@@ -179,6 +188,8 @@ def main(argv=None) -> int:
         if unknown:
             raise SystemExit(f"error: unknown cells {unknown}; allowed: {[c.name for c in all_cells]}")
         all_cells = [c for c in all_cells if c.name in wanted]
+    else:
+        all_cells = [c for c in all_cells if not c.optional]
     if args.jobs < 1:
         raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
     actors = args.actors or (1 if args.profile == "quick" else 2)

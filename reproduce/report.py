@@ -86,13 +86,17 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
               "| blocks | variant | paper OR | paper SR | ours OR best | ours SR best (strict) | ours SR best (paper) | "
               "ours OR last 3 | ours SR last 3 (strict) | ours SR last 3 (paper) | final SR (strict) | step limit | steps | wall |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    columns = list(dict.fromkeys(c.column for c in cells if c.table == "stacking"))
     for n in (2, 3, 4):
-        for column, (p_or, p_sr) in paper_stacking[n].items():
+        for column in columns:
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             rs = runs.get(name, [])
+            if column not in paper_stacking[n] and not rs:
+                continue  # a variant beyond the paper that was not run
+            p_or, p_sr = (f"{v:.2f}" for v in paper_stacking[n][column]) if column in paper_stacking[n] else ("–", "–")
             steps = f"{rs[0]['env_steps']:,}" if rs else "–"
             wall = f"{statistics.mean(r['wall_s'] for r in rs if r['wall_s']) / 60:.1f} min" if rs and all(r["wall_s"] for r in rs) else "–"
-            lines.append(f"| {n} | {column} | {p_or:.2f} | {p_sr:.2f} | {_agg(r['best_OR'] for r in rs)} | "
+            lines.append(f"| {n} | {column} | {p_or} | {p_sr} | {_agg(r['best_OR'] for r in rs)} | "
                          f"{_agg(r['best_SR'] for r in rs)} | {_agg(r['best_SR_paper'] for r in rs)} | "
                          f"{_agg(r['last3_OR'] for r in rs)} | {_agg(r['last3_SR'] for r in rs)} | "
                          f"{_agg(r['last3_SR_paper'] for r in rs)} | {_agg(r['final_SR'] for r in rs)} | "
@@ -156,4 +160,5 @@ def plot_curves(root: str, cells, runs: dict) -> list[str]:
 
 
 def _colour(column: str) -> str:
-    return {"DQN": "tab:gray", "GDQN": "tab:blue", "GDQN+OR": "tab:orange", "GDQN+DT": "tab:green"}.get(column, "tab:blue")
+    return {"DQN": "tab:gray", "GDQN": "tab:blue", "GDQN+OR": "tab:orange", "GDQN+DT": "tab:green",
+            "GDQN+PER": "tab:red", "GDQN+HER": "tab:purple"}.get(column, "tab:blue")

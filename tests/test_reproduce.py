@@ -64,3 +64,13 @@ def test_sigterm_stops_the_sweep_and_its_running_launcher_cleanly(tmp_path):
     summary = json.loads((out / "grid-5-gdqn-s0" / "summary.json").read_text())
     assert summary["interrupted"] is True
     assert "interrupted" in sweep.stderr.read()
+
+
+def test_sparse_variants_beyond_the_paper_are_cells_run_only_by_name():
+    from reproduce.__main__ import cells
+
+    by_name = {c.name: c for c in cells("paper")}
+    per, her = by_name["stacking-3-gdqn-per"], by_name["stacking-3-gdqn-her"]
+    assert per.optional and her.optional and not by_name["stacking-3-gdqn"].optional
+    assert per.reward == her.reward == "sparse" and per.total_steps == 1_000_000
+    assert per.flags[-2:] == ["--prioritized", "true"] and her.flags[-2:] == ["--her", "true"]
