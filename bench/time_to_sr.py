@@ -10,6 +10,12 @@ above it; the time is from the launcher's start (start-up included) to that epoc
 Once the highest threshold is reached the run is stopped with Ctrl-C (SIGINT), unless
 ``--keep-going``. A threshold never reached is reported with the run's best window mean.
 Prints a row per seed and threshold, and the median time over the seeds that reached it.
+
+    python -m bench.time_to_sr --runs RUN_DIR ... [--threshold 0.5] [--metric SR_paper]
+
+reads finished (or running) run directories instead: the time is from the run's start (when
+the launcher wrote its ``config.json``; a run continued later counts from then) to the test
+epoch's result. ``--metric`` picks the strict SR (default) or the paper's (``SR_paper``).
 """
 from __future__ import annotations
 
@@ -23,7 +29,43 @@ import tempfile
 import time
 
 from bench.common import free_port, machine
-from common.results import read_evaluations
+from common.results import paper_sr, read_evaluations
+
+
+def window_means(results: list[dict], window: int, metric: str = "SR"):
+    """(mean of ``metric`` over the ``window`` test epochs ending at each, that epoch's result)."""
+    for i in range(window - 1, len(results)):
+        yield statistics.fmean(paper_sr(r) if metric == "SR_paper" else r["SR"] for r in results[i - window + 1:i + 1]), results[i]
+
+
+def first_reached(results: list[dict], thresholds: list[float], window: int, started_wall: float,
+                  metric: str = "SR") -> tuple[dict, tuple]:
+    """For each threshold, the first epoch whose window mean reaches it; and the best window."""
+    reached, best = {}, (-1.0, None)
+    for mean, result in window_means(results, window, metric):
+        best = max(best, (mean, result["epoch"]), key=lambda b: b[0])
+        for threshold in thresholds:
+            if threshold not in reached and mean >= threshold:
+                reached[threshold] = dict(epoch=result["epoch"], env_steps=result["env_steps"], mean=mean,
+                                          seconds=result["time"] - started_wall)
+    return reached, best
+
+
+def from_runs(run_dirs: list[str], thresholds: list[float], window: int, metric: str) -> None:
+    print(f"| run | {metric} >= | reached at | wall clock | best window mean |")
+    print("|---|---|---|---|---|")
+    for run in run_dirs:
+        results = read_evaluations(os.path.join(run, "evaluations.jsonl"))
+        if not results:
+            raise SystemExit(f"error: no test epochs in {run}/evaluations.jsonl")
+        started = os.path.getmtime(os.path.join(run, "config.json"))
+        reached, best = first_reached(results, thresholds, window, started, metric)
+        for threshold in thresholds:
+            got = reached.get(threshold)
+            where = (f"epoch {got['epoch']} ({got['env_steps']:,} steps) | **{got['seconds'] / 60:.1f} min**" if got else
+                     f"not in {len(results)} epochs ({results[-1]['env_steps']:,} steps) | "
+                     f"{(results[-1]['time'] - started) / 60:.1f} min run")
+            print(f"| {run} | {threshold} | {where} | {best[0]:.2f} (epoch {best[1]}) |")
 
 
 def one_run(seed: int, flags: list[str], thresholds: list[float], window: int, keep_going: bool) -> dict:
@@ -39,13 +81,7 @@ def one_run(seed: int, flags: list[str], thresholds: list[float], window: int, k
         while True:
             done = launcher.poll() is not None
             results = read_evaluations(os.path.join(run, "evaluations.jsonl"))
-            for i in range(window - 1, len(results)):
-                mean = statistics.fmean(r["SR"] for r in results[i - window + 1:i + 1])
-                best = max(best, (mean, results[i]["epoch"]), key=lambda b: b[0])
-                for threshold in thresholds:
-                    if threshold not in reached and mean >= threshold:
-                        reached[threshold] = dict(epoch=results[i]["epoch"], env_steps=results[i]["env_steps"], mean=mean,
-                                                  seconds=results[i]["time"] - started_wall)
+            reached, best = first_reached(results, thresholds, window, started_wall)
             if done or (len(reached) == len(thresholds) and not keep_going):
                 break
             time.sleep(2.0)
@@ -67,10 +103,17 @@ def main(argv=None) -> None:
     parser.add_argument("--window", type=int, default=3, help="consecutive test epochs averaged")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--keep-going", action="store_true", help="let each run finish its budget")
+    parser.add_argument("--runs", nargs="+", default=None, help="read these run directories instead of starting runs")
+    parser.add_argument("--metric", choices=("SR", "SR_paper"), default="SR", help="with --runs: strict or the paper's SR")
     args, flags = parser.parse_known_args(argv)
     thresholds = sorted(args.threshold)
     if not all(0 < t <= 1 for t in thresholds) or args.window < 1:
         parser.error(f"--threshold must be in (0, 1] and --window >= 1, got {args.threshold} and {args.window}")
+    if args.runs:
+        if flags:
+            parser.error(f"--runs reads finished runs; launcher flags {flags} make no sense with it")
+        from_runs(args.runs, thresholds, args.window, args.metric)
+        return
     print(machine())
     print(f"launcher flags: {' '.join(flags) or '(defaults)'}; thresholds: mean SR of {args.window} test epochs "
           f">= {', '.join(map(str, thresholds))}", flush=True)
