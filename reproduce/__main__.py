@@ -6,8 +6,10 @@
 
 Every cell runs ``python -m launcher`` (hub, replay, learner, evaluator, actors over Zenoh)
 with a fixed seed, two runs side by side by default (--jobs). Finished runs (a summary.json
-that says neither failed nor interrupted) are kept, so an interrupted sweep resumes where it
-stopped. At the end it writes ``results.md`` (tables: the paper's numbers beside ours, the
+that says neither failed nor interrupted) are kept, and a run that was interrupted (Ctrl-C,
+or killed) is continued from its checkpoints and replay snapshot, so an interrupted sweep
+resumes where it stopped; a failed run starts again. A continued run's wall clock is the sum
+of its parts. At the end it writes ``results.md`` (tables: the paper's numbers beside ours, the
 best test epoch as the paper reports it and the mean of the last three test epochs, mean
 and spread over seeds), ``results.json`` and learning-curve PNGs into the sweep directory.
 
@@ -138,25 +140,46 @@ class Runs:
 RUNS = Runs()
 
 
+def resumable(run_dir: str) -> bool:
+    """A run stopped before its end (Ctrl-C, or killed with the machine): its checkpoints and
+    replay snapshot let the launcher continue it. One that failed starts again."""
+    if not os.path.exists(os.path.join(run_dir, "config.json")):
+        return False
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            return not json.load(f).get("failed")
+    except (OSError, json.JSONDecodeError):
+        return True  # no summary: it was killed, not failed
+
+
 def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:
     run_dir = cell.run_dir(root, seed)
     if finished(run_dir) or RUNS.stopping:
         return {"cell": cell.name, "seed": seed, "skipped": True}
-    shutil.rmtree(run_dir, ignore_errors=True)
-    os.makedirs(run_dir)
+    earlier_s = 0.0  # wall clock of the earlier part of a continued run
+    if resumable(run_dir):
+        try:
+            with open(os.path.join(run_dir, "cell.json")) as f:
+                earlier_s = json.load(f)["wall_s"]
+        except (OSError, json.JSONDecodeError, KeyError):
+            pass
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        os.makedirs(run_dir)
     argv = [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
             "--seed", str(seed), "--preset", "paper" if profile == "paper" else "fast", "--actors", str(actors),
             "--run-dir", run_dir, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-episode-logs", *cell.flags, *extra]
     started = time.time()
-    with open(os.path.join(run_dir, "launcher.log"), "wb") as log:
+    with open(os.path.join(run_dir, "launcher.log"), "ab") as log:
         process = RUNS.start(argv, log)
         if process is None:
             return {"cell": cell.name, "seed": seed, "skipped": True}
         code = RUNS.finish(process)
-    elapsed = time.time() - started
+    elapsed = time.time() - started + earlier_s
     with open(os.path.join(run_dir, "cell.json"), "w") as f:
         json.dump({"cell": dataclasses.asdict(cell), "seed": seed, "command": argv, "exit_code": code,
-                   "wall_s": round(elapsed, 1), "profile": profile}, f, indent=1)
+                   "wall_s": round(elapsed, 1), "continued_after_s": round(earlier_s, 1) if earlier_s else None,
+                   "profile": profile}, f, indent=1)
     return {"cell": cell.name, "seed": seed, "exit_code": code, "wall_s": elapsed}
 
 

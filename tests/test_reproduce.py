@@ -44,26 +44,40 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     assert bad.returncode != 0 and "grid-9-gdqn" in bad.stderr
 
 
-def test_sigterm_stops_the_sweep_and_its_running_launcher_cleanly(tmp_path):
-    """Even started in the background (SIGINT ignored), the sweep stops its runs and exits."""
+def test_sigterm_stops_the_sweep_cleanly_and_the_next_sweep_continues_the_run(tmp_path):
+    """Even started in the background (SIGINT ignored), the sweep stops its runs and exits; run
+    again, it continues the interrupted run from its checkpoints instead of starting it over."""
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "reproduce", "--only", "grid-5-gdqn", "--seeds", "0", "--jobs", "1",
             "--out", str(out), "--extra", "--total-steps 500000 --epoch-steps 300 --test-steps 60 --min-replay 100"]
     env = dict(os.environ, HOME=str(tmp_path / "home"))
-    sweep = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    try:
-        evaluations = out / "grid-5-gdqn-s0" / "evaluations.jsonl"
-        wait_for(lambda: evaluations.exists() and evaluations.stat().st_size > 0, 120, what="the run's first test epoch")
-        sweep.send_signal(signal.SIGTERM)
-        assert sweep.wait(timeout=90) == 130
-    finally:
-        if sweep.poll() is None:
-            sweep.kill()
-            sweep.wait()
-    summary = json.loads((out / "grid-5-gdqn-s0" / "summary.json").read_text())
-    assert summary["interrupted"] is True
-    assert "interrupted" in sweep.stderr.read()
+    run = out / "grid-5-gdqn-s0"
+    evaluations = run / "evaluations.jsonl"
+
+    def sweep_until(ready, what):
+        sweep = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        try:
+            wait_for(ready, 120, what=what)
+            sweep.send_signal(signal.SIGTERM)
+            assert sweep.wait(timeout=90) == 130
+        finally:
+            if sweep.poll() is None:
+                sweep.kill()
+                sweep.wait()
+        assert "interrupted" in sweep.stderr.read()
+        assert json.loads((run / "summary.json").read_text())["interrupted"] is True
+
+    sweep_until(lambda: evaluations.exists() and evaluations.stat().st_size > 0, "the run's first test epoch")
+    first = read_evaluations(str(evaluations))
+    first_part = json.loads((run / "cell.json").read_text())["wall_s"]
+    sweep_until(lambda: len(read_evaluations(str(evaluations))) > len(first), "a test epoch of the continued run")
+    log = (run / "launcher.log").read_text()
+    assert "continuing the run in this directory" in log
+    epochs = [e["epoch"] for e in read_evaluations(str(evaluations))]
+    assert epochs == sorted(set(epochs)) and epochs[0] == first[0]["epoch"]  # carried on, not started over
+    cell = json.loads((run / "cell.json").read_text())
+    assert cell["continued_after_s"] == first_part and cell["wall_s"] > first_part
 
 
 def test_sparse_variants_beyond_the_paper_are_cells_run_only_by_name():
