@@ -37,7 +37,10 @@ is a complete n-step transition.
 
 Ids. Transition ids are global: the i-th transition ever inserted has id i, and is stored
 while ``tail <= i < head``. A priority update for an id no longer stored (evicted while the
-learner trained on it) is ignored and counted as stale.
+learner trained on it) is ignored and counted as stale. A restored snapshot moves every id
+on by a multiple of the capacity (the slots stay), so that updates for ids handed out before
+the restart, some of them transitions lost with it, are stale too instead of landing on
+whatever is inserted under those ids next.
 
 Clock. ``env_steps`` counts the environment steps behind the stored data (new frames, less
 each episode's first): relabelled transitions add inserts but no steps.
@@ -47,6 +50,9 @@ from __future__ import annotations
 import numpy as np
 
 from replay.priorities import MIN_PRIORITY, SumTree
+
+
+ID_JUMP_ON_RESTORE = 2**32  # more transitions than a run inserts between two snapshots
 
 
 class OrphanChunk(ValueError):
@@ -241,6 +247,11 @@ class ReplayBuffer:
             self.frames = np.empty((self.frame_capacity,) + frames.shape[1:], np.uint8)
             self.frames[: len(frames)] = frames
         self._episodes.clear()
+        # Ids sent out before the restart may name transitions lost with it, and new inserts
+        # would take those ids again: move every id on by a multiple of the capacity (slots
+        # stay where they are), so that priority updates from before come in as stale.
+        jump = self.capacity * -(-ID_JUMP_ON_RESTORE // self.capacity)
+        self.head, self.tail = self.head + jump, self.tail + jump
         if self.tree is not None:  # only stored rows can be drawn
             stored = np.zeros(self.capacity, bool)
             stored[np.arange(self.tail, self.head) % self.capacity] = True

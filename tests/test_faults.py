@@ -89,7 +89,7 @@ def test_replay_snapshot_round_trip_keeps_contents_and_the_run_clock(offline_bus
     assert (restored.limiter.inserts, restored.limiter.samples) == (first.limiter.inserts, 64)
     assert restored.limiter.insert_credit() == first.limiter.insert_credit()
     a, b = (s.buffer.sample(100, np.random.default_rng(3)) for s in (first, restored))
-    for key in a:
+    for key in set(a) - {"ids"}:  # ids move on at a restore (replay/buffer.py, Ids)
         np.testing.assert_array_equal(a[key], b[key])
     # Another data contract (here gamma) must not mix its transitions in.
     other = TrainConfig(task="grid-5", min_replay=5, gamma=0.5).resolve()
@@ -105,9 +105,12 @@ def test_snapshot_of_a_wrapped_ring_restores_the_same_samples():
     state = buffer.state()
     again = ReplayBuffer(20, frame_capacity=30)
     again.restore(state)
-    assert (len(again), again.head, again.tail, again.frames_written) == (len(buffer), buffer.head, buffer.tail, buffer.frames_written)
+    assert (len(again), again.frames_written) == (len(buffer), buffer.frames_written)
+    # ids move on by a multiple of the capacity (replay/buffer.py, Ids); the slots stay
+    assert again.tail > buffer.tail and (again.tail - buffer.tail) % 20 == 0
     for key, value in buffer.sample(200, np.random.default_rng(1)).items():
-        np.testing.assert_array_equal(again.sample(200, np.random.default_rng(1))[key], value)
+        if key != "ids":
+            np.testing.assert_array_equal(again.sample(200, np.random.default_rng(1))[key], value)
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffer(21, frame_capacity=30).restore(state)
 

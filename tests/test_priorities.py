@@ -95,7 +95,13 @@ def test_snapshots_keep_priorities():
     np.testing.assert_array_equal(again._priority, buffer._priority)
     assert again.max_priority == buffer.max_priority == 30.0 and again.tree.total == pytest.approx(buffer.tree.total)
     for key, value in buffer.sample(200, np.random.default_rng(1)).items():
-        np.testing.assert_array_equal(again.sample(200, np.random.default_rng(1))[key], value)
+        if key != "ids":
+            np.testing.assert_array_equal(again.sample(200, np.random.default_rng(1))[key], value)
+    # ids handed out before the restart are stale after it, stored or not: new inserts must not
+    # take the priority meant for a transition that was lost with the restart
+    assert again.update_priorities(np.array([3, buffer.head]), np.array([1.0, 1.0], np.float32)) == 0
+    assert again.stale_priority_updates == 2 and len(again) == len(buffer)
+    assert again.sample(10, np.random.default_rng(0))["ids"].min() >= again.tail > buffer.head
 
 
 def test_the_actor_computes_initial_priorities_from_its_own_q_values():
