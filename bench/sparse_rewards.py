@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
-import json
 import os
 
 import numpy as np
@@ -83,16 +82,7 @@ def run_report(run_dir: str) -> dict:
     return out
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--targets", nargs="+", default=["paper-2", "paper-3", "paper-4"])
-    parser.add_argument("--episodes", type=int, default=2000)
-    parser.add_argument("--epsilon", nargs="+", type=float, default=[1.0, 0.5],
-                        help="random-action share around the scripted builder (1 = uniformly random)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--runs", nargs="*", default=[], help="run directories (globs) to report on")
-    args = parser.parse_args(argv)
-    print(machine())
+def explore_table(args) -> None:
     print("| targets | policy | success / episode | successes / 1,000 steps | mean length | inserts with a reward, per 10,000 "
           "(1-step / 1-step + HER / 3-step / 3-step + HER) | inserts / step with HER | ends |")
     print("|---|---|---|---|---|---|---|---|")
@@ -105,6 +95,21 @@ def main(argv=None) -> None:
             print(f"| {name} | {policy} | {r['success']:.4f} | {r['per_1000_steps']:.2f} | {r['mean_length']:.1f} | "
                   + " / ".join(f"{1e4 * share[k]:.1f}" for k in ("1-step", "1-step + HER", "3-step", "3-step + HER"))
                   + f" | {r['inserts_per_step_her']:.2f} | {ends} |", flush=True)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--targets", nargs="*", default=["paper-2", "paper-3", "paper-4"],
+                        help="target sets to explore (none: only --runs)")
+    parser.add_argument("--episodes", type=int, default=2000)
+    parser.add_argument("--epsilon", nargs="+", type=float, default=[1.0, 0.5],
+                        help="random-action share around the scripted builder (1 = uniformly random)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--runs", nargs="*", default=[], help="run directories (globs) to report on")
+    args = parser.parse_args(argv)
+    print(machine())
+    if args.targets:
+        explore_table(args)
     runs = sorted({d for pattern in args.runs for d in glob.glob(pattern) if os.path.isdir(d)})
     if runs:
         print("\n| run | replay transitions with a reward, per 10,000 | test episodes at the step limit (last 10 epochs) | test SR (last 10) |")
@@ -112,10 +117,11 @@ def main(argv=None) -> None:
         for run in runs:
             r = run_report(run)
             share = r.get("replay_rewarded_share")
-            print(f"| {os.path.basename(run.rstrip('/'))} | {'–' if share is None else f'{1e4 * share:.1f}'} | "
+            label = os.path.join(*os.path.normpath(run).split(os.sep)[-2:])  # sweep/run: run names repeat across sweeps
+            print(f"| {label} | {'–' if share is None else f'{1e4 * share:.1f}'} | "
                   f"{r.get('test_step_limit_share', float('nan')):.2f} | {r.get('test_SR_last10', float('nan')):.2f} |")
     if args.runs and not runs:
-        print(json.dumps({"error": f"no run directory matches {args.runs}"}))
+        raise SystemExit(f"error: no run directory matches {args.runs}")
 
 
 if __name__ == "__main__":
