@@ -194,7 +194,7 @@ class ReplayBuffer:
         if len(priorities):
             self.max_priority = max(self.max_priority, float(priorities.max()))
         if self.tree is not None:
-            self.tree.set(slots, self._priority[slots].astype(np.float64) ** self.priority_exponent)
+            self.tree.set(slots, priorities.astype(np.float64) ** self.priority_exponent)
 
     def update_priorities(self, ids: np.ndarray, priorities: np.ndarray) -> int:
         """New priorities (the learner's |TD errors|) for transitions by global id; those no

@@ -98,12 +98,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _summary(run_dir: str) -> dict | None:
+    """A run's summary.json, or None where there is none (not started, or killed)."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
 def finished(run_dir: str) -> bool:
-    path = os.path.join(run_dir, "summary.json")
-    if not os.path.exists(path):
-        return False
-    with open(path) as f:
-        summary = json.load(f)
+    summary = _summary(run_dir) or {}
     return not summary.get("failed") and not summary.get("interrupted") and summary.get("final_evaluation") is not None
 
 
@@ -145,11 +150,8 @@ def resumable(run_dir: str) -> bool:
     replay snapshot let the launcher continue it. One that failed starts again."""
     if not os.path.exists(os.path.join(run_dir, "config.json")):
         return False
-    try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            return not json.load(f).get("failed")
-    except (OSError, json.JSONDecodeError):
-        return True  # no summary: it was killed, not failed
+    summary = _summary(run_dir)
+    return summary is None or not summary.get("failed")  # no summary: it was killed, not failed
 
 
 def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:

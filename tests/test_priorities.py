@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from actors.adder import NStepAdder
-from common import wire
 from replay.buffer import ReplayBuffer
 from replay.priorities import MIN_PRIORITY, SumTree
+from tests.test_replay import episode_chunks
 
 
 def test_sum_tree_draws_slots_in_proportion_to_their_values():
@@ -30,15 +30,10 @@ def test_sum_tree_draws_slots_in_proportion_to_their_values():
 
 
 def chunk_with_priorities(actor: str, priorities, episode: int = 0) -> dict:
-    """One finished episode of len(priorities) steps, frame t filled with t."""
-    adder = NStepAdder(1, 0.5)
-    adder.episode = episode - 1
-    adder.reset(np.zeros((4, 4), np.uint8), np.full((4, 4), 200, np.uint8))
-    for t in range(len(priorities)):
-        adder.add(0, float(t), np.full((4, 4), t + 1, np.uint8), t == len(priorities) - 1, False)
-    fields = adder.chunk(actor)
-    fields["priorities"] = np.asarray(priorities, np.float32)
-    return wire.decode(wire.encode("transitions", contract="t", **fields))
+    """One finished episode of len(priorities) steps in one chunk (transition t has reward t)."""
+    chunk = episode_chunks(actor, episode, len(priorities), send_every=len(priorities))[0]
+    chunk["priorities"] = np.asarray(priorities, np.float32)
+    return chunk
 
 
 def test_prioritized_buffer_samples_by_priority_to_the_alpha_with_importance_weights():
