@@ -12,6 +12,7 @@ from rerun.chunk import RrdReader
 
 from common.config import TrainConfig
 from recorder.episode_files import read_episodes, read_index
+from recorder.service import EPISODES_PER_RRD
 from tests.conftest import free_port
 from tests.helpers import ROOT, tail, wait_for
 
@@ -84,21 +85,27 @@ def rerun_frames(path: str) -> dict[int, list[tuple[int, int, np.ndarray]]]:
 def test_every_episode_is_in_its_sources_rerun_recording_with_the_same_frames(run_dir):
     root = run_dir / "episodes"
     episodes = read_episodes(glob.glob(str(root / "actor-0" / "*.mcap"))[0])
-    (rrd,) = glob.glob(str(root / "actor-0" / "rrd" / "*.rrd"))  # a short run: one file
-    (entry,) = RrdReader(rrd).recordings()
-    assert entry.recording_id == f"{run_dir.name}-actor-0-from-ep0"
-    frames = rerun_frames(rrd)
+    # Short episodes can pass EPISODES_PER_RRD even in a short run: then the source has more files.
+    frames, file_of = {}, {}
+    for rrd in sorted(glob.glob(str(root / "actor-0" / "rrd" / "*.rrd"))):
+        (entry,) = RrdReader(rrd).recordings()
+        first = int(os.path.basename(rrd)[len("episodes-"):-len(".rrd")])
+        assert entry.recording_id == f"{run_dir.name}-actor-0-from-ep{first}"
+        in_file = rerun_frames(rrd)
+        assert min(in_file) == first and len(in_file) <= EPISODES_PER_RRD
+        frames.update(in_file)
+        file_of.update(dict.fromkeys(in_file, rrd))
+        steps = [step for n in sorted(in_file) for step, _, _ in in_file[n]]
+        assert steps == list(range(len(steps)))  # a file's episodes follow one another on its step timeline
     assert sorted(frames) == [e["meta"]["episode"] for e in episodes]
     index = {e["episode"]: e for e in read_index(str(root / "index.jsonl")) if e["source"] == "actor-0"}
     for episode in episodes:
         n = episode["meta"]["episode"]
         got = frames[n]
         assert [within for _, within, _ in got] == list(range(len(episode["frames"])))
-        assert got[0][0] == index[n]["rrd_step"] and index[n]["rrd"] == os.path.relpath(rrd, root)
+        assert got[0][0] == index[n]["rrd_step"] and index[n]["rrd"] == os.path.relpath(file_of[n], root)
         for (_, _, frame), want in zip(got, episode["frames"]):
             np.testing.assert_array_equal(frame.reshape(want.shape), want)
-    steps = [step for n in sorted(frames) for step, _, _ in frames[n]]
-    assert steps == list(range(len(steps)))  # the episodes follow one another on the step timeline
     rrds = sorted(glob.glob(str(root / "*" / "rrd" / "*.rrd")))
     result = subprocess.run([RERUN, "rrd", "verify", *rrds, str(root / "episode.rbl"), str(run_dir / "training.rrd")],
                             capture_output=True, text=True, env=rrd_env(), timeout=120)
