@@ -1,7 +1,7 @@
 """Learner updates/s against a bare torch loop of the same network and batch, and the
 latency of a weight broadcast from the learner's publish to an actor's load.
 
-    python -m bench.learner_speed [--seconds 8] [--repeats 3] [--batch-size N]
+    python -m bench.learner_speed [--seconds 8] [--repeats 3] [--batch-size N] [--batches-per-request 1,2,4]
 
 bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a second input,
          Huber TD loss, fused Adam) on one batch already in memory (make run's batch size
@@ -9,7 +9,7 @@ bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a 
 service  the real LearnerService pulling batches from a real replay server process (filled
          with real 2-block transitions, rate limiter wide open; double-DQN targets like the
          bare loop and make run), publishing weights every 50
-         updates. A third process holds a Policy, as an actor does, and reports how long
+         updates, with each --batches-per-request in turn (default: make run's). A third process holds a Policy, as an actor does, and reports how long
          each broadcast took from publish to loaded weights.
 Goal: service >= 90% of bare.
 """
@@ -54,11 +54,12 @@ bus.close()
 """
 
 
-def bench_config(batch_size: int | None = None) -> TrainConfig:
+def bench_config(batch_size: int | None = None, per_request: int | None = None) -> TrainConfig:
     # make run's update (double DQN, 3-step returns, its batch size), on both sides
+    extra = {} if per_request is None else {"batches_per_request": per_request}
     return TrainConfig(task="stacking-2", reward="overlap", min_replay=100, publish_every=50, double_dqn=True,
                        checkpoint_every=10**9, samples_per_insert=1e9, rate_error_buffer=1e12,
-                       batch_size=batch_size).resolve()
+                       batch_size=batch_size, **extra).resolve()
 
 
 def bare_updates_per_second(seconds: float, config: TrainConfig) -> float:
@@ -88,11 +89,12 @@ def service_updates_per_second(endpoint: str, seconds: float, config: TrainConfi
     service = LearnerService(config, bus, tempfile.mkdtemp(prefix="tgs-bench-learner-"), torch.device("cpu"))
     stop = threading.Event()
     marks = {}
-    threading.Timer(1.0, lambda: marks.update(start=(service.learner.updates, time.perf_counter()))).start()
-    threading.Timer(1.0 + seconds, lambda: (marks.update(end=(service.learner.updates, time.perf_counter())), stop.set())).start()
+    mark = lambda: (service.learner.updates, time.perf_counter(), service.wait_seconds)  # noqa: E731
+    threading.Timer(1.0, lambda: marks.update(start=mark())).start()
+    threading.Timer(1.0 + seconds, lambda: (marks.update(end=mark()), stop.set())).start()
     service.run(stop)
-    (u0, t0), (u1, t1) = marks["start"], marks["end"]
-    print(f"  waited {service.wait_seconds:.1f} s for batches", flush=True)
+    (u0, t0, w0), (u1, t1, w1) = marks["start"], marks["end"]
+    print(f"  {config.batches_per_request} per request: waited {w1 - w0:.2f} s of {t1 - t0:.1f} s for batches", flush=True)
     out = listener.communicate(timeout=60)[0]
     latencies = [float(x) for x in out.split()[1:]]
     bus.close()
@@ -104,8 +106,11 @@ def main(argv=None) -> None:
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=None, help="default: make run's")
+    parser.add_argument("--batches-per-request", default=None, help="comma-separated values to compare (default: make run's)")
     args = parser.parse_args(argv)
     config = bench_config(args.batch_size)
+    depths = ([int(d) for d in args.batches_per_request.split(",")] if args.batches_per_request
+              else [config.batches_per_request])
     torch.set_num_threads(1)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     replay = subprocess.Popen(
@@ -120,15 +125,22 @@ def main(argv=None) -> None:
             bus.put(bus.keys.transitions, payload)
         print(machine())
         print(f"batch {config.batch_size}")
-        bare, service, latencies = [], [], []
+        bare, latencies = [], []
+        service: dict[int, list[float]] = {d: [] for d in depths}
         for _ in range(args.repeats):
             bare.append(bare_updates_per_second(args.seconds, config))
-            rate, lat = service_updates_per_second(endpoint, args.seconds, config)
-            service.append(rate)
-            latencies += lat
-            print(f"  round: bare {bare[-1]:,.0f} updates/s, service {service[-1]:,.0f} updates/s, {len(lat)} broadcasts", flush=True)
-        b, s = statistics.median(bare), statistics.median(service)
-        print(f"| bare torch loop | {b:,.0f} updates/s |\n| learner service | {s:,.0f} updates/s |\n| ratio | {s / b:.0%} (goal >= 90%) |")
+            line = f"  round: bare {bare[-1]:,.0f} updates/s"
+            for depth in depths:
+                rate, lat = service_updates_per_second(endpoint, args.seconds, bench_config(args.batch_size, depth))
+                service[depth].append(rate)
+                latencies += lat
+                line += f", service ({depth} per request) {rate:,.0f} updates/s, {len(lat)} broadcasts"
+            print(line, flush=True)
+        b = statistics.median(bare)
+        print(f"| bare torch loop | {b:,.0f} updates/s |")
+        for depth, rates in service.items():
+            s = statistics.median(rates)
+            print(f"| learner service, {depth} batches per request | {s:,.0f} updates/s | {s / b:.0%} of bare (goal >= 90%) |")
         if latencies:
             latencies.sort()
             print(f"| weight broadcast, publish -> loaded | median {statistics.median(latencies):.2f} ms, "

@@ -14,6 +14,7 @@ import json
 import re
 from typing import Any
 
+from common import wire
 from envs import REWARD_MODES
 
 PRESETS = ("fast", "paper")
@@ -117,6 +118,11 @@ class TrainConfig:
         recorder's logs, so that a restarted recorder still writes the ones that finished
         while it was down (Zenoh advanced publisher cache; ~5-20 MB an actor at 64).
     publish_every: learner updates between weight broadcasts.
+    batches_per_request: batches the learner asks replay for in one sample request; it trains
+        on them one after another (rows i, i+k, i+2k, ... make batch i, so each batch spans
+        the whole of a stratified prioritized draw). Fewer round trips and decodes per update;
+        the rate limiter counts every row, and priorities of a request's later batches are
+        up to k-1 updates older.
     checkpoint_every: learner updates between checkpoints.
     device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
     seed: base seed; actor i uses seed + 1000 (i + 1), the evaluator seed + 999.
@@ -163,6 +169,7 @@ class TrainConfig:
     send_every: int = 32
     episode_log_cache: int = 64
     publish_every: int = 50
+    batches_per_request: int = 2
     checkpoint_every: int = 2000
     device: str = "auto"
     seed: int = 0
@@ -314,12 +321,15 @@ class TrainConfig:
             c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
         for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
                      "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
-                     "send_every", "publish_every", "checkpoint_every", "pool", "episode_log_cache", "her_goals"):
+                     "send_every", "publish_every", "batches_per_request", "checkpoint_every", "pool", "episode_log_cache", "her_goals"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
         for name in ("test_episodes", "final_test_episodes"):
             if getattr(c, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
+        if c.batch_size * c.batches_per_request > wire.MAX_BATCH:
+            raise ValueError(f"batch_size x batches_per_request must be <= {wire.MAX_BATCH} rows a request, "
+                             f"got {c.batch_size} x {c.batches_per_request}")
         if not c.hidden or any(h < 1 for h in c.hidden):
             raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
         for name in ("priority_exponent", "importance_exponent"):

@@ -1,7 +1,8 @@
 """The learner service: batches from replay in, versioned weights out.
 
-Loop: ask the replay server for a batch (the next request goes out before the update on the
-current batch, so transfer and compute overlap), update, and every ``publish_every`` updates
+Loop: ask the replay server for ``batches_per_request`` batches in one request (the next
+request goes out before the updates on the current one, so transfer and compute overlap),
+update on each, and every ``publish_every`` updates
 broadcast the weights on ``weights`` as a new version (with the network's ``arch`` string and
 a checksum). Late joiners ask ``weights/latest``. Every ``checkpoint_every`` updates, and on
 stop, a checkpoint goes to ``<run-dir>/checkpoints``; on start the newest one there is loaded,
@@ -79,6 +80,7 @@ class LearnerService:
         self.heartbeat = Heartbeat(bus, "learner", "0")
         self._rate = _Rate()
         self._priorities: list[tuple] = []  # (ids, |δ|) not yet sent
+        self._request_rows = config.batch_size * config.batches_per_request
 
     def publish_weights(self) -> None:
         self.version += 1
@@ -103,7 +105,7 @@ class LearnerService:
             self.bus.send(self.bus.keys.priorities, "priorities", ids=ids, priorities=priorities)
 
     def _request(self):
-        return self.bus.request(self.bus.keys.sample, wire.encode("sample_request", batch_size=self.config.batch_size), timeout=5.0)
+        return self.bus.request(self.bus.keys.sample, wire.encode("sample_request", batch_size=self._request_rows), timeout=5.0)
 
     def _receive(self, pending) -> dict | None:
         """The reply to a sample request: a batch, a refusal, or None if nobody answered."""
@@ -116,8 +118,8 @@ class LearnerService:
         try:
             answer = wire.decode(reply.ok.payload.to_bytes(), ("batch", "refused"))
             if answer["kind"] == "batch":
-                if len(answer["actions"]) != self.config.batch_size:
-                    raise wire.WireError("bad_batch", f"{len(answer['actions'])} rows, asked for {self.config.batch_size}")
+                if len(answer["actions"]) != self._request_rows:
+                    raise wire.WireError("bad_batch", f"{len(answer['actions'])} rows, asked for {self._request_rows}")
                 self.contract.check_batch(answer)
             return answer
         except wire.WireError as error:
@@ -154,23 +156,39 @@ class LearnerService:
                     pending = self._request()
                     continue
                 self.wait_seconds += time.monotonic() - waited
-                pending = self._request()  # prefetch the next batch while this one trains
-                metrics = self.learner.update(answer)
-                if "td_abs" in metrics:
-                    self._priorities.append((answer["ids"], metrics.pop("td_abs")))
-                    self._send_priorities()
-                self.metrics.append(metrics)
-                updates = self.learner.updates
-                if updates % self.config.publish_every == 0:
-                    self.publish_weights()
-                if updates % self.config.checkpoint_every == 0:
-                    self.save()
+                pending = self._request()  # prefetch the next request while this one trains
+                for batch in split_batches(answer, self.config.batches_per_request):
+                    self._train(batch)
         finally:
             self._send_priorities(force=True)
             if self.learner.updates:
                 path = self.save()
                 self.publish_weights()
                 log.info("stopped after %d updates; checkpoint %s", self.learner.updates, path)
+
+    def _train(self, batch: dict) -> None:
+        metrics = self.learner.update(batch)
+        if "td_abs" in metrics:
+            self._priorities.append((batch["ids"], metrics.pop("td_abs")))
+            self._send_priorities()
+        self.metrics.append(metrics)
+        updates = self.learner.updates
+        if updates % self.config.publish_every == 0:
+            self.publish_weights()
+        if updates % self.config.checkpoint_every == 0:
+            self.save()
+
+
+ROW_FIELDS = ("obs", "next_obs", "goal_index", "actions", "rewards", "discounts", "ids", "weights")
+
+
+def split_batches(answer: dict, k: int) -> list[dict]:
+    """A batch reply of k x batch_size rows as k batches: rows i, i+k, i+2k, ... make batch i
+    (a prioritized draw is stratified over the tree in row order, so a slice of consecutive
+    rows would see only part of the buffer); every batch keeps the reply's goals table."""
+    if k == 1:
+        return [answer]
+    return [dict(answer, **{name: answer[name][i::k] for name in ROW_FIELDS}) for i in range(k)]
 
 
 class _Rate:

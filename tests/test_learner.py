@@ -1,3 +1,5 @@
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -206,3 +208,61 @@ def test_device_choice():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="--device cuda"):
             pick_device("cuda")
+
+
+def test_split_batches_interleaves_rows_and_keeps_the_goals_table():
+    from learner.service import split_batches
+
+    batch = fixed_batch(np.random.default_rng(4), n=12)
+    parts = split_batches(batch, 3)
+    assert [len(p["actions"]) for p in parts] == [4, 4, 4]
+    for i, part in enumerate(parts):
+        np.testing.assert_array_equal(part["ids"], batch["ids"][i::3])
+        np.testing.assert_array_equal(part["obs"], batch["obs"][i::3])
+        np.testing.assert_array_equal(part["goals"][part["goal_index"]], batch["goals"][batch["goal_index"]][i::3])
+    assert sorted(np.concatenate([p["ids"] for p in parts])) == list(batch["ids"])
+    assert split_batches(batch, 1) == [batch]
+
+
+def test_learner_service_trains_on_every_batch_of_a_request(tmp_path):
+    """With batches_per_request k the learner asks for k x batch_size rows and makes k updates
+    of batch_size rows from each reply."""
+    import threading
+    from common.bus import Bus
+    from learner.service import LearnerService
+
+    config = TrainConfig(task="stacking-2", batch_size=8, batches_per_request=3, checkpoint_every=10**6).resolve()
+    bus = Bus("per-request-test")
+    asked, rng = [], np.random.default_rng(5)
+    replay = bus.queryable(bus.keys.sample)
+    stop = threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            query = replay.try_recv()
+            if query is None:
+                stop.wait(0.001)
+                continue
+            rows = wire.decode(query.payload.to_bytes(), "sample_request")["batch_size"]
+            asked.append(rows)
+            query.reply(bus.keys.sample, wire.encode("batch", **fixed_batch(rng, n=rows)))
+            del query
+
+    try:
+        service = LearnerService(config, bus, str(tmp_path), torch.device("cpu"))
+        sizes = []
+        update = service.learner.update
+        service.learner.update = lambda b: (sizes.append(len(b["actions"])), update(b))[1]
+        threading.Thread(target=serve, daemon=True).start()
+        done = threading.Event()
+        threading.Thread(target=lambda: (service.run(done), stop.set()), daemon=True).start()
+        deadline = time.monotonic() + 30
+        while service.learner.updates < 9 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        done.set()
+        assert stop.wait(30), "the learner service did not stop"
+        assert service.learner.updates >= 9 and service.learner.updates % 3 == 0
+        assert set(asked) == {24} and set(sizes) == {8}
+    finally:
+        stop.set()
+        bus.close()
