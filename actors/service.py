@@ -69,7 +69,7 @@ class ActorService:
         contract = DataContract.from_config(config).tag
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(bus.keys.transitions, "transitions", contract=contract,
                                                                    **chunk(self.source)), config.send_every)
-        self.episode_log = EpisodeBuffer() if log_episodes else None
+        self.episode_log = EpisodeBuffer(config.pool) if log_episodes else None
         self.loop = EnvironmentLoop(self.env, self.policy, np.random.default_rng(config.actor_seed(index)),
                                     [chunks, self.episode_log], source_start=time.time_ns())
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)

@@ -5,9 +5,11 @@
 Starts the launcher as `make run` does and, every ``--every`` seconds, reads the replay's
 environment-step count from the bus and each service's CPU time and resident memory from
 /proc (psutil). Prints one row per window: environment steps/s, the cores each role used
-(user + system), the actors' mean episode length in the window, and the recorder's and
-replay's memory. That is what shows whether the rate decays, and which process is then
-taking the machine.
+(user + system), the actors' mean episode length in the window, the recorder's and
+replay's memory, and how long each role's threads waited for a CPU while ready to run
+(run-queue delay from /proc/<pid>/task/*/schedstat, in seconds per second: the role that
+waits most is the one the machine is short for). That is what shows whether the rate decays,
+and which process is then taking the machine.
 """
 from __future__ import annotations
 
@@ -38,6 +40,18 @@ def role_of(process: psutil.Process) -> str | None:
     return None
 
 
+def run_queue_delay(pid: int) -> float:
+    """Seconds the process's live threads have spent ready to run but waiting for a CPU."""
+    total = 0
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/schedstat") as f:
+                total += int(f.read().split()[1])
+    except (OSError, IndexError, ValueError):
+        pass  # a thread or the process ended meanwhile
+    return total / 1e9
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--every", type=float, default=30.0, help="seconds per window")
@@ -53,10 +67,11 @@ def main(argv=None) -> None:
     stats = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=4096)
     latest: dict[str, dict] = {}
     header = (f"{'t s':>6} {'steps':>9} {'steps/s':>8} " + " ".join(f"{r.split('.')[-1][:8]:>8}" for r in ROLES)
-              + f" {'ep len':>6} {'rec MiB':>8} {'rep MiB':>8}")
+              + f" {'ep len':>6} {'rec MiB':>8} {'rep MiB':>8} | CPU wait: "
+              + " ".join(f"{r.split('.')[-1][:8]:>8}" for r in ROLES))
     print(header + "\n" + "-" * len(header), flush=True)
     started = last_t = time.monotonic()
-    last_steps, last_cpu, last_acted = 0, {}, (0, 0)
+    last_steps, last_cpu, last_delay, last_acted = 0, {}, {}, (0, 0)
     try:
         while launcher.poll() is None:
             deadline = time.monotonic() + args.every
@@ -65,7 +80,7 @@ def main(argv=None) -> None:
                     latest[f"{m['role']}/{m['source']}"] = m["fields"]
                 time.sleep(0.2)
             now = time.monotonic()
-            cpu, rss = collections.Counter(), collections.Counter()
+            cpu, rss, delay = collections.Counter(), collections.Counter(), collections.Counter()
             try:
                 tree = [psutil.Process(launcher.pid), *psutil.Process(launcher.pid).children(recursive=True)]
             except psutil.NoSuchProcess:  # the run ended within this window
@@ -76,12 +91,15 @@ def main(argv=None) -> None:
                     if role:
                         times = process.cpu_times()
                         cpu[(role, process.pid)] = times.user + times.system
+                        delay[(role, process.pid)] = run_queue_delay(process.pid)
                         rss[role] += process.memory_info().rss
                 except psutil.Error:
                     pass
-            per_role = collections.Counter()
+            per_role, waits = collections.Counter(), collections.Counter()
             for key, seconds in cpu.items():
                 per_role[key[0]] += seconds - last_cpu.get(key, 0.0)
+            for key, seconds in delay.items():
+                waits[key[0]] += seconds - last_delay.get(key, 0.0)
             steps = latest.get("replay/0", {}).get("env_steps", last_steps)
             actors = [f for k, f in latest.items() if k.startswith("actor/")]
             acted = (sum(f["steps"] for f in actors), sum(f["episodes"] for f in actors))
@@ -91,14 +109,16 @@ def main(argv=None) -> None:
             print(f"{now - started:6.0f} {steps:9,} {(steps - last_steps) / window:8,.0f} "
                   + " ".join(f"{per_role[r] / window:8.2f}" for r in ROLES)
                   + f" {length:6.1f} {rss['recorder'] / 2**20:8.0f}"
-                  f" {rss['replay'] / 2**20:8.0f}", flush=True)
-            last_t, last_steps, last_cpu, last_acted = now, steps, dict(cpu), acted
+                  f" {rss['replay'] / 2**20:8.0f} |           "
+                  + " ".join(f"{waits[r] / window:8.2f}" for r in ROLES), flush=True)
+            last_t, last_steps, last_cpu, last_delay, last_acted = now, steps, dict(cpu), dict(delay), acted
     except KeyboardInterrupt:
         launcher.send_signal(2)
     finally:
         launcher.wait()
         bus.close()
-    print(f"cores per role: user + system CPU seconds over the window; {len(ROLES)} roles; run dir {run_dir}")
+    print(f"cores per role: user + system CPU seconds over the window; CPU wait: run-queue delay of the role's "
+          f"threads over the window; run dir {run_dir}")
 
 
 if __name__ == "__main__":

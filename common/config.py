@@ -169,7 +169,7 @@ class TrainConfig:
     send_every: int = 32
     episode_log_cache: int = 64
     publish_every: int = 50
-    batches_per_request: int = 2
+    batches_per_request: int = 4
     checkpoint_every: int = 2000
     device: str = "auto"
     seed: int = 0

@@ -139,8 +139,12 @@ class DataContract:
         for name, expected in lengths.items():
             if len(log[name]) != expected:
                 raise WireError("bad_episode_log", f"{name} has {len(log[name])} entries for {n} steps")
-        self._images("frames", log["frames"], self.observation_shape)
-        self._images("goal", log["goal"], self.observation_shape)
+        k = log["frame_scale"]
+        height, width = self.observation_shape
+        if height % k or width % k:
+            raise WireError("wrong_shape", f"frame_scale {k} does not divide the run's {self.observation_shape} frames")
+        self._images("frames", log["frames"], (height // k, width // k))
+        self._images("goal", log["goal"], (height // k, width // k))
         if n and log["q"].shape[1] != self.n_actions:
             raise WireError("bad_episode_log", f"{log['q'].shape[1]} Q-values per step for {self.n_actions} actions")
         self._actions(log["actions"])

@@ -41,7 +41,9 @@ episode      actors, evaluator -> anyone. An episode's result: role str, source 
              int, fields EPISODE_FIELDS (return, length, success, OR, reason, target,
              epsilon, weight_version; more keys may follow)
 episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
-             fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], actions A[u1,1],
+             fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], frame_scale int
+             (frames and goal are the observations' every k-th pixel both ways, exact for
+             blocky frames: the recorder expands them; 1 = full size), actions A[u1,1],
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
 stats        any service -> status/launcher. role str, source str, fields STATS_FIELDS[role]
              (a typed record for each of the project's roles; more keys may follow)
@@ -61,7 +63,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _DTYPES = {"u1": np.uint8, "i4": np.int32, "i8": np.int64, "f4": np.float32}
 
@@ -134,7 +136,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "episode": {"role": str, "source": str, "episode": int, "fields": EPISODE_FIELDS},
     "episode_log": {
         "role": str, "source": str, "episode": int, "fields": EPISODE_FIELDS, "frames": A("u1", 3), "goal": A("u1", 2),
-        "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
+        "frame_scale": int, "actions": A("u1", 1), "rewards": A("f4", 1), "q": A("f4", 2), "step_times": A("i8", 1),
     },
     "stats": {"role": str, "source": str, "fields": dict},  # fields: checked by role below
     "evaluation": {"fields": EVALUATION_FIELDS},
@@ -236,6 +238,7 @@ _VALUE_CHECKS = {
     "weights": lambda m: m["incarnation"] >= 0 and m["version"] >= 1 and m["updates"] >= 0,
     "sample_request": lambda m: 1 <= m["batch_size"] <= MAX_BATCH,
     "control": lambda m: m["command"] == "stop",
+    "episode_log": lambda m: 1 <= m["frame_scale"] <= 64,
     "refused": lambda m: m["size"] >= 0,
     "priorities": lambda m: (len(m["ids"]) == len(m["priorities"]) <= MAX_PRIORITY_UPDATES
                              and bool(np.isfinite(m["priorities"]).all() and (m["priorities"] >= 0).all())),

@@ -36,6 +36,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
+from common.episode_buffer import expand_frames
 from common.service import Heartbeat
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
                                     save_blueprint, unused_path)
@@ -120,6 +121,8 @@ class Recorder:
         except wire.WireError as error:
             self.bus.drop(error.reason, f"an episode log from {message['source'][:40]!r}: {error}")
             return
+        k = message["frame_scale"]
+        message = dict(message, frames=expand_frames(message["frames"], k), goal=expand_frames(message["goal"], k))
         source, n = message["source"], len(message["actions"])
         f = message["fields"]
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None

@@ -219,7 +219,7 @@ def test_writing_many_episodes_keeps_neither_threads_nor_memory(tmp_path, monkey
     fields = {"return": 0.0, "length": 35, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
               "weight_version": 0, "source_start": 1}
     log = dict(role="actor", source="actor-0", fields=fields, frames=np.zeros((36, 64, 64), np.uint8),
-               goal=np.zeros((64, 64), np.uint8), actions=np.zeros(35, np.uint8), rewards=np.zeros(35, np.float32),
+               goal=np.zeros((64, 64), np.uint8), frame_scale=1, actions=np.zeros(35, np.uint8), rewards=np.zeros(35, np.float32),
                q=np.zeros((35, 3), np.float32), step_times=np.arange(36, dtype=np.int64))
     bus = Bus("memory-test")  # no endpoints: only the recorder's write path is used
     recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
@@ -254,7 +254,7 @@ def test_the_recorder_starts_a_new_mcap_file_every_so_many_episodes(tmp_path, mo
     fields = {"return": 0.0, "length": 1, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
               "weight_version": 0, "source_start": 1}
     log = dict(role="actor", source="actor-0", fields=fields, frames=np.zeros((2, 64, 64), np.uint8),
-               goal=np.zeros((64, 64), np.uint8), actions=np.zeros(1, np.uint8), rewards=np.zeros(1, np.float32),
+               goal=np.zeros((64, 64), np.uint8), frame_scale=1, actions=np.zeros(1, np.uint8), rewards=np.zeros(1, np.float32),
                q=np.zeros((1, 3), np.float32), step_times=np.arange(2, dtype=np.int64))
     bus = Bus("rotation-test")
     recorder = service.Recorder(TrainConfig(task="stacking-2").resolve(), bus, "r", str(tmp_path))
@@ -280,3 +280,34 @@ def test_the_index_tail_is_read_from_the_end(tmp_path):
     tail_entries = read_index(path, last=10)
     assert [e["episode"] for e in tail_entries] == list(range(2990, 3000))
     assert len(read_index(path)) == 3000
+
+
+def test_blocky_frames_travel_at_cell_resolution_and_come_back_exactly():
+    from common.environment_loop import Step
+    from common.episode_buffer import EpisodeBuffer, expand_frames, shrink_frames
+
+    rng = np.random.default_rng(0)
+    cells = rng.choice(np.array([0, 128, 255], np.uint8), (5, 16, 16))
+    frames = expand_frames(cells, 4)
+    assert frames.shape == (5, 64, 64) and (frames[:, 4 * 3 + 2, 4 * 7 + 1] == cells[:, 3, 7]).all()
+    np.testing.assert_array_equal(shrink_frames(frames, 4), cells)
+    smudged = frames.copy()
+    smudged[2, 10, 11] ^= 1  # one pixel off its square's value: not blocky, sent at full size
+    assert shrink_frames(smudged, 4) is None and shrink_frames(frames, 3) is None
+    # Through the buffer: real stacking frames go at 16x16 with frame_scale 4.
+    config = TrainConfig(task="stacking-2").resolve()
+    env = config.make_env()
+    buffer = EpisodeBuffer(config.pool)
+    obs, _ = env.reset(seed=3)
+    buffer.begin(obs)
+    full = [obs["observation"]]
+    for _ in range(6):
+        obs, reward, terminated, truncated, info = env.step(int(rng.integers(3)))
+        buffer.step(Step(0, reward, obs, terminated, truncated, info, np.zeros(3, np.float32)))
+        full.append(obs["observation"])
+    fields = buffer.message_fields()
+    assert fields["frame_scale"] == 4 and fields["frames"].shape == (7, 16, 16) and fields["goal"].shape == (16, 16)
+    np.testing.assert_array_equal(expand_frames(fields["frames"], 4), np.stack(full))
+    buffer.frames[3] = smudged[2]
+    fields = buffer.message_fields()
+    assert fields["frame_scale"] == 1 and fields["frames"].shape == (7, 64, 64)

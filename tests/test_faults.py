@@ -174,7 +174,7 @@ def test_recorder_drops_an_episode_with_an_action_out_of_range(offline_bus, tmp_
     fields = {"return": 0.0, "length": 2, "success": False, "OR": None, "reason": "x", "target": "t", "epsilon": 0.1,
               "weight_version": 0}
     log = dict(role="actor", source="actor-0", episode=0, fields=fields, frames=np.zeros((3, 5, 5), np.uint8),
-               goal=np.zeros((5, 5), np.uint8), actions=np.array([1, 7], np.uint8), rewards=np.zeros(2, np.float32),
+               goal=np.zeros((5, 5), np.uint8), frame_scale=1, actions=np.array([1, 7], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 4), np.float32), step_times=np.arange(3, dtype=np.int64))
     recorder.write_or_drop(wire.decode(wire.encode("episode_log", **log)))
     assert offline_bus.dropped["bad_action"] == 1 and recorder.episodes == 0

@@ -96,7 +96,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     episode_fields = {"return": 1.0, "length": 2, "success": False, "OR": 0.1, "reason": "x", "target": "t", "epsilon": 0.1,
                       "weight_version": 1}
     log = dict(role="actor", source="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
-               goal=np.zeros((64, 64), np.uint8), actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
+               goal=np.zeros((64, 64), np.uint8), frame_scale=1, actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 3), np.float32), step_times=np.arange(3, dtype=np.int64))
     evaluation = dict(epoch=1, env_steps=10, SR=0.5, SR_paper=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
     well_formed = [
@@ -116,6 +116,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         (k.priorities, wire.encode("priorities", ids=np.array([10**12, -7]), priorities=np.array([1e30, 2.0], np.float32))),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, actions=np.array([7, 250], np.uint8)))),
         (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, frames=np.zeros((3, 8, 8), np.uint8)))),
+        (k.episode_logs + "/actor/actor-0", wire.encode("episode_log", **dict(log, frame_scale=3))),  # does not divide 64
         (k.episode_logs + "/actor/evil", wire.encode("episode_log", **dict(log, source="../../../tmp/evil"))),
         (k.episodes + "/actor/actor-0", msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "episode", "role": "actor", "source": "a",
                                                         "episode": 1, "fields": {"success": "yes"}})),
