@@ -29,7 +29,7 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract, frame_pool
 from common.environment_loop import EnvironmentLoop, publish_episode
-from common.episode_buffer import EpisodeBuffer
+from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
 from common.service import Heartbeat
 
@@ -69,7 +69,7 @@ class ActorService:
         contract = DataContract.from_config(config).tag
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(bus.keys.transitions, "transitions", contract=contract,
                                                                    **chunk(self.source)), config.send_every)
-        self.episode_log = EpisodeBuffer(config.pool) if log_episodes else None
+        self.episode_log = EpisodeBuffer(pixels_per_cell(self.env)) if log_episodes else None
         self.loop = EnvironmentLoop(self.env, self.policy, np.random.default_rng(config.actor_seed(index)),
                                     [chunks, self.episode_log], source_start=time.time_ns())
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)

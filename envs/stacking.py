@@ -54,6 +54,18 @@ ACTIONS = ("left", "right", "down")
 LEFT, RIGHT, DOWN = range(3)
 
 
+def _pixels_per_cell(pixels: np.ndarray, grid_width: int, size: int) -> int:
+    """k if every frame is exactly its cell image scaled up k times (each cell a k x k square
+    of pixels, and every pixel of a square the same cell), else 1. Episode logs then carry
+    frames[::k, ::k] (common/episode_buffer.py)."""
+    k = size // grid_width
+    if k > 1 and size % k == 0:
+        squares = pixels.reshape(size // k, k, size // k, k)
+        if (squares == pixels[::k, ::k][:, None, :, None]).all():
+            return k
+    return 1
+
+
 def pixel_index(grid_width: int, grid_height: int, size: int) -> np.ndarray:
     """Flat cell index of every pixel of a size x size front view (row 0 is the top).
 
@@ -122,6 +134,7 @@ class TargetStackingEnv(gym.Env):
             physics = PhysicsParams(**physics)
         self.world = PhysicsWorld(physics)
         self._pixels = pixel_index(grid_width, grid_height, self.image_size)
+        self.pixels_per_cell = _pixels_per_cell(self._pixels, grid_width, self.image_size)
         self._goal_images = [self._draw(t.occupancy(grid_width, grid_height) * 255) for t in self.targets]
         self._distance_fields: dict[int, np.ndarray] = {}
         image = gym.spaces.Box(0, 255, (self.image_size, self.image_size), np.uint8)

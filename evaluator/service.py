@@ -39,7 +39,7 @@ from common import checkpoint
 from common.bus import Bus
 from common.config import TrainConfig
 from common.environment_loop import EnvironmentLoop, publish_episode
-from common.episode_buffer import EpisodeBuffer
+from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
 from common.service import Heartbeat
@@ -59,7 +59,7 @@ class Evaluator:
         self.tests: dict[str, TestSet] = {}
         for i, name in enumerate(config.test_sets):
             env = config.make_env(target_set=None if config.is_grid else name)
-            episode_log = EpisodeBuffer(config.pool) if log_episodes else None
+            episode_log = EpisodeBuffer(pixels_per_cell(env)) if log_episodes else None
             loop = EnvironmentLoop(env, self.policy, self.rng, [episode_log], source_start=time.time_ns())
             self.tests["train" if i == 0 else "heldout"] = TestSet(name, env, loop, episode_log,
                                                                    "evaluator" if i == 0 else "evaluator-heldout")

@@ -9,7 +9,7 @@ Layout under ``<run-dir>/episodes/``:
   per step, step 0 being the first observation), ``/goal`` (``foxglove.RawImage``, once per
   episode), ``/step`` (JSON: episode, step, action, action name, reward, Q-values), and
   ``/episode`` (JSON: run, source, task, target, weight version, epsilon, how it ended, OR,
-  success, return, length). Foxglove shows the images; ``rerun mcap convert`` turns them into
+  success, return, length, frame_scale). Foxglove shows the images; ``rerun mcap convert`` turns them into
   Rerun images.
 * ``<source>/rrd/episodes-<N>.rrd``: the source's episodes from episode N on (up to 500 a
   file) as one Rerun recording (id ``<run>-<source>-from-ep<N>``), on three timelines:
@@ -21,6 +21,12 @@ Layout under ``<run-dir>/episodes/``:
   episode as a recording of its own.
 * ``index.jsonl``: a line per episode (source, episode, result, file paths, and
   ``rrd_step``: where the episode starts on its Rerun file's ``step`` timeline).
+
+Images are stored as they travel: at the scene's cell resolution when the environment draws
+scaled-up cells (16 x 16 for the 64 x 64 stacking frames; the episode's ``frame_scale`` in
+its metadata, 1 = full size). That is exact and 16x smaller; ``read_episodes`` expands them
+back to the environment's images, and the Rerun viewer draws images with nearest-pixel
+magnification, so a 16 x 16 frame looks the same as the 64 x 64 one.
 
 An MCAP writer killed with SIGKILL loses at most the episode in progress: ``read_episodes``
 reads such a file with a non-seeking reader that stops at the cut. A Rerun file loses what
@@ -42,6 +48,8 @@ from foxglove.messages import Timestamp
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import NonSeekingReader
 
+from common.episode_buffer import expand_frames
+
 STEP_SCHEMA = {
     "title": "Step", "type": "object",
     "properties": {
@@ -58,6 +66,7 @@ EPISODE_SCHEMA = {
         "epsilon": {"type": "number"}, "reason": {"type": "string"}, "OR": {"type": ["number", "null"]},
         "success": {"type": "boolean"}, "return": {"type": "number"}, "length": {"type": "integer"},
         "source_start": {"type": ["integer", "null"], "description": "start of the source's process, ns since the epoch"},
+        "frame_scale": {"type": "integer", "description": "images are the environment's every k-th pixel both ways (exact)"},
     },
 }
 
@@ -140,7 +149,10 @@ def read_episodes(path: str, complete_only: bool = True) -> list[dict]:
                 elif channel.topic == "/step":
                     current["steps"].append(json.loads(message.data))
                 elif channel.topic == "/episode":
-                    current["meta"] = json.loads(message.data)
+                    current["meta"] = meta = json.loads(message.data)
+                    k = meta.get("frame_scale") or 1  # stored at cell resolution: the environment's images again
+                    current["goal"] = expand_frames(current["goal"], k)
+                    current["frames"] = list(expand_frames(np.stack(current["frames"]), k)) if current["frames"] else []
                     key = len(order)
                     episodes[key] = current
                     order.append(key)
@@ -196,6 +208,7 @@ class RerunEpisodeWriter:
                  source_start: int | None = None):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.path, self.episodes, self.steps = path, 0, 0
+        self.image_shape = tuple(image_shape)
         self.last_episode: int | None = None
         self.source_start = source_start  # which process of the source this file holds (it restarts from episode 0)
         self._pending: list[tuple[int, dict, dict]] = []

@@ -36,7 +36,6 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.episode_buffer import expand_frames
 from common.service import Heartbeat
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
                                     save_blueprint, unused_path)
@@ -84,12 +83,13 @@ class Recorder:
         self.writers[source] = writer  # last = most recently written
         return writer
 
-    def _rrd_writer(self, source: str, start: int | None, episode: int) -> RerunEpisodeWriter:
+    def _rrd_writer(self, source: str, start: int | None, episode: int, image_shape: tuple) -> RerunEpisodeWriter:
         """The source's open Rerun recording, or a new one: after ``EPISODES_PER_RRD``
-        episodes, and when the source restarted (its episode numbers begin again)."""
+        episodes, when the source restarted (its episode numbers begin again), and when its
+        frames change shape (a recording's image format is fixed)."""
         writer = self.rrd_writers.pop(source, None)
         if writer is not None and (writer.episodes >= EPISODES_PER_RRD or writer.source_start != start
-                                   or episode <= writer.last_episode):
+                                   or episode <= writer.last_episode or writer.image_shape != image_shape):
             writer.close()
             writer = None
         if writer is None:
@@ -98,7 +98,7 @@ class Recorder:
             path = unused_path(os.path.join(self.root, source, "rrd", f"{name}.rrd"))
             renamed = os.path.splitext(os.path.basename(path))[0][len(name):]  # "" or "-2", "-3", ...
             writer = RerunEpisodeWriter(path, f"{self.run_name}-{source}-from-ep{episode}{renamed}", self.action_names,
-                                        self.contract.observation_shape, source_start=start)
+                                        image_shape, source_start=start)
             while len(self.rrd_writers) >= MAX_OPEN_FILES:
                 self.rrd_writers.popitem(last=False)[1].close()
         self.rrd_writers[source] = writer
@@ -121,8 +121,6 @@ class Recorder:
         except wire.WireError as error:
             self.bus.drop(error.reason, f"an episode log from {message['source'][:40]!r}: {error}")
             return
-        k = message["frame_scale"]
-        message = dict(message, frames=expand_frames(message["frames"], k), goal=expand_frames(message["goal"], k))
         source, n = message["source"], len(message["actions"])
         f = message["fields"]
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
@@ -135,13 +133,13 @@ class Recorder:
                 "task": self.config.task, "target": f.get("target", ""), "weight_version": f.get("weight_version", 0),
                 "epsilon": f.get("epsilon", 0.0), "reason": f.get("reason", ""), "OR": f.get("OR"),
                 "success": bool(f.get("success")), "return": float(f.get("return", 0.0)), "length": n,
-                "source_start": start}
+                "source_start": start, "frame_scale": message["frame_scale"]}
         if isinstance(f.get("epoch"), int):
             meta["epoch"] = f["epoch"]
         writer.write(meta, message, self.action_names)
         rrd = rrd_step = None
         if message["episode"] % self.rrd_every == 0:
-            rrd_writer = self._rrd_writer(source, start, message["episode"])
+            rrd_writer = self._rrd_writer(source, start, message["episode"], message["frames"].shape[1:])
             rrd, rrd_step = rrd_writer.path, rrd_writer.write(meta, message)
         append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
                                            rrd=os.path.relpath(rrd, self.root) if rrd else None, rrd_step=rrd_step))

@@ -11,6 +11,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from common.config import TrainConfig
+from common.episode_buffer import expand_frames
 from recorder.episode_files import read_episodes, read_index
 from recorder.service import EPISODES_PER_RRD
 from tests.conftest import free_port
@@ -104,8 +105,10 @@ def test_every_episode_is_in_its_sources_rerun_recording_with_the_same_frames(ru
         got = frames[n]
         assert [within for _, within, _ in got] == list(range(len(episode["frames"])))
         assert got[0][0] == index[n]["rrd_step"] and index[n]["rrd"] == os.path.relpath(file_of[n], root)
+        k = episode["meta"]["frame_scale"]  # stored at cell resolution, exactly
+        assert k == 4
         for (_, _, frame), want in zip(got, episode["frames"]):
-            np.testing.assert_array_equal(frame.reshape(want.shape), want)
+            np.testing.assert_array_equal(expand_frames(frame.reshape(want.shape[0] // k, -1), k), want)
     rrds = sorted(glob.glob(str(root / "*" / "rrd" / "*.rrd")))
     result = subprocess.run([RERUN, "rrd", "verify", *rrds, str(root / "episode.rbl"), str(run_dir / "training.rrd")],
                             capture_output=True, text=True, env=rrd_env(), timeout=120)
@@ -282,32 +285,33 @@ def test_the_index_tail_is_read_from_the_end(tmp_path):
     assert len(read_index(path)) == 3000
 
 
-def test_blocky_frames_travel_at_cell_resolution_and_come_back_exactly():
+def test_stacking_frames_travel_at_cell_resolution_and_come_back_exactly():
     from common.environment_loop import Step
-    from common.episode_buffer import EpisodeBuffer, expand_frames, shrink_frames
+    from common.episode_buffer import EpisodeBuffer, expand_frames, pixels_per_cell
+    from envs.stacking import TargetStackingEnv
 
     rng = np.random.default_rng(0)
     cells = rng.choice(np.array([0, 128, 255], np.uint8), (5, 16, 16))
     frames = expand_frames(cells, 4)
     assert frames.shape == (5, 64, 64) and (frames[:, 4 * 3 + 2, 4 * 7 + 1] == cells[:, 3, 7]).all()
-    np.testing.assert_array_equal(shrink_frames(frames, 4), cells)
-    smudged = frames.copy()
-    smudged[2, 10, 11] ^= 1  # one pixel off its square's value: not blocky, sent at full size
-    assert shrink_frames(smudged, 4) is None and shrink_frames(frames, 3) is None
-    # Through the buffer: real stacking frames go at 16x16 with frame_scale 4.
-    config = TrainConfig(task="stacking-2").resolve()
+    # Only a size that is a whole number of pixels per cell draws scaled-up cells.
+    assert [TargetStackingEnv(image_size=n).pixels_per_cell for n in (64, 128, 48, 16, 40)] == [4, 8, 3, 1, 1]
+    config = TrainConfig(task="stacking-3").resolve()
     env = config.make_env()
-    buffer = EpisodeBuffer(config.pool)
+    k = pixels_per_cell(env)
+    buffer = EpisodeBuffer(k)
     obs, _ = env.reset(seed=3)
     buffer.begin(obs)
-    full = [obs["observation"]]
-    for _ in range(6):
+    full, goal = [obs["observation"]], obs["desired_goal"]
+    for _ in range(60):
         obs, reward, terminated, truncated, info = env.step(int(rng.integers(3)))
         buffer.step(Step(0, reward, obs, terminated, truncated, info, np.zeros(3, np.float32)))
         full.append(obs["observation"])
+        if terminated or truncated:
+            break
     fields = buffer.message_fields()
-    assert fields["frame_scale"] == 4 and fields["frames"].shape == (7, 16, 16) and fields["goal"].shape == (16, 16)
+    assert k == 4 and fields["frame_scale"] == 4 and fields["frames"].shape == (len(full), 16, 16)
     np.testing.assert_array_equal(expand_frames(fields["frames"], 4), np.stack(full))
-    buffer.frames[3] = smudged[2]
-    fields = buffer.message_fields()
-    assert fields["frame_scale"] == 1 and fields["frames"].shape == (7, 64, 64)
+    np.testing.assert_array_equal(expand_frames(fields["goal"], 4), goal)
+    # The grid world's frames are its cells already.
+    assert pixels_per_cell(TrainConfig(task="grid-5").resolve().make_env()) == 1
