@@ -102,12 +102,8 @@ class McapEpisodeWriter:
         self.goal.log(self._image(np.asarray(log["goal"]), times[0]), log_time=times[0])
         for t, frame in zip(times, log["frames"]):
             self.scene.log(self._image(frame, t), log_time=t)
-        q = np.asarray(log["q"], np.float64).tolist()
-        for t, (action, reward, values) in enumerate(zip(np.asarray(log["actions"]).tolist(),
-                                                         np.asarray(log["rewards"], np.float64).tolist(), q)):
-            step = {"episode": meta["episode"], "step": t + 1, "action": action, "action_name": action_names[action],
-                    "reward": reward, "q": [round(v, 5) for v in values]}
-            self.step.log(json.dumps(step).encode(), log_time=times[t + 1])
+        for t, record in enumerate(step_records(meta["episode"], log["actions"], log["rewards"], log["q"], action_names)):
+            self.step.log(record, log_time=times[t + 1])
         self.episode.log(json.dumps(meta).encode(), log_time=times[-1])
         self.writer.flush()  # the chunk is on disk: a finished episode survives a SIGKILL from here on
         self.episodes += 1
@@ -116,6 +112,22 @@ class McapEpisodeWriter:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def step_records(episode: int, actions, rewards, q, action_names) -> list[bytes]:
+    """The ``/step`` JSON records of an episode: the text ``json.dumps`` gives, Q-values rounded
+    to 5 decimals. Built with one format string: ``json.dumps`` per step was a fifth of the
+    recorder's time. Non-finite Q-values (a diverged network) take ``json.dumps`` (NaN)."""
+    actions = np.asarray(actions).tolist()
+    rewards = np.asarray(rewards, np.float64).tolist()
+    q = np.round(np.asarray(q, np.float64), 5)
+    if not np.isfinite(q).all():
+        return [json.dumps({"episode": episode, "step": t + 1, "action": a, "action_name": action_names[a], "reward": r,
+                            "q": values}).encode() for t, (a, r, values) in enumerate(zip(actions, rewards, q.tolist()))]
+    names = [json.dumps(name) for name in action_names]
+    return [(f'{{"episode": {episode}, "step": {t + 1}, "action": {a}, "action_name": {names[a]}, "reward": {r!r}, '
+             f'"q": [{", ".join(map(repr, values))}]}}').encode()
+            for t, (a, r, values) in enumerate(zip(actions, rewards, q.tolist()))]
 
 
 def _image_from(raw: RawImage) -> np.ndarray:
@@ -244,7 +256,7 @@ class RerunEpisodeWriter:
         goals = np.stack([np.asarray(log["goal"], np.uint8) for _, _, log in batch])
         self.rec.send_columns("target", indexes=starts, columns=rr.Image.columns(buffer=goals.reshape(len(batch), -1)))
         self.rec.send_columns("episode", indexes=starts, columns=rr.TextDocument.columns(
-            text=[json.dumps(meta, indent=1) for _, meta, _ in batch], media_type=["text/markdown"] * len(batch)))
+            text=[episode_document(meta) for _, meta, _ in batch], media_type=["text/markdown"] * len(batch)))
         if sum(len(log["actions"]) for _, _, log in batch):
             at_steps = _timelines(batch, offset=1)
             actions = np.concatenate([log["actions"] for _, _, log in batch])
@@ -262,6 +274,11 @@ class RerunEpisodeWriter:
             self.rec.disconnect()
             self.rec = None
             _release_orphaned_recordings()
+
+
+def episode_document(meta: dict) -> str:
+    """An episode's metadata as the markdown list the viewer shows beside it."""
+    return "\n".join(f"- **{key}**: {value}" for key, value in meta.items())
 
 
 def _timelines(batch, offset: int) -> list:

@@ -315,3 +315,21 @@ def test_stacking_frames_travel_at_cell_resolution_and_come_back_exactly():
     np.testing.assert_array_equal(expand_frames(fields["goal"], 4), goal)
     # The grid world's frames are its cells already.
     assert pixels_per_cell(TrainConfig(task="grid-5").resolve().make_env()) == 1
+
+
+def test_step_records_are_the_text_json_dumps_gives():
+    import json
+    from recorder.episode_files import step_records
+
+    rng = np.random.default_rng(1)
+    names = ("left", "right", "down")
+    actions, rewards = rng.integers(0, 3, 50).astype(np.uint8), rng.normal(size=50).astype(np.float32)
+    q = (rng.normal(size=(50, 3)) * 10.0 ** rng.integers(-8, 4, (50, 1))).astype(np.float32)
+    q[3] = [0.0, -0.0, 1e-7]
+    rounded = np.round(q.astype(np.float64), 5).tolist()
+    want = [json.dumps({"episode": 7, "step": t + 1, "action": int(a), "action_name": names[a], "reward": float(r),
+                        "q": values}).encode() for t, (a, r, values) in enumerate(zip(actions, rewards, rounded))]
+    assert step_records(7, actions, rewards, q, names) == want
+    q[5, 1] = np.nan  # a diverged network's Q-values still give records json can read
+    records = [json.loads(r) for r in step_records(7, actions, rewards, q, names)]
+    assert np.isnan(records[5]["q"][1]) and records[5]["q"][0] == rounded[5][0] and records[6] == json.loads(want[6])
