@@ -72,9 +72,11 @@ def one_run(seed: int, flags: list[str], thresholds: list[float], window: int, k
     run_dir = tempfile.mkdtemp(prefix="tgs-time-to-sr-")
     run = os.path.join(run_dir, "run")
     started_wall, started = time.time(), time.monotonic()
-    launcher = subprocess.Popen([sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                                 "--run-dir", run, "--seed", str(seed), *flags],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, HOME=run_dir))
+    log_path = os.path.join(run_dir, "launcher.log")
+    with open(log_path, "wb") as log:
+        launcher = subprocess.Popen([sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                                     "--run-dir", run, "--seed", str(seed), *flags],
+                                    stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, HOME=run_dir))
     reached: dict[float, dict] = {}
     best, results = (-1.0, None), []
     try:
@@ -92,6 +94,10 @@ def one_run(seed: int, flags: list[str], thresholds: list[float], window: int, k
                 launcher.wait(120)
             except subprocess.TimeoutExpired:
                 launcher.kill()
+    if launcher.returncode not in (0, -signal.SIGINT, 130) and not results:
+        with open(log_path, errors="replace") as f:
+            raise SystemExit(f"error: the launcher (seed {seed}, flags {' '.join(flags)}) failed with code "
+                             f"{launcher.returncode}:\n{f.read()[-2000:]}")
     return dict(seed=seed, reached=reached, best_mean=best[0], best_epoch=best[1], wall=time.monotonic() - started,
                 epochs=len(results), run_dir=run)
 
