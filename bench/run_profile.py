@@ -8,7 +8,9 @@ environment-step count from the bus and each service's CPU time and resident mem
 (user + system), the actors' mean episode length in the window, the recorder's and
 replay's memory, and how long each role's threads waited for a CPU while ready to run
 (run-queue delay from /proc/<pid>/task/*/schedstat, in seconds per second: the role that
-waits most is the one the machine is short for). That is what shows whether the rate decays,
+waits most is the one the machine is short for), and the whole machine's busy cores beside
+those of the run's processes (``other``: kernel threads, page writeback, this profiler,
+anything else on the machine; ``steal``: time the hypervisor gave to other guests). That is what shows whether the rate decays,
 and which process is then taking the machine.
 """
 from __future__ import annotations
@@ -67,11 +69,12 @@ def main(argv=None) -> None:
     stats = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=4096)
     latest: dict[str, dict] = {}
     header = (f"{'t s':>6} {'steps':>9} {'steps/s':>8} " + " ".join(f"{r.split('.')[-1][:8]:>8}" for r in ROLES)
-              + f" {'ep len':>6} {'rec MiB':>8} {'rep MiB':>8} | CPU wait: "
+              + f" {'ep len':>6} {'rec MiB':>8} {'rep MiB':>8} {'other':>6} {'steal':>6} | CPU wait: "
               + " ".join(f"{r.split('.')[-1][:8]:>8}" for r in ROLES))
     print(header + "\n" + "-" * len(header), flush=True)
     started = last_t = time.monotonic()
     last_steps, last_cpu, last_delay, last_acted = 0, {}, {}, (0, 0)
+    last_machine = psutil.cpu_times()
     try:
         while launcher.poll() is None:
             deadline = time.monotonic() + args.every
@@ -106,12 +109,17 @@ def main(argv=None) -> None:
             episodes = acted[1] - last_acted[1]
             length = (acted[0] - last_acted[0]) / episodes if episodes > 0 else 0.0
             window = now - last_t
+            machine_now = psutil.cpu_times()
+            spent = {f: getattr(machine_now, f) - getattr(last_machine, f) for f in machine_now._fields}
+            busy = sum(spent.values()) - spent["idle"] - spent.get("iowait", 0.0) - spent.get("steal", 0.0)
+            other = busy - sum(per_role.values())
             print(f"{now - started:6.0f} {steps:9,} {(steps - last_steps) / window:8,.0f} "
                   + " ".join(f"{per_role[r] / window:8.2f}" for r in ROLES)
                   + f" {length:6.1f} {rss['recorder'] / 2**20:8.0f}"
-                  f" {rss['replay'] / 2**20:8.0f} |           "
+                  f" {rss['replay'] / 2**20:8.0f} {other / window:6.2f} {spent.get('steal', 0.0) / window:6.2f} |           "
                   + " ".join(f"{waits[r] / window:8.2f}" for r in ROLES), flush=True)
             last_t, last_steps, last_cpu, last_delay, last_acted = now, steps, dict(cpu), dict(delay), acted
+            last_machine = machine_now
     except KeyboardInterrupt:
         launcher.send_signal(2)
     finally:
