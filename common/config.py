@@ -35,8 +35,11 @@ class TrainConfig:
     agent: ``gdqn`` (Q(s, g, a), the goal image is a second input) or ``dqn`` (Q(s, a)).
     preset: ``fast`` (3-step returns and double DQN: what learned fastest on these CPUs) or
         ``paper`` (1-step DQN targets, the paper's protocol).
-    network: ``mlp`` (the paper's 2 hidden layers of 64 ReLU units) or ``cnn`` (Nature DQN).
-    hidden: hidden layer sizes of the MLP.
+    network: ``mlp`` (ReLU layers of ``hidden`` units; the paper's are 2 of 64) or ``cnn`` (Nature DQN).
+    hidden: hidden layer sizes of the MLP. Default 128, 128 for stacking with the fast preset
+        (it reached a test SR of 0.9 at 2 blocks in 3 of 3 seeds where 64, 64 did in 1, and 0.8
+        at 3 blocks in 3 of 3 where 64, 64 did in 2; docs/BENCHMARKS.md), the paper's 64, 64
+        with the paper preset and in the grid world.
     egocentric: the MLP sees state and goal shifted sideways so that the moving block's left
         column is always the same input (the outside of the scene marked as wall): one set of
         weights for every column, which is what lets a policy reach targets it never trained on
@@ -133,7 +136,7 @@ class TrainConfig:
     agent: str = "gdqn"
     preset: str = "fast"
     network: str = "mlp"
-    hidden: tuple[int, ...] = (64, 64)
+    hidden: tuple[int, ...] | None = None
     egocentric: bool = False
     pool: int | None = None
     image_size: int = 64
@@ -297,6 +300,8 @@ class TrainConfig:
             c.gamma = 0.9 if c.is_grid else 0.95
         if c.batch_size is None:
             c.batch_size = 128 if fast and not c.is_grid else 32
+        if c.hidden is None:
+            c.hidden = (128, 128) if fast and not c.is_grid else (64, 64)
         if c.target_update_every is None:
             sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
             c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
@@ -372,7 +377,7 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown config fields {unknown}")
-        if "hidden" in data:
+        if data.get("hidden") is not None:
             data["hidden"] = tuple(data["hidden"])
         return cls(**data)
 

@@ -17,6 +17,7 @@ def test_defaults_follow_the_paper_where_it_speaks():
     assert paper.epoch_steps == 10_000 and paper.test_steps == 1000 and paper.total_steps == 1_000_000
     assert paper.replay_capacity == 200_000  # the annealing length: 20 of 100 epochs
     assert paper.hidden == (64, 64) and paper.network == "mlp"
+    assert parse("--task", "stacking-3").hidden == (128, 128) and parse("--task", "grid-5").hidden == (64, 64)
     grid = parse("--preset", "paper", "--task", "grid-7")
     assert grid.epoch_steps == 3000 and grid.test_steps == 100 and grid.replay_capacity == 60_000 and grid.pool == 1
     assert grid.epsilon(0) == 1.0 and grid.epsilon(60_000) == pytest.approx(0.1) and grid.epsilon(10**9) == pytest.approx(0.1)
