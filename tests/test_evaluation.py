@@ -165,7 +165,7 @@ def test_the_evaluation_command_names_what_is_wrong(tmp_path):
     state = checkpoint.load(str(tmp_path / "best.pt"))
     state["config"] = config.to_json()
     checkpoint.save_atomic(str(tmp_path / "other.pt"), state)
-    with pytest.raises(SystemExit, match="mlp-64x64.*mlp-8"):
+    with pytest.raises(SystemExit, match="mlp-128x128.*mlp-8"):
         evaluate.main([str(tmp_path / "other.pt")])
 
 
