@@ -119,7 +119,8 @@ class TrainConfig:
     send_every: an actor publishes its transitions in chunks of this many.
     episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
         recorder's logs, so that a restarted recorder still writes the ones that finished
-        while it was down (Zenoh advanced publisher cache; ~5-20 MB an actor at 64).
+        while it was down (Zenoh advanced publisher cache; with frames at cell resolution an
+        episode log of 40 steps is ~12 KB: under 1 MB an actor at 64).
     publish_every: learner updates between weight broadcasts.
     batches_per_request: batches the learner asks replay for in one sample request; it trains
         on them one after another (rows i, i+k, i+2k, ... make batch i, so each batch spans

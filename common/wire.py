@@ -42,8 +42,9 @@ episode      actors, evaluator -> anyone. An episode's result: role str, source 
              epsilon, weight_version; more keys may follow)
 episode_log  actors, evaluator -> recorder. The whole episode for the logs: the episode's
              fields plus frames A[u1,3] (T+1 observations), goal A[u1,2], frame_scale int
-             (frames and goal are the observations' every k-th pixel both ways, exact for
-             blocky frames: the recorder expands them; 1 = full size), actions A[u1,1],
+             (frames and goal at cell resolution: the observations' every k-th pixel both
+             ways, exact where the environment draws cells as k x k squares; the episode
+             files keep them so and their readers expand them; 1 = full size), actions A[u1,1],
              rewards A[f4,1], q A[f4,2] (Q-values at each step), step_times A[i8,1] (ns)
 stats        any service -> status/launcher. role str, source str, fields STATS_FIELDS[role]
              (a typed record for each of the project's roles; more keys may follow)
