@@ -3,13 +3,14 @@ latency of a weight broadcast from the learner's publish to an actor's load.
 
     python -m bench.learner_speed [--seconds 8] [--repeats 3] [--batch-size N] [--batches-per-request 1,2,4]
 
-bare     the learner's own update (GDQNLearner.update: GDQN MLP 2x64, goal as a second input,
-         Huber TD loss, fused Adam) on one batch already in memory (make run's batch size
+bare     the learner's own update (GDQNLearner.update: GDQN MLP of make run's size, goal as
+         a second input, Huber TD loss, fused Adam) on one batch already in memory (make run's batch size
          unless --batch-size), at the resolution replay serves (16x16, pooled by the actors).
 service  the real LearnerService pulling batches from a real replay server process (filled
          with real 2-block transitions, rate limiter wide open; double-DQN targets like the
          bare loop and make run), publishing weights every 50
-         updates, with each --batches-per-request in turn (default: make run's). A third process holds a Policy, as an actor does, and reports how long
+         updates, with each --batches-per-request in turn (default: make run's). A third
+         process holds a Policy, as an actor does, and reports how long
          each broadcast took from publish to loaded weights.
 Goal: service >= 90% of bare.
 """
@@ -65,7 +66,7 @@ def bench_config(batch_size: int | None = None, per_request: int | None = None) 
 def bare_updates_per_second(seconds: float, config: TrainConfig) -> float:
     """The service's own update (GDQNLearner.update) on one batch already in memory."""
     torch.manual_seed(0)
-    learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), config, torch.device("cpu"))
+    learner = GDQNLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
     rng = np.random.default_rng(0)
     n = config.batch_size
     obs = rng.integers(0, 2, (n, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames
@@ -109,7 +110,7 @@ def main(argv=None) -> None:
     parser.add_argument("--batches-per-request", default=None, help="comma-separated values to compare (default: make run's)")
     args = parser.parse_args(argv)
     config = bench_config(args.batch_size)
-    depths = ([int(d) for d in args.batches_per_request.split(",")] if args.batches_per_request
+    per_request = ([int(d) for d in args.batches_per_request.split(",")] if args.batches_per_request
               else [config.batches_per_request])
     torch.set_num_threads(1)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -126,21 +127,21 @@ def main(argv=None) -> None:
         print(machine())
         print(f"batch {config.batch_size}")
         bare, latencies = [], []
-        service: dict[int, list[float]] = {d: [] for d in depths}
+        service: dict[int, list[float]] = {k: [] for k in per_request}
         for _ in range(args.repeats):
             bare.append(bare_updates_per_second(args.seconds, config))
             line = f"  round: bare {bare[-1]:,.0f} updates/s"
-            for depth in depths:
-                rate, lat = service_updates_per_second(endpoint, args.seconds, bench_config(args.batch_size, depth))
-                service[depth].append(rate)
+            for k in per_request:
+                rate, lat = service_updates_per_second(endpoint, args.seconds, bench_config(args.batch_size, k))
+                service[k].append(rate)
                 latencies += lat
-                line += f", service ({depth} per request) {rate:,.0f} updates/s, {len(lat)} broadcasts"
+                line += f", service ({k} per request) {rate:,.0f} updates/s, {len(lat)} broadcasts"
             print(line, flush=True)
         b = statistics.median(bare)
         print(f"| bare torch loop | {b:,.0f} updates/s |")
-        for depth, rates in service.items():
+        for k, rates in service.items():
             s = statistics.median(rates)
-            print(f"| learner service, {depth} batches per request | {s:,.0f} updates/s | {s / b:.0%} of bare (goal >= 90%) |")
+            print(f"| learner service, {k} per request | {s:,.0f} updates/s | {s / b:.0%} of bare (goal >= 90%) |")
         if latencies:
             latencies.sort()
             print(f"| weight broadcast, publish -> loaded | median {statistics.median(latencies):.2f} ms, "
