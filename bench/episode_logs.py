@@ -62,8 +62,9 @@ def main(argv=None) -> None:
         own_bytes = sum(os.path.getsize(os.path.join(tmp, f"ep{i}.rrd")) for i in range(len(eps)))
         print(f"| Rerun, a recording of its own per episode (tools.view), 64 x 64 | {own_s / steps * 1e6:.1f} us/step | "
               f"{own_s / len(eps) * 1e3:.2f} ms/episode | {own_bytes / len(eps) / 1024:.1f} KiB/episode |")
-        for label, batch in (("64 x 64", full), (f"{64 // k} x {64 // k} cells", eps), ("64 x 64", full), (f"{64 // k} x {64 // k} cells", eps)):
-            path = os.path.join(tmp, f"{label[:2]}-{time.perf_counter_ns()}")
+        cells = f"{64 // k} x {64 // k} cells"
+        for i, (label, batch) in enumerate((("64 x 64", full), (cells, eps)) * 2):  # interleaved, twice
+            path = os.path.join(tmp, f"writers-{i}")
             writer = McapEpisodeWriter(path + ".mcap", "actor-0")
             start = time.perf_counter()
             for e in batch:

@@ -63,7 +63,7 @@ class EpisodeBuffer:
         n_actions = len(self.q[0]) if self.q else 0
         return {
             "frames": np.stack(self.frames),
-            "goal": np.ascontiguousarray(self.goal),
+            "goal": self.goal,
             "frame_scale": self.frame_scale,
             "actions": np.asarray(self.actions, np.uint8),
             "rewards": np.asarray(self.rewards, np.float32),

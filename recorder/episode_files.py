@@ -162,9 +162,10 @@ def read_episodes(path: str, complete_only: bool = True) -> list[dict]:
                     current["steps"].append(json.loads(message.data))
                 elif channel.topic == "/episode":
                     current["meta"] = meta = json.loads(message.data)
-                    k = meta.get("frame_scale") or 1  # stored at cell resolution: the environment's images again
-                    current["goal"] = expand_frames(current["goal"], k)
-                    current["frames"] = list(expand_frames(np.stack(current["frames"]), k)) if current["frames"] else []
+                    k = meta.get("frame_scale") or 1
+                    if k > 1 and current["frames"]:  # stored at cell resolution: the environment's images again
+                        current["goal"] = expand_frames(current["goal"], k)
+                        current["frames"] = list(expand_frames(np.stack(current["frames"]), k))
                     key = len(order)
                     episodes[key] = current
                     order.append(key)
