@@ -45,3 +45,21 @@ def list_checkpoints(directory: str) -> list[str]:
 def newest_checkpoint(directory: str) -> str | None:
     paths = list_checkpoints(directory)
     return paths[-1] if paths else None
+
+
+def load_initial_weights(path: str, net) -> None:
+    """Start ``net`` from the online network of a saved agent (``best.pt``, ``final.pt`` or a
+    learner checkpoint): the ``init_weights`` of a run. ValueError naming the file and what is
+    wrong with it: missing, not a saved agent of this project, or another network."""
+    if not os.path.isfile(path):
+        raise ValueError(f"init_weights {path!r}: no such file (give a best.pt, final.pt or learner checkpoint)")
+    try:
+        state = load(path)
+    except Exception as error:  # anything torch refuses to read as plain tensors
+        raise ValueError(f"init_weights {path!r} is not a saved agent ({type(error).__name__}: {error})") from None
+    if not isinstance(state, dict) or not isinstance(state.get("online"), dict):
+        raise ValueError(f"init_weights {path!r} is not a saved agent: it holds no 'online' network")
+    if state.get("arch") != net.arch:
+        raise ValueError(f"init_weights {path!r} holds a {state.get('arch')} network, this run builds a {net.arch} "
+                         "(agent, network, hidden, pool, egocentric and image size must match)")
+    net.load_state_dict(state["online"])

@@ -124,9 +124,11 @@ class Launcher:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         self.run_dir = os.path.abspath(args.run_dir or os.path.join("runs", f"{stamp}-{c.task.replace(':', '-')}-{c.agent}-{c.reward}"))
         self.run = os.path.basename(self.run_dir)
-        os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
         config_path = os.path.join(self.run_dir, "config.json")
         self.continued = os.path.exists(config_path)
+        if c.init_weights and not self.continued:
+            _check_initial_weights(c)
+        os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
         if self.continued:
             self.changed = _changed_fields(config_path, json.loads(c.to_json()))
         with open(config_path, "w") as f:
@@ -282,6 +284,19 @@ class Launcher:
                 return "".join(f.readlines()[-lines:])
         except OSError:
             return ""
+
+
+def _check_initial_weights(config) -> None:
+    """Refuse a run whose ``init_weights`` the learner could not start from, before anything starts."""
+    from common.checkpoint import load_initial_weights
+    from common.contract import DataContract
+    from common.networks import build_network
+
+    contract = DataContract.from_config(config)
+    try:
+        load_initial_weights(config.init_weights, build_network(config, contract.observation_shape, contract.n_actions))
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from None
 
 
 def main(argv=None) -> int:

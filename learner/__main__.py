@@ -14,7 +14,14 @@ def main(argv=None) -> None:
         refuse_configuration(str(error))
     if device.type == "cpu":
         torch.set_num_threads(1)  # small networks; several processes share the cores
-    serve(args, run, "learner", "0", lambda bus, c: LearnerService(c, bus, run_dir, device), config)
+
+    def build(bus, c):
+        try:
+            return LearnerService(c, bus, run_dir, device)
+        except ValueError as error:  # init_weights it cannot start from: restarting will not help
+            refuse_configuration(str(error))
+
+    serve(args, run, "learner", "0", build, config)
 
 
 if __name__ == "__main__":

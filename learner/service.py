@@ -6,7 +6,8 @@ update on each, and every ``publish_every`` updates
 broadcast the weights on ``weights`` as a new version (with the network's ``arch`` string and
 a checksum). Late joiners ask ``weights/latest``. Every ``checkpoint_every`` updates, and on
 stop, a checkpoint goes to ``<run-dir>/checkpoints``; on start the newest one there is loaded,
-so a restarted learner resumes where it stopped.
+so a restarted learner resumes where it stopped. A new run can start from another run's saved
+agent instead of random weights (``init_weights``: a curriculum or fine-tuning).
 
 Versions across restarts. A restarted learner resumes an older checkpoint than the weights it
 last broadcast, so its version numbers repeat ones the actors already hold. Each weights
@@ -73,6 +74,10 @@ class LearnerService:
             self.version = int(state["version"])
             self.incarnation = max(self.incarnation, int(state.get("incarnation", 0)) + 1)
             log.info("resumed from %s (updates %d, weights version %d)", newest, self.learner.updates, self.version)
+        elif config.init_weights:
+            checkpoint.load_initial_weights(config.init_weights, self.learner.online)  # ValueError: refused
+            self.learner.target.load_state_dict(self.learner.online.state_dict())
+            log.info("started from the weights of %s", config.init_weights)
         self.weights_queries = bus.queryable(bus.keys.weights_latest)
         self._latest = b""
         self.metrics = collections.deque(maxlen=200)

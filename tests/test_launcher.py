@@ -71,3 +71,10 @@ def test_device_cuda_without_cuda_stops_the_run_at_once_with_the_reason(tmp_path
     assert code != 0 and "learner refused its configuration" in log and "sees no CUDA device" in log, log
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["restarts"] == [] and "refused its configuration" in summary["failed"]
+
+
+def test_init_weights_the_learner_cannot_start_from_stops_the_run_before_it_starts(tmp_path, port):
+    code, log = wait_for_launcher(launch(tmp_path, port, "--task", "stacking-3", "--init-weights", str(tmp_path / "absent.pt"),
+                                         "--no-episode-logs"), tmp_path, 60)
+    assert code != 0 and "init_weights" in log and "absent.pt" in log and "no such file" in log, log
+    assert not (tmp_path / "run").exists()  # nothing started, nothing written

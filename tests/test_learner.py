@@ -1,3 +1,4 @@
+import dataclasses
 import time
 
 import numpy as np
@@ -111,6 +112,42 @@ def test_learner_service_resumes_from_the_newest_checkpoint(tmp_path):
         other = TrainConfig(task="stacking-2", hidden=(32,)).resolve()
         with pytest.raises(SystemExit, match="checkpoint"):
             LearnerService(other, bus, str(tmp_path), torch.device("cpu"))
+    finally:
+        bus.close()
+
+
+def test_a_new_run_starts_from_another_runs_saved_agent(tmp_path):
+    """init_weights: online and target networks start as the saved agent's, the rest fresh;
+    a missing file, a file that is no agent and another network are refused by name."""
+    from common.bus import Bus
+    from learner.service import LearnerService
+
+    bus = Bus("init-weights-test")
+    try:
+        source = LearnerService(TrainConfig(task="stacking-3").resolve(), bus, str(tmp_path / "three"), torch.device("cpu"))
+        for _ in range(2):
+            source.learner.update(fixed_batch(np.random.default_rng(4), size=64))
+        saved = source.save()
+        config = TrainConfig(task="stacking-4", init_weights=saved).resolve()
+        started = LearnerService(config, bus, str(tmp_path / "four"), torch.device("cpu"))
+        assert started.learner.updates == 0 and started.version == 0
+        for a, b, c in zip(source.learner.online.parameters(), started.learner.online.parameters(),
+                           started.learner.target.parameters()):
+            assert torch.equal(a, b) and torch.equal(a, c)
+        started.save()  # its own checkpoint now wins over init_weights
+        started.learner.update(fixed_batch(np.random.default_rng(5), size=64))
+        started.save()
+        resumed = LearnerService(config, bus, str(tmp_path / "four"), torch.device("cpu"))
+        assert resumed.learner.updates == 1
+
+        not_an_agent = tmp_path / "notes.pt"
+        not_an_agent.write_text("hello")
+        wider = TrainConfig(task="stacking-4", hidden=(32,)).resolve()
+        for path, cfg, message in ((str(tmp_path / "absent.pt"), config, "no such file"),
+                                   (str(not_an_agent), config, "not a saved agent"),
+                                   (saved, wider, "mlp-32-pool4")):
+            with pytest.raises(ValueError, match=message):
+                LearnerService(dataclasses.replace(cfg, init_weights=path), bus, str(tmp_path / "fresh"), torch.device("cpu"))
     finally:
         bus.close()
 
