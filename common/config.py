@@ -63,7 +63,11 @@ class TrainConfig:
         environment step; the budget, epoch boundaries and epsilon follow environment steps.
     her_goals: k, the most relabelled goals per step (HER's 4: every later structure at up to
         5 blocks).
-    lr: Adam learning rate.
+    lr: Adam learning rate (at the start of the run).
+    lr_final: the learning rate at the end of the budget: it falls linearly from ``lr`` with
+        the run's environment steps (the replay server's clock), so that late updates move the
+        policy less and the end-of-training agent stays near the best one. Default ``lr``
+        (constant, as DQN has it).
     batch_size: transitions per learner update. Default 128 for stacking with the fast
         preset: at 8 samples per insert that is one update per 16 environment steps, which
         made whole runs 2.2-2.5x as fast as batch 32 with the same test SR per environment
@@ -152,6 +156,7 @@ class TrainConfig:
     her: bool = False
     her_goals: int = 4
     lr: float = 5e-4
+    lr_final: float | None = None
     batch_size: int | None = None
     target_update_every: int | None = None
     grad_clip: float = 10.0
@@ -243,6 +248,11 @@ class TrainConfig:
         frac = min(1.0, max(0.0, global_step / self.anneal_steps))
         return self.epsilon_start + frac * (self.epsilon_end - self.epsilon_start)
 
+    def learning_rate(self, env_steps: int) -> float:
+        """``lr`` at the start, ``lr_final`` from the end of the budget on, linear between."""
+        frac = min(1.0, max(0.0, env_steps / self.total_steps))
+        return self.lr + frac * (self.lr_final - self.lr)
+
     def actor_epsilon(self, actor_index: int, global_step: int) -> float:
         if self.apex_epsilons:
             if self.actors <= 1:
@@ -312,6 +322,8 @@ class TrainConfig:
         if c.target_update_every is None:
             sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
             c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
+        if c.lr_final is None:
+            c.lr_final = c.lr
         if c.eval_epsilon is None:
             c.eval_epsilon = 0.0 if c.is_grid else 0.05
         if c.n_step is None:
@@ -349,7 +361,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
         if c.replay_snapshot_every < 0:
             raise ValueError(f"replay_snapshot_every must be >= 0, got {c.replay_snapshot_every}")
-        for name in ("lr", "samples_per_insert", "grad_clip", "rate_error_buffer"):
+        for name in ("lr", "lr_final", "samples_per_insert", "grad_clip", "rate_error_buffer"):
             if getattr(c, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
         if not 0 <= c.gamma <= 1:

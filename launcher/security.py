@@ -55,7 +55,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
     },
     "learner": {
         "publish": ["weights", "priorities", "stats/learner/*"],
-        "subscribe": ["control"],
+        "subscribe": ["control", "flow"],  # flow: the environment-step clock of the lr schedule
         "answer": ["weights_latest"],
         "ask": ["sample", "config"],
         "token": ["alive/learner/*"],

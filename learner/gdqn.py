@@ -53,6 +53,10 @@ class GDQNLearner:
                                           fused=device.type in ("cpu", "cuda"))
         self.updates = 0
 
+    def set_learning_rate(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
     @torch.no_grad()
     def td_target(self, x_next: torch.Tensor, reward: torch.Tensor, discount: torch.Tensor) -> torch.Tensor:
         """y = R + γ_n · Q(s', g, a*; θ⁻), with a* = argmax_a Q(s', g, a; θ) under double DQN,

@@ -86,6 +86,10 @@ class LearnerService:
         self._rate = _Rate()
         self._priorities: list[tuple] = []  # (ids, |δ|) not yet sent
         self._request_rows = config.batch_size * config.batches_per_request
+        # The learning-rate schedule follows the run's environment steps, which the replay
+        # server announces on ``flow``.
+        self.flow = bus.subscribe(bus.keys.flow, "flow", latest_only=True) if config.lr_final != config.lr else None
+        self.env_steps = 0
 
     def publish_weights(self) -> None:
         self.version += 1
@@ -144,7 +148,14 @@ class LearnerService:
             "updates": self.learner.updates, "version": self.version, "incarnation": self.incarnation,
             "loss": mean("loss"), "q_mean": mean("q_mean"), "updates_per_s": self._rate.update(self.learner.updates),
             "device": str(self.learner.device), "wait_s": round(self.wait_seconds, 1),
+            "lr": self.learner.optimizer.param_groups[0]["lr"],
         }
+
+    def _follow_schedule(self) -> None:
+        flow = self.flow.latest() if self.flow is not None else None
+        if flow is not None:
+            self.env_steps = max(self.env_steps, flow["env_steps"])
+            self.learner.set_learning_rate(self.config.learning_rate(self.env_steps))
 
     def run(self, stop, check_control=lambda: False) -> None:
         self.publish_weights()
@@ -161,6 +172,7 @@ class LearnerService:
                     pending = self._request()
                     continue
                 self.wait_seconds += time.monotonic() - waited
+                self._follow_schedule()
                 pending = self._request()  # prefetch the next request while this one trains
                 for batch in split_batches(answer, self.config.batches_per_request):
                     self._train(batch)

@@ -71,3 +71,13 @@ def test_replay_learner_recorder_and_launcher_load_no_simulator():
     result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]", result.stdout
+
+
+def test_the_learning_rate_falls_linearly_with_environment_steps_to_lr_final():
+    constant = TrainConfig(task="stacking-2", lr=1e-3).resolve()
+    assert constant.lr_final == 1e-3 and constant.learning_rate(10**9) == 1e-3
+    c = TrainConfig(task="stacking-2", lr=1e-3, lr_final=1e-4, total_steps=100_000).resolve()
+    assert c.learning_rate(0) == 1e-3 and c.learning_rate(100_000) == pytest.approx(1e-4)
+    assert c.learning_rate(50_000) == pytest.approx(5.5e-4) and c.learning_rate(200_000) == pytest.approx(1e-4)
+    with pytest.raises(ValueError, match="lr_final must be > 0, got 0"):
+        TrainConfig(task="stacking-2", lr_final=0.0).resolve()

@@ -15,7 +15,7 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     # A small rate-limiter slack (in samples), so that its effect is visible at this budget.
     code, log = wait_for_launcher(launch(tmp_path, port, "--task", task, "--total-steps", "3000", "--epoch-steps", "1000",
                                          "--test-steps", "200", "--min-replay", "300", "--no-episode-logs",
-                                         "--rate-error-buffer", "640"), tmp_path, 240)
+                                         "--rate-error-buffer", "640", "--lr-final", "1e-4"), tmp_path, 240)
     assert code == 0, log
     assert "final test epoch 3" in log and "best epoch" in log and "did not stop within" not in log
     evaluations = check_run_dir(tmp_path / "run")
@@ -26,6 +26,8 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
     assert summary["restarts"] == []
+    # The learning rate followed replay's step clock from 5e-4 down towards 1e-4 at 3,000 steps.
+    assert 1e-4 <= summary["final_stats"]["learner/0"]["lr"] < 2e-4, summary["final_stats"]["learner/0"]
     # The rate limiter held the learner to samples_per_insert / batch (8 / 128 for stacking,
     # 8 / 32 for the grid world) updates per environment step beyond min_replay, within its
     # slack (640 samples) plus the weights in flight (publish_every = 50 updates) and the
