@@ -20,6 +20,11 @@ priority (its |TD error|) back to the replay server on ``replay/priorities``, th
 ``PRIORITY_FLUSH_EVERY`` batches in one message, so the bus carries a few small messages a
 second; a transition sampled again before its update arrives is drawn by its older priority.
 
+Learning rate. With ``lr_final`` (config) below ``lr`` the rate falls with the run's
+environment steps, which the learner takes from the replay server's ``flow`` messages (the
+clock the actors' exploration follows too), so a restarted learner picks the schedule up where
+the run is.
+
 Batches are checked against the run's data contract before training on them; a bad one is
 dropped and counted, and the next is asked for.
 """
