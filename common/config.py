@@ -66,8 +66,12 @@ class TrainConfig:
     lr: Adam learning rate (at the start of the run).
     lr_final: the learning rate at the end of the budget: it falls linearly from ``lr`` with
         the run's environment steps (the replay server's clock), so that late updates move the
-        policy less and the end-of-training agent stays near the best one. Default ``lr``
-        (constant, as DQN has it).
+        policy less and the end-of-training agent stays near the best one. Default ``lr`` / 10
+        for stacking with the fast preset (over two seeds at 2, 3 and 4 blocks the last three
+        test epochs came within 0.02-0.05 of the best one, against 0.04-0.14 at a constant
+        rate, and the final agent scored as well or better: docs/RESULTS.md, steady
+        measurement); ``lr`` (constant, as DQN has it) with the paper preset and in the grid
+        world.
     batch_size: transitions per learner update. Default 128 for stacking with the fast
         preset: at 8 samples per insert that is one update per 16 environment steps, which
         made whole runs 2.2-2.5x as fast as batch 32 with the same test SR per environment
@@ -323,7 +327,7 @@ class TrainConfig:
             sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
             c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
         if c.lr_final is None:
-            c.lr_final = c.lr
+            c.lr_final = c.lr / 10 if fast and not c.is_grid else c.lr
         if c.eval_epsilon is None:
             c.eval_epsilon = 0.0 if c.is_grid else 0.05
         if c.n_step is None:

@@ -74,8 +74,10 @@ def test_replay_learner_recorder_and_launcher_load_no_simulator():
 
 
 def test_the_learning_rate_falls_linearly_with_environment_steps_to_lr_final():
-    constant = TrainConfig(task="stacking-2", lr=1e-3).resolve()
+    constant = TrainConfig(task="stacking-2", lr=1e-3, preset="paper").resolve()
     assert constant.lr_final == 1e-3 and constant.learning_rate(10**9) == 1e-3
+    assert TrainConfig(task="grid-5").resolve().lr_final == TrainConfig().lr
+    assert TrainConfig(task="stacking-3", lr=1e-3).resolve().lr_final == pytest.approx(1e-4)  # the fast preset's
     c = TrainConfig(task="stacking-2", lr=1e-3, lr_final=1e-4, total_steps=100_000).resolve()
     assert c.learning_rate(0) == 1e-3 and c.learning_rate(100_000) == pytest.approx(1e-4)
     assert c.learning_rate(50_000) == pytest.approx(5.5e-4) and c.learning_rate(200_000) == pytest.approx(1e-4)

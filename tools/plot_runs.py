@@ -56,7 +56,7 @@ def main(argv=None) -> None:
             axes[1].plot(steps, running_mean(held, args.smooth), label=label, lw=1.3, color=line.get_color())
     titles = ("training targets", "training targets, by wall clock" if args.wall_clock else "held-out targets")
     for ax, title in zip(axes, titles):
-        ax.set_title(f"{args.title}{title}: strict SR" + (f" (mean of {args.smooth} test epochs)" if args.smooth > 1 else ""),
+        ax.set_title(f"{args.title + ' — ' if args.title else ''}{title}: strict SR" + (f" (mean of {args.smooth} test epochs)" if args.smooth > 1 else ""),
                      fontsize=9)
         ax.set_xlabel("environment steps", fontsize=8)
         ax.set_ylim(-0.02, 1.02)
