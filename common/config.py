@@ -256,7 +256,7 @@ class TrainConfig:
     def learning_rate(self, env_steps: int) -> float:
         """``lr`` at the start, ``lr_final`` from the end of the budget on, linear between."""
         frac = min(1.0, max(0.0, env_steps / self.total_steps))
-        return self.lr + frac * (self.lr_final - self.lr)
+        return (1.0 - frac) * self.lr + frac * self.lr_final  # exactly lr_final at the end
 
     def actor_epsilon(self, actor_index: int, global_step: int) -> float:
         if self.apex_epsilons:

@@ -79,7 +79,7 @@ def test_the_learning_rate_falls_linearly_with_environment_steps_to_lr_final():
     assert TrainConfig(task="grid-5").resolve().lr_final == TrainConfig().lr
     assert TrainConfig(task="stacking-3", lr=1e-3).resolve().lr_final == pytest.approx(1e-4)  # the fast preset's
     c = TrainConfig(task="stacking-2", lr=1e-3, lr_final=1e-4, total_steps=100_000).resolve()
-    assert c.learning_rate(0) == 1e-3 and c.learning_rate(100_000) == pytest.approx(1e-4)
+    assert c.learning_rate(0) == 1e-3 and c.learning_rate(100_000) == 1e-4
     assert c.learning_rate(50_000) == pytest.approx(5.5e-4) and c.learning_rate(200_000) == pytest.approx(1e-4)
     with pytest.raises(ValueError, match="lr_final must be > 0, got 0"):
         TrainConfig(task="stacking-2", lr_final=0.0).resolve()
