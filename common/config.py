@@ -140,9 +140,9 @@ class TrainConfig:
     init_weights: a saved agent (``best.pt``, ``final.pt`` or a learner checkpoint) whose
         network the learner starts from instead of random weights: a curriculum (the 2-block
         agent starts a 3-block run; measured so far, it gained nothing: docs/RESULTS.md) or
-        fine-tuning on new targets. The network must be the same
-        one (its architecture is checked); the optimizer, update count, replay and exploration
-        schedule start fresh. A run resuming from its own checkpoint ignores it. Empty = random.
+        fine-tuning on new targets. The network must be the same one (its architecture is
+        checked); the optimizer, update count, replay and exploration schedule start fresh. A
+        run resuming from its own checkpoint ignores it. Empty = random weights.
     seed: base seed; actor i uses seed + 1000 (i + 1), the evaluator seed + 999.
     """
 
