@@ -91,8 +91,9 @@ def test_every_episode_is_in_its_sources_rerun_recording_with_the_same_frames(ru
     for rrd in sorted(glob.glob(str(root / "actor-0" / "rrd" / "*.rrd"))):
         (entry,) = RrdReader(rrd).recordings()
         name = os.path.basename(rrd)[len("episodes-"):-len(".rrd")]  # "000500", or "000000-2" after a restart
-        first = int(name.split("-")[0])
-        assert entry.recording_id == f"{run_dir.name}-actor-0-from-ep{first}" + name[len(name.split("-")[0]):]
+        first_text, dash, restart = name.partition("-")
+        first = int(first_text)
+        assert entry.recording_id == f"{run_dir.name}-actor-0-from-ep{first}{dash}{restart}"
         in_file = rerun_frames(rrd)
         assert min(in_file) == first and len(in_file) <= EPISODES_PER_RRD
         frames.update(in_file)

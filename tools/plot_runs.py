@@ -45,11 +45,11 @@ def main(argv=None) -> None:
         if not evaluations:
             raise SystemExit(f"error: no test epochs in {run}/evaluations.jsonl")
         steps = [e["env_steps"] for e in evaluations]
-        line, = axes[0].plot(steps, running_mean([e["SR"] for e in evaluations], args.smooth), label=label, lw=1.3)
+        sr = running_mean([e["SR"] for e in evaluations], args.smooth)
+        line, = axes[0].plot(steps, sr, label=label, lw=1.3)
         if args.wall_clock:
             started = os.path.getmtime(os.path.join(run, "config.json"))
-            axes[1].plot([(e["time"] - started) / 60 for e in evaluations], running_mean([e["SR"] for e in evaluations], args.smooth),
-                         label=label, lw=1.3, color=line.get_color())
+            axes[1].plot([(e["time"] - started) / 60 for e in evaluations], sr, label=label, lw=1.3, color=line.get_color())
             continue
         held = [e["heldout"]["SR"] for e in evaluations if isinstance(e.get("heldout"), dict)]
         if len(held) == len(evaluations):
