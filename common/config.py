@@ -44,6 +44,12 @@ class TrainConfig:
         column is always the same input (the outside of the scene marked as wall): one set of
         weights for every column, which is what lets a policy reach targets it never trained on
         (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).
+    mirror: the learner trains on every sampled transition mirrored left to right with
+        probability 1/2 (state, goal and next state flipped, ``left`` and ``right`` swapped).
+        The task is symmetric (random spawn column, kinematic moves, the stability check and
+        both shapings are mirror-invariant; tests/test_envs.py checks it step by step), so a
+        mirrored transition is one the environment could have produced: twice the targets and
+        positions for the same experience. Stacking only; off by default.
     pool: the MLP averages the image over ``pool`` x ``pool`` pixel squares first (4 brings a
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
         1 for the grid world.
@@ -153,6 +159,7 @@ class TrainConfig:
     network: str = "mlp"
     hidden: tuple[int, ...] | None = None
     egocentric: bool = False
+    mirror: bool = False
     pool: int | None = None
     image_size: int = 64
     gamma: float | None = None
@@ -313,6 +320,8 @@ class TrainConfig:
         if c.egocentric and (c.is_grid or c.network != "mlp"):
             raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
                              f"got task {c.task!r} with network {c.network!r}")
+        if c.is_grid and c.mirror:
+            raise ValueError("mirror is for stacking tasks: the grid world's goals are not mirrored with its actions")
         if c.is_grid and c.her:
             raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
         if c.is_grid and c.reward != "sparse":

@@ -36,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs import shaping
+from envs.blocks import ACTIONS, DOWN, LEFT, RIGHT  # noqa: F401  (re-exported: the task's action set)
 from envs.checks import check_step
 from envs.physics import PhysicsParams, PhysicsWorld
 from envs.targets import (
@@ -50,8 +51,6 @@ from envs.targets import (
     validate_targets,
 )
 
-ACTIONS = ("left", "right", "down")
-LEFT, RIGHT, DOWN = range(3)
 
 
 def _pixels_per_cell(pixels: np.ndarray, grid_width: int, size: int) -> int:

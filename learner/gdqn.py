@@ -15,6 +15,11 @@ With prioritized replay each transition's loss is weighed by its importance weig
 batch's ``weights``, all 1 with uniform sampling: then this is the plain mean), and the
 update's |δ_i| = |y_i - Q(s_i, g_i, a_i)| are the transitions' new priorities
 (replay/priorities.py).
+
+With ``mirror`` (stacking) each sampled transition is, with probability 1/2, replaced by its
+mirror image before the loss: s, g and s' flipped left to right and the actions ``left`` and
+``right`` swapped (``mirror_transitions``). The reward and discount stay: the environment is
+symmetric, so the mirrored transition is one it could have produced.
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import torch
 from torch.nn import functional as F
 
 from common.networks import QNetwork
+from envs.blocks import LEFT, RIGHT
 
 
 def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
@@ -42,6 +48,16 @@ def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tenso
     }
 
 
+def mirror_transitions(b: dict[str, torch.Tensor], mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The transitions where ``mask`` is True mirrored left to right: their images (..., H, W)
+    flipped along W, ``left`` and ``right`` swapped; the others unchanged."""
+    flip = lambda images: torch.where(mask.view(-1, *[1] * (images.dim() - 1)), images.flip(-1), images)  # noqa: E731
+    action = b["action"]
+    swapped = torch.where(action == LEFT, RIGHT, torch.where(action == RIGHT, LEFT, action))
+    return {**b, "obs": flip(b["obs"]), "next_obs": flip(b["next_obs"]), "goal": flip(b["goal"]),
+            "action": torch.where(mask, swapped, action)}
+
+
 class GDQNLearner:
     def __init__(self, online: QNetwork, config, device: torch.device):
         self.config, self.device = config, device
@@ -52,6 +68,7 @@ class GDQNLearner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr,
                                           fused=device.type in ("cpu", "cuda"))
         self.updates = 0
+        self.mirror_random = torch.Generator(device=device).manual_seed(config.seed)
 
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
@@ -83,6 +100,9 @@ class GDQNLearner:
         """One gradient step on a decoded batch; returns metrics, and with prioritized replay
         ``td_abs`` (numpy, per transition: the new priorities)."""
         b = batch_to_tensors(batch, self.device)
+        if self.config.mirror:
+            b = mirror_transitions(b, torch.rand(len(b["action"]), generator=self.mirror_random,
+                                                 device=self.device) < 0.5)
         loss, q, td_abs = self.loss(b)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

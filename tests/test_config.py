@@ -43,6 +43,7 @@ def test_flags_override_and_round_trip_through_json():
         (["--total-steps", "0"], "total_steps"),
         (["--gamma", "1.5"], "gamma"),
         (["--min-replay", "5000", "--replay-capacity", "100"], "min_replay"),
+        (["--task", "grid-5", "--mirror", "true"], "mirror is for stacking"),
     ],
 )
 def test_bad_values_exit_with_a_message_naming_them(argv, message):

@@ -9,6 +9,7 @@ from envs.builder import build, builder_action
 from envs.physics import PhysicsWorld
 from envs.stacking import DOWN, LEFT, RIGHT
 from envs.targets import (
+    GRID_WIDTH,
     PAPER_TARGETS,
     Block,
     Target,
@@ -205,6 +206,44 @@ def test_determinism_under_seed():
 
     assert rollout(11) == rollout(11)
     assert rollout(11) != rollout(12)
+
+
+@pytest.mark.parametrize("reward", ["overlap", "distance"])
+def test_the_task_is_mirror_symmetric(reward):
+    """What the learner's ``mirror`` rests on: a target and its mirror image, with mirrored
+    spawn columns and left/right swapped, give mirrored observations and the same rewards,
+    ends and overlap ratios, step by step (physics stability included)."""
+    rng = np.random.default_rng(3)
+    targets = get_target_set("random-2")[:6] + get_target_set("random-3")[:6] + PAPER_TARGETS[4][:2]
+    for target in targets:
+        mirrored = Target(target.name + "-m", tuple(Block(b.orientation, GRID_WIDTH - b.x - b.width, b.z)
+                                                    for b in target.blocks))
+        env, twin = make(targets=[target], reward=reward), make(targets=[mirrored], reward=reward)
+        for episode in range(4):
+            obs, _ = env.reset(seed=episode)
+            twin.reset(seed=episode)
+
+            def follow():  # the twin's moving block onto the mirror of the env's
+                block = env._moving
+                twin._moving = Block(block.orientation, GRID_WIDTH - block.x - block.width, block.z)
+                twin._last_observation = twin._observation()["observation"]
+                assert np.array_equal(twin._last_observation, env._last_observation[:, ::-1])
+
+            follow()
+            for _ in range(env.max_steps):
+                action = int(rng.choice([LEFT, LEFT, RIGHT, RIGHT, DOWN, DOWN, DOWN]))
+                placed = len(env._placed)
+                obs, r, terminated, truncated, info = env.step(action)
+                twin_obs, twin_r, twin_term, twin_trunc, twin_info = twin.step({LEFT: RIGHT, RIGHT: LEFT}.get(action, action))
+                assert (r, terminated, truncated) == pytest.approx((twin_r, twin_term, twin_trunc)), (target.name, action)
+                if terminated or truncated:
+                    assert (info["reason"], info["OR"]) == (twin_info["reason"], pytest.approx(twin_info["OR"]))
+                    break
+                if len(env._placed) > placed:  # a new block spawned, at a random column in each
+                    follow()
+                else:
+                    assert np.array_equal(twin_obs["observation"], obs["observation"][:, ::-1])
+                assert np.array_equal(twin_obs["desired_goal"], obs["desired_goal"][:, ::-1])
 
 
 def test_tinyrenderer_matches_observation_mask():

@@ -9,7 +9,7 @@ from common import checkpoint, wire
 from common.config import TrainConfig
 from actors.adder import NStepAdder
 from common.networks import QNetwork, export_weights, load_weights, pool_frames, q_function
-from learner.gdqn import GDQNLearner
+from learner.gdqn import GDQNLearner, batch_to_tensors, mirror_transitions
 
 
 def fixed_batch(rng, n=32, size=16):
@@ -34,6 +34,27 @@ def test_learner_step_lowers_the_loss_on_a_fixed_batch(double_dqn, kind):
         last = learner.update(batch)["loss"]
     assert last < 0.5 * first, (first, last)
     assert learner.updates == 201
+
+
+def test_mirror_flips_the_images_and_swaps_left_and_right_where_asked():
+    b = batch_to_tensors(fixed_batch(np.random.default_rng(5), n=6), torch.device("cpu"))
+    b["action"] = torch.tensor([0, 1, 2, 0, 1, 2])  # left, right, down
+    mask = torch.tensor([True, True, True, False, False, False])
+    m = mirror_transitions(b, mask)
+    assert m["action"].tolist() == [1, 0, 2, 0, 1, 2]
+    for key in ("obs", "next_obs", "goal"):
+        assert torch.equal(m[key][:3], b[key][:3].flip(-1)) and torch.equal(m[key][3:], b[key][3:])
+    for key in ("reward", "discount", "weight"):
+        assert torch.equal(m[key], b[key])
+    # A learner with mirror on trains on about half of each batch mirrored.
+    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), TrainConfig(mirror=True).resolve(), torch.device("cpu"))
+    batch = fixed_batch(np.random.default_rng(6), n=256)
+    batch["actions"][:] = 0  # left: a mirrored row is one whose action became right
+    seen = []
+    loss = learner.loss
+    learner.loss = lambda b: seen.append(b["action"].clone()) or loss(b)
+    learner.update(batch)
+    assert 0.35 < seen[0].float().mean().item() < 0.65
 
 
 def test_target_network_syncs_every_k_updates():
