@@ -10,7 +10,9 @@ trained with; the test uses it (reward, image size, network), on the target sets
 ``--targets`` (default: the set it trained on, and its run's held-out set or else the one of its block
 count, ``random-N-heldout``). Every target of a set gets the same number of episodes
 (``--episodes-per-target``, or enough for ``--episodes`` a set), at the run's test
-exploration unless ``--epsilon`` says otherwise. No bus, no other process: this runs on its
+exploration unless ``--epsilon`` says otherwise. ``--break-loops`` tests the agent with a
+per-episode memory that stops it repeating an action in a state it already left that way
+(evaluator/testing.py, ``LoopBreaker``): a different agent, labelled so in the table. No bus, no other process: this runs on its
 own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
 intervals; ``--json`` also writes every figure, per target included.
 """
@@ -88,6 +90,8 @@ def parse(argv):
                        help="at least this many episodes a set, spread evenly over its targets (default 200)")
     parser.add_argument("--epsilon", type=float, default=None, help="exploration during the test (default: the run's eval_epsilon)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the test's environments and exploration")
+    parser.add_argument("--break-loops", action="store_true",
+                        help="in a state met before in the episode, take the best action not yet taken there")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write every result to this JSON file")
     args = parser.parse_args(argv)
     if args.episodes_per_target is not None and args.episodes_per_target < 1:
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
     from common.environment_loop import EnvironmentLoop
     from common.results import test_table
     from envs.targets import target_set_names
-    from evaluator.testing import episodes_per_target_for, run_test, summarize, target_names
+    from evaluator.testing import LoopBreaker, episodes_per_target_for, run_test, summarize, target_names
 
     torch.set_num_threads(1)
     for name in args.targets or ():
@@ -125,7 +129,9 @@ def main(argv=None) -> int:
                     targets = target_names(env)
                     per_target = args.episodes_per_target or episodes_per_target_for(args.episodes, max(1, len(targets)))
                     total = per_target * max(1, len(targets))
-                    loop = EnvironmentLoop(env, policy, np.random.default_rng(args.seed))
+                    actor = LoopBreaker(policy) if args.break_loops else policy
+                    loop = EnvironmentLoop(env, actor, np.random.default_rng(args.seed),
+                                           observers=[actor] if args.break_loops else ())
                     with tqdm(total=total, unit="episode", desc=f"{os.path.basename(path)} on {set_name}",
                               leave=False, dynamic_ncols=True) as bar:
                         episodes = run_test(loop, epsilon, seed=args.seed, episodes_per_target=per_target,
@@ -133,9 +139,11 @@ def main(argv=None) -> int:
                 finally:
                     env.close()
                 summary = dict(summarize(episodes, with_or=not config.is_grid), episodes_per_target=per_target)
-                rows.append((label, set_name, summary))
+                if args.break_loops:
+                    summary["loop_breaks"] = actor.breaks
+                rows.append((label + (" + loop breaker" if args.break_loops else ""), set_name, summary))
                 results.append({"agent": path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
-                                "seed": args.seed, **summary})
+                                "seed": args.seed, "break_loops": args.break_loops, **summary})
     except KeyboardInterrupt:
         print("interrupted: the table holds the tests that finished", file=sys.stderr)
         interrupted = True

@@ -16,6 +16,12 @@ two ways:
 (``common.results``: strict ``SR`` and the paper's ``SR_paper``) with 95% Wilson intervals,
 OR (the mean final overlap ratio, stacking only), mean return and length, the count of each
 way an episode ended (``reasons``) and the strict SR of each target.
+
+``LoopBreaker`` is an optional test-time change to the agent itself (``python -m
+evaluator.evaluate --break-loops``), not to how it is measured: a greedy policy in this
+deterministic task that comes back to a state it was in will go round the same loop until
+the step limit, so the breaker remembers, per episode, the actions taken in each state and on
+a return takes the best-valued action not yet tried there.
 """
 from __future__ import annotations
 
@@ -25,6 +31,37 @@ from typing import Callable
 
 from common.environment_loop import EnvironmentLoop, EpisodeResult
 from common.results import success_rates, wilson_interval
+
+
+class LoopBreaker:
+    """A policy (``act``) and an observer (``begin``) around a ``Policy``: greedy choices avoid
+    actions already taken in the same state (observation and goal) of this episode, best
+    Q-value first; when every action was tried there, the greedy one. Exploration (epsilon)
+    is the wrapped policy's, unchanged. ``breaks`` counts the choices it changed."""
+
+    def __init__(self, policy):
+        self.policy, self.tried, self.breaks = policy, {}, 0
+
+    @property
+    def version(self) -> int:
+        return self.policy.version
+
+    def begin(self, obs) -> None:
+        self.tried = {}
+
+    def step(self, step) -> None:
+        pass
+
+    def act(self, obs, goal, epsilon: float, rng):
+        action, q = self.policy.act(obs, goal, epsilon, rng)
+        tried = self.tried.setdefault((obs.tobytes(), goal.tobytes()), set())
+        if action in tried:
+            untried = [a for a in sorted(range(len(q)), key=lambda a: -q[a]) if a not in tried]
+            if untried:
+                action = untried[0]
+                self.breaks += 1
+        tried.add(action)
+        return action, q
 
 
 def target_names(env) -> tuple[str, ...]:

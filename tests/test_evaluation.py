@@ -147,6 +147,50 @@ def test_the_evaluation_command_takes_a_run_directory_and_defaults_to_train_and_
     assert results[0]["episodes_per_target"] == 1 and results[0]["episodes"] == len(results[0]["SR_by_target"])
 
 
+def test_the_loop_breaker_ends_a_greedy_loop_and_forgets_between_episodes():
+    from common.environment_loop import EnvironmentLoop
+    from common.networks import moving_block_column, pool_frames
+    from evaluator.testing import LoopBreaker
+
+    class Dithering:  # right from even columns, left from odd ones: a loop at the top forever
+        version = 0
+
+        def act(self, obs, goal, epsilon, rng):
+            column = moving_block_column(pool_frames(obs, 4))
+            return (0, np.array([1.0, 0.0, -1.0])) if column % 2 else (1, np.array([0.0, 1.0, -1.0]))
+
+    env = TrainConfig(task="stacking-2").resolve().make_env(max_steps=500)  # broken loops make long episodes
+    try:
+        plain = EnvironmentLoop(env, Dithering(), np.random.default_rng(0))
+        plain.reset(seed=1)
+        result = None
+        while result is None:
+            result = plain.step(0.0)
+        assert result.reason == "truncated"
+        breaker = LoopBreaker(Dithering())
+        loop = EnvironmentLoop(env, breaker, np.random.default_rng(0), observers=[breaker])
+        lengths = []
+        for episode in range(2):
+            loop.reset(seed=1)
+            result = None
+            while result is None:
+                result = loop.step(0.0)
+            assert result.reason != "truncated" and result.length < env.max_steps
+            lengths.append(result.length)
+        assert lengths[0] == lengths[1] and breaker.breaks > 0  # the second episode starts with no memory
+    finally:
+        env.close()
+
+
+def test_the_evaluation_command_can_test_with_the_loop_breaker(tmp_path, capsys):
+    saved_agent(tmp_path / "best.pt")
+    assert evaluate.main([str(tmp_path / "best.pt"), "--targets", "paper-2", "--episodes-per-target", "2",
+                          "--epsilon", "0", "--break-loops", "--json", str(tmp_path / "r.json")]) == 0
+    assert "| best.pt (epoch 3) + loop breaker | paper-2 | 10 |" in capsys.readouterr().out
+    result, = json.loads((tmp_path / "r.json").read_text())
+    assert result["break_loops"] is True and result["loop_breaks"] >= 0 and result["episodes"] == 10
+
+
 def test_the_evaluation_command_names_what_is_wrong(tmp_path):
     with pytest.raises(SystemExit, match="no saved agent at"):
         evaluate.main([str(tmp_path / "missing.pt")])
