@@ -12,8 +12,8 @@ count, ``random-N-heldout``). Every target of a set gets the same number of epis
 (``--episodes-per-target``, or enough for ``--episodes`` a set), at the run's test
 exploration unless ``--epsilon`` says otherwise. ``--break-loops`` tests the agent with a
 per-episode memory that stops it repeating an action in a state it already left that way
-(evaluator/testing.py, ``LoopBreaker``): a different agent, labelled so in the table. No bus, no other process: this runs on its
-own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
+(evaluator/testing.py, ``LoopBreaker``): a different agent, labelled so in the table. No
+bus, no other process: this runs on its own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
 intervals; ``--json`` also writes every figure, per target included.
 """
 from __future__ import annotations

@@ -244,6 +244,8 @@ def test_the_task_is_mirror_symmetric(reward):
                 else:
                     assert np.array_equal(twin_obs["observation"], obs["observation"][:, ::-1])
                 assert np.array_equal(twin_obs["desired_goal"], obs["desired_goal"][:, ::-1])
+        env.close()
+        twin.close()
 
 
 def test_tinyrenderer_matches_observation_mask():
