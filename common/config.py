@@ -111,6 +111,8 @@ class TrainConfig:
     eval_epsilon: exploration during test epochs (default 0.05 for stacking, as DQN tested,
         which breaks greedy left/right loops; 0 (greedy) for the grid world, where any random
         step can spoil a shortest path: at 0.05 a 4-step path succeeds at most ~86% of the time).
+        A stacking agent can also be tested greedily with a loop breaker, offline:
+        ``python -m evaluator.evaluate RUN/final.pt --epsilon 0 --break-loops``.
     total_steps: environment steps of the run, over all actors (default: 100 epochs with the
         paper preset, 40 with the fast one).
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
