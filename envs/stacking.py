@@ -52,7 +52,6 @@ from envs.targets import (
 )
 
 
-
 def _pixels_per_cell(pixels: np.ndarray, grid_width: int, size: int) -> int:
     """k if every frame is exactly its cell image scaled up k times (each cell a k x k square
     of pixels, and every pixel of a square the same cell), else 1. Episode logs then carry

@@ -35,9 +35,9 @@ from common.results import success_rates, wilson_interval
 
 class LoopBreaker:
     """A policy (``act``) and an observer (``begin``) around a ``Policy``: greedy choices avoid
-    actions already taken in the same state (observation and goal) of this episode, best
-    Q-value first; when every action was tried there, the greedy one. Exploration (epsilon)
-    is the wrapped policy's, unchanged. ``breaks`` counts the choices it changed."""
+    actions already taken in the same state of this episode (its observation: the goal stays
+    the same within an episode, and ``begin`` forgets), best Q-value first; when every action
+    was tried there, the greedy one. Exploration (epsilon) is the wrapped policy's, unchanged. ``breaks`` counts the choices it changed."""
 
     def __init__(self, policy):
         self.policy, self.tried, self.breaks = policy, {}, 0
@@ -54,7 +54,7 @@ class LoopBreaker:
 
     def act(self, obs, goal, epsilon: float, rng):
         action, q = self.policy.act(obs, goal, epsilon, rng)
-        tried = self.tried.setdefault((obs.tobytes(), goal.tobytes()), set())
+        tried = self.tried.setdefault(obs.tobytes(), set())
         if action in tried:
             untried = [a for a in sorted(range(len(q)), key=lambda a: -q[a]) if a not in tried]
             if untried:
