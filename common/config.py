@@ -111,8 +111,9 @@ class TrainConfig:
     eval_epsilon: exploration during test epochs (default 0.05 for stacking, as DQN tested,
         which breaks greedy left/right loops; 0 (greedy) for the grid world, where any random
         step can spoil a shortest path: at 0.05 a 4-step path succeeds at most ~86% of the time).
-        A stacking agent can also be tested greedily with a loop breaker, offline:
-        ``python -m evaluator.evaluate RUN/final.pt --epsilon 0 --break-loops``.
+        A stacking agent can also be tested greedily with a loop breaker: in the final test
+        (``final_test_greedy``) or offline, ``python -m evaluator.evaluate RUN/final.pt
+        --epsilon 0 --break-loops``.
     total_steps: environment steps of the run, over all actors (default: 100 epochs with the
         paper preset, 40 with the fast one).
     epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
@@ -131,6 +132,12 @@ class TrainConfig:
     final_test_episodes: after the final test epoch the evaluator tests the final agent and
         the best one on at least this many episodes of each test set, spread evenly over the
         targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
+    final_test_greedy: the final test also tests the final agent greedily (epsilon 0) and
+        greedily with the loop breaker (evaluator/testing.py ``LoopBreaker``: a per-episode
+        memory that stops it repeating an action in a state it came back to), as
+        ``python -m evaluator.evaluate RUN/final.pt --epsilon 0 [--break-loops]`` would;
+        stacking only (the grid world tests greedily already). Roughly triples the final
+        test's time.
     actors: number of actor processes the launcher starts.
     send_every: an actor publishes its transitions in chunks of this many.
     episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
@@ -193,6 +200,7 @@ class TrainConfig:
     test_episodes: int = 0
     heldout_targets: str | None = None
     final_test_episodes: int = 200
+    final_test_greedy: bool = False
     actors: int = 2
     send_every: int = 32
     episode_log_cache: int = 64
@@ -322,6 +330,8 @@ class TrainConfig:
         if c.egocentric and (c.is_grid or c.network != "mlp"):
             raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
                              f"got task {c.task!r} with network {c.network!r}")
+        if c.is_grid and c.final_test_greedy:
+            raise ValueError("final_test_greedy is for stacking tasks: the grid world's tests are greedy already")
         if c.is_grid and c.mirror:
             raise ValueError("mirror is for stacking tasks: the grid world's goals are not mirrored with its actions")
         if c.is_grid and c.her:

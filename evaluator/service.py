@@ -16,8 +16,9 @@ final epoch's weights go to ``final.pt``. If training outruns evaluation, bounda
 passed during a test epoch are skipped (and logged); the next test epoch is for the newest
 boundary. After the final test epoch comes the final test: the final and the best agent on at
 least ``final_test_episodes`` episodes of each test set, with 95% intervals, in
-``<run-dir>/final_test.json``; the best epoch's SR is the maximum of many noisy tests and
-overstates its agent, which the final test measures without that bias. Then the evaluator
+``<run-dir>/final_test.json`` (with ``final_test_greedy``, the final agent also at epsilon 0,
+and at epsilon 0 with the loop breaker); the best epoch's SR is the maximum of many noisy tests
+and overstates its agent, which the final test measures without that bias. Then the evaluator
 publishes a control stop: the run is over.
 
 A restarted evaluator resumes: the epochs in ``evaluations.jsonl`` are done and the best of
@@ -43,9 +44,13 @@ from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
 from common.service import Heartbeat
-from evaluator.testing import episodes_per_target_for, run_test, summarize, target_names
+from evaluator.testing import LoopBreaker, episodes_per_target_for, run_test, summarize, target_names
 
 log = logging.getLogger(__name__)
+
+# The agents of a final test (``final_test.json``'s ``agents``), as tables name them.
+AGENT_LABELS = {"final": "final agent", "best": "best agent", "final_greedy": "final agent, greedy",
+                "final_greedy_loop_breaker": "final agent, greedy + loop breaker"}
 
 
 class Evaluator:
@@ -92,12 +97,15 @@ class Evaluator:
     def _beat(self) -> None:
         self.heartbeat.beat(self.stats)
 
-    def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None, loop=None) -> dict:
+    def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None, loop=None,
+              epsilon: float | None = None) -> dict:
         """One test of a set: ``steps`` steps, or at least ``episodes`` spread evenly over its
-        targets; with the set's own loop unless ``loop`` (another policy's) is given."""
+        targets; with the set's own loop unless ``loop`` (another policy's) is given, at
+        ``eval_epsilon`` unless ``epsilon`` is given."""
         targets = target_names(test.env)
         per_target = episodes_per_target_for(episodes, max(1, len(targets))) if episodes else 0
-        ended = run_test(loop or test.loop, self.config.eval_epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
+        epsilon = self.config.eval_epsilon if epsilon is None else epsilon
+        ended = run_test(loop or test.loop, epsilon, seed=int(self.rng.integers(2**31)), steps=steps,
                          episodes_per_target=per_target, targets=targets, on_episode=on_episode, tick=self._beat)
         result = dict(summarize(ended, with_or=not self.config.is_grid), targets=test.name)
         if per_target:
@@ -151,24 +159,34 @@ class Evaluator:
 
     def final_test(self) -> dict:
         """The final agent and the best one, each on every test set, at least
-        ``final_test_episodes`` episodes a set spread evenly over its targets; written to
-        ``final_test.json`` (atomically: a restarted evaluator that finds it does not rerun it)."""
+        ``final_test_episodes`` episodes a set spread evenly over its targets; with
+        ``final_test_greedy`` the final agent also greedily, and greedily with the loop
+        breaker (evaluator/testing.py). Written to ``final_test.json`` (atomically: a
+        restarted evaluator that finds it does not rerun it)."""
         c = self.config
+        variants = [("final", "final", c.eval_epsilon, False), ("best", "best", c.eval_epsilon, False)]
+        if c.final_test_greedy:
+            variants += [("final_greedy", "final", 0.0, False), ("final_greedy_loop_breaker", "final", 0.0, True)]
         agents = {}
-        for name in ("final", "best"):
-            path = os.path.join(self.run_dir, f"{name}.pt")
+        for name, saved, epsilon, break_loops in variants:
+            path = os.path.join(self.run_dir, f"{saved}.pt")
             if not os.path.exists(path):
                 continue
             state = checkpoint.load(path)
             policy = Policy(c, bus=None)
             policy.load_state(state)
+            actor = LoopBreaker(policy) if break_loops else policy
             tests = {}
             for test in self.tests.values():
-                log.info("final test: the %s agent (epoch %d) on %s", name, state["epoch"], test.name)
-                loop = EnvironmentLoop(test.env, policy, self.rng)
-                tests[test.name] = self._test(test, c.final_test_episodes, loop=loop)
-            agents[name] = {"epoch": int(state["epoch"]), "env_steps": int(state.get("env_steps", 0)),
-                            "weight_version": int(state["version"]), "tests": tests}
+                log.info("final test: %s (epoch %d, epsilon %g) on %s", AGENT_LABELS[name], state["epoch"], epsilon,
+                         test.name)
+                loop = EnvironmentLoop(test.env, actor, self.rng, observers=[actor] if break_loops else ())
+                tests[test.name] = self._test(test, c.final_test_episodes, loop=loop, epsilon=epsilon)
+                if break_loops:
+                    tests[test.name]["loop_breaks"], actor.breaks = actor.breaks, 0
+            agents[name] = {"label": AGENT_LABELS[name], "epoch": int(state["epoch"]),
+                            "env_steps": int(state.get("env_steps", 0)), "weight_version": int(state["version"]),
+                            "epsilon": epsilon, "break_loops": break_loops, "tests": tests}
         report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,
                   "agents": agents, "time": time.time()}
         tmp = self.final_test_path + ".tmp"
@@ -179,7 +197,7 @@ class Evaluator:
         os.replace(tmp, self.final_test_path)
         for name, agent in agents.items():
             for set_name, t in agent["tests"].items():
-                log.info("final test, %s agent on %s: SR %.3f [%.3f, %.3f] (paper %.3f) over %d episodes", name,
+                log.info("final test, %s on %s: SR %.3f [%.3f, %.3f] (paper %.3f) over %d episodes", agent["label"],
                          set_name, t["SR"], *t["SR_CI"], t["SR_paper"], t["episodes"])
         return report
 

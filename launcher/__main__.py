@@ -421,7 +421,7 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     report = read_final_test(d) if final_test_done(d, launcher.config.final_epoch) else None
     if report:
         print(f"final test ({os.path.join(d, 'final_test.json')}): strict SR counts step-limit episodes as failures, the paper's SR leaves them out")
-        rows = [(f"{name} (epoch {agent['epoch']})", targets, t) for name, agent in report["agents"].items()
+        rows = [(f"{agent.get('label', name)} (epoch {agent['epoch']})", targets, t) for name, agent in report["agents"].items()
                 for targets, t in agent["tests"].items()]
         print("\n".join(test_table(rows)))
     print(f"checkpoints:    {os.path.join(d, 'checkpoints')} (best agent: {os.path.join(d, 'best.pt')}, "

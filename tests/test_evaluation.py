@@ -191,6 +191,45 @@ def test_the_evaluation_command_can_test_with_the_loop_breaker(tmp_path, capsys)
     assert result["break_loops"] is True and result["loop_breaks"] >= 0 and result["episodes"] == 10
 
 
+def test_the_final_test_can_add_the_final_agent_greedy_and_with_the_loop_breaker(tmp_path, monkeypatch):
+    from common.bus import Bus
+    from evaluator import service
+    from evaluator.service import Evaluator
+    from evaluator.testing import LoopBreaker
+
+    tests_run = []
+
+    def recording_run_test(loop, epsilon, **kwargs):  # what each test really ran with
+        tests_run.append((epsilon, isinstance(loop.policy, LoopBreaker), loop.policy in loop.observers))
+        return run_test(loop, epsilon, **kwargs)
+
+    monkeypatch.setattr(service, "run_test", recording_run_test)
+
+    config = TrainConfig(task="stacking-2", final_test_episodes=5, final_test_greedy=True).resolve()
+    for name in ("final", "best"):
+        saved_agent(tmp_path / f"{name}.pt", epoch=4)
+    bus = Bus("final-test-test")  # no endpoints: the final test needs no other process
+    evaluator = Evaluator(config, bus, str(tmp_path), log_episodes=False)
+    try:
+        report = evaluator.final_test()
+    finally:
+        evaluator.close()
+        bus.close()
+    agents = report["agents"]
+    assert list(agents) == ["final", "best", "final_greedy", "final_greedy_loop_breaker"]
+    assert [(a["epsilon"], a["break_loops"]) for a in agents.values()] == [(0.05, False), (0.05, False), (0.0, False),
+                                                                         (0.0, True)]
+    assert tests_run == [(0.05, False, False), (0.05, False, False), (0.0, False, False), (0.0, True, True)]
+    assert agents["final_greedy_loop_breaker"]["label"] == "final agent, greedy + loop breaker"
+    for agent in agents.values():
+        assert agent["epoch"] == 4 and agent["tests"]["paper-2"]["episodes"] == 5
+    assert agents["final_greedy_loop_breaker"]["tests"]["paper-2"]["loop_breaks"] >= 0
+    assert "loop_breaks" not in agents["final_greedy"]["tests"]["paper-2"]
+    assert json.loads((tmp_path / "final_test.json").read_text())["agents"].keys() == agents.keys()
+    with pytest.raises(ValueError, match="final_test_greedy is for stacking tasks"):
+        TrainConfig(task="grid-5", final_test_greedy=True).resolve()
+
+
 def test_the_evaluation_command_names_what_is_wrong(tmp_path):
     with pytest.raises(SystemExit, match="no saved agent at"):
         evaluate.main([str(tmp_path / "missing.pt")])
@@ -237,6 +276,6 @@ def test_a_run_tests_on_its_held_out_set_chooses_on_its_training_set_and_ends_wi
         assert (paper["episodes"], paper["episodes_per_target"]) == (40, 8)
         assert (held["episodes"], held["episodes_per_target"]) == (78, 2)
     assert checkpoint.load(str(run / "final.pt"))["epoch"] == 2
-    assert "| final (epoch 2) | random-2-heldout | 78 |" in log
+    assert "| final agent (epoch 2) | random-2-heldout | 78 |" in log
     # The held-out episodes are logged beside the training set's, as their own source.
     assert (run / "episodes" / "evaluator-heldout").is_dir() and (run / "episodes" / "evaluator").is_dir()
