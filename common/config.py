@@ -44,10 +44,6 @@ class TrainConfig:
         column is always the same input (the outside of the scene marked as wall): one set of
         weights for every column, which is what lets a policy reach targets it never trained on
         (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).
-    egocentric_rows: with ``egocentric``, the view is also shifted up or down so that the
-        moving block's bottom row is always the same input row: "what is below me, and where
-        the goal wants me" at fixed inputs whatever the structure's height. Doubles the first
-        layer. Off by default.
     mirror: the learner trains on every sampled transition mirrored left to right with
         probability 1/2 (state, goal and next state flipped, ``left`` and ``right`` swapped).
         The task is symmetric (random spawn column, kinematic moves, the stability check and
@@ -172,7 +168,6 @@ class TrainConfig:
     network: str = "mlp"
     hidden: tuple[int, ...] | None = None
     egocentric: bool = False
-    egocentric_rows: bool = False
     mirror: bool = False
     pool: int | None = None
     image_size: int = 64
@@ -335,8 +330,6 @@ class TrainConfig:
         if c.egocentric and (c.is_grid or c.network != "mlp"):
             raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
                              f"got task {c.task!r} with network {c.network!r}")
-        if c.egocentric_rows and not c.egocentric:
-            raise ValueError("egocentric_rows shifts the egocentric view up and down: it needs egocentric true")
         if c.is_grid and c.final_test_greedy:
             raise ValueError("final_test_greedy is for stacking tasks: the grid world's tests are greedy already")
         if c.is_grid and c.mirror:

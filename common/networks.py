@@ -9,8 +9,7 @@ once by the actor, before the wire): the learner's batches are 16x smaller, and 
 frames are grid-aligned, so pooling before or inside the network gives the same input.
 
 The egocentric view (``egocentric``, MLP only) re-centres every input on the moving block
-before the first layer: ``egocentric_view``; sideways, and with ``egocentric_rows`` up and
-down too.
+before the first layer: ``egocentric_view``.
 """
 from __future__ import annotations
 
@@ -32,22 +31,17 @@ class QNetwork(nn.Module):
         16x16, one input per grid cell), which keeps the first layer small.
     egocentric: the MLP sees its (pooled) images shifted sideways so that the moving block's
         left column is always the same input column (``egocentric_view``).
-    egocentric_rows: with ``egocentric``, shifted up or down as well, so that the moving
-        block's bottom row is always the same input row.
     """
 
     def __init__(self, image_shape, n_actions: int, goal_conditioned: bool, kind: str = "mlp",
-                 hidden=(64, 64), pool: int = 1, egocentric: bool = False, egocentric_rows: bool = False):
+                 hidden=(64, 64), pool: int = 1, egocentric: bool = False):
         super().__init__()
         height, width = image_shape
         if egocentric and kind != "mlp":
             raise ValueError(f"the egocentric view is for the MLP, not the {kind}")
-        if egocentric_rows and not egocentric:
-            raise ValueError("egocentric_rows shifts the egocentric view up and down: it needs egocentric")
         self.goal_conditioned, self.kind, self.pool, self.egocentric = goal_conditioned, kind, pool, egocentric
-        self.egocentric_rows = egocentric_rows
         self.arch = (
-            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}{'2d' if egocentric_rows else ''}"
+            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}"
             f"-{'gdqn' if goal_conditioned else 'dqn'}-{height}x{width}-a{n_actions}"
         )
         channels = 2 if goal_conditioned else 1
@@ -57,8 +51,7 @@ class QNetwork(nn.Module):
         if kind == "mlp":
             if height % pool or width % pool:
                 raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
-            layers, size = [], channels * (height // pool) * (width // pool) * (2 if egocentric else 1) * (
-                2 if egocentric_rows else 1)
+            layers, size = [], channels * (height // pool) * (width // pool) * (2 if egocentric else 1)
             for h in hidden:
                 layers += [nn.Linear(size, h), nn.ReLU()]
                 size = h
@@ -92,13 +85,8 @@ class QNetwork(nn.Module):
             images.append(goal)
         pooled = [self._pooled(i.float()) for i in images]
         if self.egocentric:
-            moving = pooled[0].round()  # as pool_frames rounds the actors' frames
-            shift = moving_block_column(moving)
+            shift = moving_block_column(pooled[0].round())  # as pool_frames rounds the actors' frames
             pooled = [egocentric_view(image, shift, WALL if i == 0 else 0.0) for i, image in enumerate(pooled)]
-            if self.egocentric_rows:  # the same shift along the other axis: rows as columns
-                row = moving_block_row(moving)
-                pooled = [egocentric_view(image.transpose(1, 2), row, WALL if i == 0 else 0.0).transpose(1, 2)
-                          for i, image in enumerate(pooled)]
         x = torch.stack(pooled, dim=1) / 255.0
         return x.flatten(1) if self.kind == "mlp" else x
 
@@ -128,18 +116,6 @@ def moving_block_column(obs):
         found = column.any(-1)
         return torch.where(found, column.float().argmax(-1), torch.full_like(found, width // 2, dtype=torch.long))
     return int(column.argmax()) if column.any() else width // 2
-
-
-def moving_block_row(obs):
-    """Bottom row of the moving block in each pooled observation (..., H, W): the last row
-    holding a ``MOVING_BLOCK`` cell; the middle row when there is none. Torch or numpy, as given."""
-    height = obs.shape[-2]
-    row = (obs == MOVING_BLOCK).any(-1)
-    if isinstance(obs, torch.Tensor):
-        found = row.any(-1)
-        last = height - 1 - row.flip(-1).float().argmax(-1)
-        return torch.where(found, last, torch.full_like(found, height // 2, dtype=torch.long))
-    return height - 1 - int(row[::-1].argmax()) if row.any() else height // 2
 
 
 def egocentric_view(images, shift, pad: float):
@@ -188,7 +164,7 @@ def _summing_matrix(size: int, pool: int) -> np.ndarray:
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:
     return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool,
-                    config.egocentric, config.egocentric_rows)
+                    config.egocentric)
 
 
 def export_weights(net: nn.Module) -> dict[str, np.ndarray]:
@@ -235,50 +211,40 @@ def q_function(net: QNetwork):
     # With the egocentric view the goal's part depends on the block's column too: one term per
     # column, kept for the current goal.
     (first_weight, first_bias), rest = layers[0], layers[1:]
-    height, width = net.input_shape
-    canvas = (2 * height if net.egocentric_rows else height, 2 * width if net.egocentric else width)
-    obs_inputs = canvas[0] * canvas[1]
+    obs_inputs = int(np.prod(net.input_shape)) * (2 if net.egocentric else 1)
     obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:]
-    goal_cache: list = [None, {}]  # [the goal image, {block position: its part of the first layer}]
-    # With the egocentric view the observation fills an H x W window of the canvas, placed by
-    # the block's position, and the rest is wall. So per position: the weights of that window
-    # (one H*W product a step) and the wall's constant part, instead of the whole canvas.
-    canvas_weight = obs_weight.reshape(*canvas, -1)
-    windows: dict = {}
+    goal_cache: list = [None, {}]  # [the goal image, {block column: its part of the first layer}]
+    if net.egocentric:
+        # The observation fills W of the canvas's 2W columns; the rest is wall. So per block
+        # column: the weights of the W columns it lands on (contiguous, for one H*W product)
+        # and the wall's constant part, instead of a 2W-wide canvas every step.
+        height, width = net.input_shape
+        canvas_weight = obs_weight.reshape(height, 2 * width, -1)
+        window = [canvas_weight[:, width - s:2 * width - s] for s in range(width)]
+        obs_weights = [w.reshape(height * width, -1).copy() for w in window]
+        wall_terms = [(canvas_weight.sum((0, 1)) - w.sum((0, 1))) * (WALL / 255.0) for w in window]
 
-    def window(position) -> tuple[np.ndarray, np.ndarray]:
-        if position not in windows:
-            row, column = position
-            top = height - row if net.egocentric_rows else 0
-            w = canvas_weight[top:top + height, width - column:2 * width - column]
-            windows[position] = (w.reshape(height * width, -1).copy(),
-                                 (canvas_weight.sum((0, 1)) - w.sum((0, 1))) * (WALL / 255.0))
-        return windows[position]
-
-    def goal_term(goal: np.ndarray, position) -> np.ndarray:
+    def goal_term(goal: np.ndarray, shift: int) -> np.ndarray:
         if not net.goal_conditioned:
             return first_bias
         if goal_cache[0] is None or not np.array_equal(goal_cache[0], goal):
             goal_cache[:] = [np.array(goal), {}]
         terms = goal_cache[1]
-        if position not in terms:
+        if shift not in terms:
             pooled = pool_frames(goal, net.pool).astype(np.float32)
             if net.egocentric:
-                pooled = egocentric_view(pooled, position[1], 0.0)
-            if net.egocentric_rows:
-                pooled = egocentric_view(pooled.T, position[0], 0.0).T
-            terms[position] = pooled.reshape(-1) / 255.0 @ goal_weight + first_bias
-        return terms[position]
+                pooled = egocentric_view(pooled, shift, 0.0)
+            terms[shift] = pooled.reshape(-1) / 255.0 @ goal_weight + first_bias
+        return terms[shift]
 
     def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         pooled = pool_frames(obs, net.pool)
         x = pooled.reshape(-1).astype(np.float32) / 255.0
         if net.egocentric:
-            position = (moving_block_row(pooled) if net.egocentric_rows else 0, moving_block_column(pooled))
-            weight, wall_term = window(position)
-            x = x @ weight + wall_term + goal_term(goal, position)
+            shift = moving_block_column(pooled)
+            x = x @ obs_weights[shift] + wall_terms[shift] + goal_term(goal, shift)
         else:
-            x = x @ obs_weight + goal_term(goal, (0, 0))
+            x = x @ obs_weight + goal_term(goal, 0)
         for weight, bias in rest:
             x = np.maximum(x, 0.0) @ weight + bias
         return x

@@ -204,16 +204,13 @@ def test_adder_publishes_pooled_frames_and_goals():
     assert chunk["hindsight_goals"].shape == (0, 4, 4)
 
 
-@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden, egocentric, rows", [
-    ("mlp", True, 64, 4, (64, 64), False, False), ("mlp", False, 64, 4, (64, 64), False, False),
-    ("mlp", True, 7, 1, (64, 64), False, False), ("mlp", True, 16, 4, (), False, False),
-    ("cnn", True, 40, 1, (64, 64), False, False), ("mlp", True, 64, 4, (64, 64), True, False),
-    ("mlp", False, 64, 4, (8,), True, False), ("mlp", True, 64, 4, (64, 64), True, True),
-    ("mlp", False, 64, 4, (8,), True, True)])
-def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden, egocentric, rows):
+@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden, egocentric", [
+    ("mlp", True, 64, 4, (64, 64), False), ("mlp", False, 64, 4, (64, 64), False), ("mlp", True, 7, 1, (64, 64), False),
+    ("mlp", True, 16, 4, (), False), ("cnn", True, 40, 1, (64, 64), False), ("mlp", True, 64, 4, (64, 64), True),
+    ("mlp", False, 64, 4, (8,), True)])
+def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden, egocentric):
     torch.manual_seed(0)
-    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden, egocentric=egocentric,
-                   egocentric_rows=rows).eval()
+    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden, egocentric=egocentric).eval()
     q = q_function(net)  # one function for every call: its per-goal cache must follow goal changes
     rng = np.random.default_rng(1)
 
@@ -231,10 +228,10 @@ def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, siz
     q(aligned, goal_in_place)
     goal_in_place[:] = 255 - goal_in_place  # the same array, changed: must not be served from the cache
     np.testing.assert_allclose(q(aligned, goal_in_place), torch_q(aligned, goal_in_place), rtol=1e-5, atol=1e-6)
-    if egocentric:  # the same goal with the moving block elsewhere: one cached term per position
-        for x, y in ((0, 0), (5, 3), (11, 0), (3, 9), (5, 3)):
+    if egocentric:  # the same goal with the moving block at other columns: one cached term per column
+        for x in (0, 5, 11, 3):
             state = aligned.copy()
-            state[y * pool:(y + 2) * pool, x * pool:(x + 5) * pool] = 128
+            state[:pool, x * pool:(x + 5) * pool] = 128
             np.testing.assert_allclose(q(state, aligned), torch_q(state, aligned), rtol=1e-5, atol=1e-6)
 
 
@@ -259,34 +256,6 @@ def test_the_egocentric_view_puts_the_moving_block_at_one_column_and_marks_the_w
     np.testing.assert_array_equal(torch_view[1, 0].numpy(), egocentric_view(np.roll(obs, 1, axis=1), 3, WALL)[0])
     with pytest.raises(ValueError, match="egocentric view is for the MLP"):
         QNetwork((40, 40), 3, True, kind="cnn", egocentric=True)
-
-
-def test_the_egocentric_rows_put_the_moving_block_at_one_row_and_column():
-    from common.networks import WALL, moving_block_row
-
-    net = QNetwork((16, 16), 3, True, pool=1, hidden=(4,), egocentric=True, egocentric_rows=True)
-    assert net.arch == "mlp-4-pool1-ego2d-gdqn-16x16-a3"
-    views = []
-    for row, column in ((1, 3), (9, 10)):  # the same block and the structure right below it, elsewhere
-        obs, goal = np.zeros((16, 16), np.uint8), np.zeros((16, 16), np.uint8)
-        obs[row - 1:row + 1, column:column + 2] = 128  # a 2 x 2 block, bottom row `row`
-        obs[row + 1, column:column + 4] = 255
-        goal[row + 1, column:column + 4] = goal[row - 1:row + 1, column + 2:column + 4] = 255
-        assert moving_block_row(obs) == row and moving_block_row(torch.from_numpy(obs)[None]).tolist() == [row]
-        x = net.prepare(torch.from_numpy(obs)[None], torch.from_numpy(goal)[None]).reshape(2, 32, 32)
-        views.append(x)
-    state, goal = (v.numpy() * 255 for v in views[0])  # back to grey levels
-    np.testing.assert_allclose(state[15:17, 16:18], 128)  # bottom row on row H = 16, column W
-    np.testing.assert_allclose(state[17, 16:20], 255)
-    np.testing.assert_allclose(goal[15:17, 18:20], 255)  # where the goal wants a block: beside me
-    # Inside the scene in both, the view around the block is the same wherever the block is.
-    np.testing.assert_array_equal(views[0][:, 15:23, 13:22].numpy(), views[1][:, 15:23, 13:22].numpy())
-    assert state[0, 16] == pytest.approx(WALL)  # above the scene: outside, marked as wall
-    assert moving_block_row(np.zeros((16, 16))) == 8
-    with pytest.raises(ValueError, match="needs egocentric"):
-        QNetwork((16, 16), 3, True, egocentric_rows=True)
-    with pytest.raises(ValueError, match="needs egocentric true"):
-        TrainConfig(task="stacking-2", egocentric_rows=True).resolve()
 
 
 def test_device_choice():
