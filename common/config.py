@@ -136,8 +136,8 @@ class TrainConfig:
         greedily with the loop breaker (evaluator/testing.py ``LoopBreaker``: a per-episode
         memory that stops it repeating an action in a state it came back to), as
         ``python -m evaluator.evaluate RUN/final.pt --epsilon 0 [--break-loops]`` would;
-        stacking only (the grid world tests greedily already). Roughly triples the final
-        test's time.
+        stacking only (the grid world tests greedily already). Two more tests of the final
+        agent, the greedy one the slower (its looping episodes run to the step limit).
     actors: number of actor processes the launcher starts.
     send_every: an actor publishes its transitions in chunks of this many.
     episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
