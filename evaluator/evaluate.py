@@ -109,10 +109,9 @@ def main(argv=None) -> int:
     import torch
     from tqdm import tqdm
 
-    from common.environment_loop import EnvironmentLoop
     from common.results import test_table
     from envs.targets import target_set_names
-    from evaluator.testing import LoopBreaker, episodes_per_target_for, run_test, summarize, target_names
+    from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
     torch.set_num_threads(1)
     for name in args.targets or ():
@@ -129,9 +128,7 @@ def main(argv=None) -> int:
                     targets = target_names(env)
                     per_target = args.episodes_per_target or episodes_per_target_for(args.episodes, max(1, len(targets)))
                     total = per_target * max(1, len(targets))
-                    actor = LoopBreaker(policy) if args.break_loops else policy
-                    loop = EnvironmentLoop(env, actor, np.random.default_rng(args.seed),
-                                           observers=[actor] if args.break_loops else ())
+                    loop = agent_loop(env, policy, np.random.default_rng(args.seed), args.break_loops)
                     with tqdm(total=total, unit="episode", desc=f"{os.path.basename(path)} on {set_name}",
                               leave=False, dynamic_ncols=True) as bar:
                         episodes = run_test(loop, epsilon, seed=args.seed, episodes_per_target=per_target,
@@ -140,7 +137,7 @@ def main(argv=None) -> int:
                     env.close()
                 summary = dict(summarize(episodes, with_or=not config.is_grid), episodes_per_target=per_target)
                 if args.break_loops:
-                    summary["loop_breaks"] = actor.breaks
+                    summary["loop_breaks"] = loop.policy.breaks
                 rows.append((label + (" + loop breaker" if args.break_loops else ""), set_name, summary))
                 results.append({"agent": path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
                                 "seed": args.seed, "break_loops": args.break_loops, **summary})

@@ -44,7 +44,7 @@ from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
 from common.service import Heartbeat
-from evaluator.testing import LoopBreaker, episodes_per_target_for, run_test, summarize, target_names
+from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
 log = logging.getLogger(__name__)
 
@@ -167,23 +167,25 @@ class Evaluator:
         variants = [("final", "final", c.eval_epsilon, False), ("best", "best", c.eval_epsilon, False)]
         if c.final_test_greedy:
             variants += [("final_greedy", "final", 0.0, False), ("final_greedy_loop_breaker", "final", 0.0, True)]
-        agents = {}
+        agents, policies = {}, {}
         for name, saved, epsilon, break_loops in variants:
             path = os.path.join(self.run_dir, f"{saved}.pt")
             if not os.path.exists(path):
                 continue
-            state = checkpoint.load(path)
-            policy = Policy(c, bus=None)
-            policy.load_state(state)
-            actor = LoopBreaker(policy) if break_loops else policy
+            if saved not in policies:  # the final agent serves up to three variants: load it once
+                state = checkpoint.load(path)
+                policy = Policy(c, bus=None)
+                policy.load_state(state)
+                policies[saved] = policy, state
+            policy, state = policies[saved]
             tests = {}
             for test in self.tests.values():
                 log.info("final test: %s (epoch %d, epsilon %g) on %s", AGENT_LABELS[name], state["epoch"], epsilon,
                          test.name)
-                loop = EnvironmentLoop(test.env, actor, self.rng, observers=[actor] if break_loops else ())
+                loop = agent_loop(test.env, policy, self.rng, break_loops)
                 tests[test.name] = self._test(test, c.final_test_episodes, loop=loop, epsilon=epsilon)
                 if break_loops:
-                    tests[test.name]["loop_breaks"], actor.breaks = actor.breaks, 0
+                    tests[test.name]["loop_breaks"] = loop.policy.breaks
             agents[name] = {"label": AGENT_LABELS[name], "epoch": int(state["epoch"]),
                             "env_steps": int(state.get("env_steps", 0)), "weight_version": int(state["version"]),
                             "epsilon": epsilon, "break_loops": break_loops, "tests": tests}

@@ -37,7 +37,8 @@ class LoopBreaker:
     """A policy (``act``) and an observer (``begin``) around a ``Policy``: greedy choices avoid
     actions already taken in the same state of this episode (its observation: the goal stays
     the same within an episode, and ``begin`` forgets), best Q-value first; when every action
-    was tried there, the greedy one. Exploration (epsilon) is the wrapped policy's, unchanged. ``breaks`` counts the choices it changed."""
+    was tried there, the greedy one. Exploration (epsilon) is the wrapped policy's, unchanged.
+    ``breaks`` counts the choices it changed."""
 
     def __init__(self, policy):
         self.policy, self.tried, self.breaks = policy, {}, 0
@@ -62,6 +63,15 @@ class LoopBreaker:
                 self.breaks += 1
         tried.add(action)
         return action, q
+
+
+def agent_loop(env, policy, rng, break_loops: bool = False) -> EnvironmentLoop:
+    """The loop a test runs ``policy`` in; with ``break_loops`` the policy wrapped in a fresh
+    ``LoopBreaker``, which acts and observes (its count: ``loop.policy.breaks``)."""
+    if not break_loops:
+        return EnvironmentLoop(env, policy, rng)
+    breaker = LoopBreaker(policy)
+    return EnvironmentLoop(env, breaker, rng, observers=[breaker])
 
 
 def target_names(env) -> tuple[str, ...]:
