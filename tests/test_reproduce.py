@@ -8,10 +8,11 @@ import sys
 from common.results import best_evaluation, paper_sr, read_evaluations
 from tests.helpers import ROOT, wait_for
 
-# Five epoch boundaries: the grid world trains at thousands of steps/s, and an evaluator that
-# falls behind skips to the newest boundary (CI once saw only epoch 2 of 2), so a run that
-# must show two test epochs needs more than two boundaries.
-TINY = "--total-steps 1500 --epoch-steps 300 --test-steps 60 --min-replay 100"
+# Ten epoch boundaries: the grid world trains at thousands of steps/s, and an evaluator that
+# falls behind skips to the newest boundary (CI once saw only epoch 2 of 2; under the loaded
+# suite a run of five boundaries once had its first test at the last), so a run that must show
+# two test epochs needs many more than two boundaries.
+TINY = "--total-steps 3000 --epoch-steps 300 --test-steps 60 --min-replay 100"
 
 
 def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
