@@ -60,7 +60,7 @@ class ActorService:
         self.stay = stay  # after the budget, wait for the run's stop instead of returning
         self.source = source or f"actor-{index}"
         self.role = role
-        self.env = config.make_env()
+        self.env = config.make_actor_env()
         self.policy = Policy(config, bus)
         # Hindsight relabelling takes its rewards from the environment's own compute_reward.
         self.adder = NStepAdder(config.n_step, config.gamma, self.env.compute_reward if config.her else None,

@@ -129,6 +129,14 @@ class TrainConfig:
         the training targets (e.g. ``random-3-heldout``), reported as ``heldout``; it never
         chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N`` or
         ``random-N-more``, else ``none``.
+    practice_targets: more target sets the actors also train on, comma-separated (e.g.
+        ``paper-2,paper-3`` with ``stacking-4``): a curriculum within one run. Each actor
+        episode draws its target uniformly from the task's targets and these together, so the
+        smaller structures give a sparse-reward agent successes to learn from long before it
+        completes a target of the task; the evaluator still tests the task's targets (and the
+        held-out set) only, so the best agent and every reported SR are about the task. Their
+        step limit is the one of the largest target. Stacking only; ``none`` (the default) =
+        the task's targets alone.
     final_test_episodes: after the final test epoch the evaluator tests the final agent and
         the best one on at least this many episodes of each test set, spread evenly over the
         targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
@@ -199,6 +207,7 @@ class TrainConfig:
     test_steps: int | None = None
     test_episodes: int = 0
     heldout_targets: str | None = None
+    practice_targets: str = "none"
     final_test_episodes: int = 200
     final_test_greedy: bool = False
     actors: int = 2
@@ -253,6 +262,19 @@ class TrainConfig:
 
         env_id, kwargs = self.env_id_and_kwargs(target_set)
         return envs.make(env_id, **kwargs, **extra)
+
+    @property
+    def practice_sets(self) -> tuple[str, ...]:
+        return () if self.practice_targets in ("", "none") else tuple(self.practice_targets.split(","))
+
+    def make_actor_env(self):
+        """The environment actors train in: the task's targets plus ``practice_targets``."""
+        if not self.practice_sets:
+            return self.make_env()
+        from envs.targets import get_target_set
+
+        targets = [t for name in (self.target_set,) + self.practice_sets for t in get_target_set(name)]
+        return self.make_env(targets=targets)
 
     @property
     def final_epoch(self) -> int:
@@ -320,6 +342,19 @@ class TrainConfig:
             if c.heldout_targets == c.target_set:
                 raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
                                  "needs targets the agent does not train on")
+        if c.practice_sets:
+            if c.is_grid:
+                raise ValueError(f"practice_targets is for stacking tasks; the grid world has no target sets, "
+                                 f"got {c.practice_targets!r}")
+            from envs.targets import target_set_names
+
+            for name in c.practice_sets:
+                if name not in target_set_names():
+                    raise ValueError(f"unknown set {name!r} in practice_targets {c.practice_targets!r}; allowed: "
+                                     f"none or a comma-separated list of {', '.join(target_set_names())}")
+                if name in (c.target_set, c.heldout_targets):
+                    role = "the training set" if name == c.target_set else "the held-out set"
+                    raise ValueError(f"practice_targets {c.practice_targets!r} names {role} {name!r}")
         _choice("agent", c.agent, AGENTS)
         _choice("preset", c.preset, PRESETS)
         _choice("network", c.network, NETWORKS)

@@ -303,7 +303,8 @@ def main(argv=None) -> int:
     args = parse(argv)
     launcher = Launcher(args)
     c = launcher.config
-    print(f"run {launcher.run}: {c.task}, {c.agent}, reward {c.reward}, preset {c.preset}, {c.actors} actors, "
+    practice = f" (actors also practise on {', '.join(c.practice_sets)})" if c.practice_sets else ""
+    print(f"run {launcher.run}: {c.task}{practice}, {c.agent}, reward {c.reward}, preset {c.preset}, {c.actors} actors, "
           f"{c.total_steps:,} steps\nrun directory {launcher.run_dir}", flush=True)
     if launcher.continued:
         print("continuing the run in this directory: its learner checkpoint, replay snapshot and test epochs are picked up"

@@ -11,6 +11,7 @@ from common.config import TrainConfig
 from common.environment_loop import EnvironmentLoop
 from common.policy import Policy
 from common.results import paper_sr, success_rates, wilson_interval
+from envs.targets import get_target_set
 from evaluator import evaluate
 from evaluator.testing import episodes_per_target_for, run_test, summarize
 from tests.helpers import check_run_dir, launch, wait_for_launcher
@@ -279,3 +280,29 @@ def test_a_run_tests_on_its_held_out_set_chooses_on_its_training_set_and_ends_wi
     assert "| final agent (epoch 2) | random-2-heldout | 78 |" in log
     # The held-out episodes are logged beside the training set's, as their own source.
     assert (run / "episodes" / "evaluator-heldout").is_dir() and (run / "episodes" / "evaluator").is_dir()
+
+
+def test_practice_targets_join_the_actors_targets_but_not_the_tests():
+    config = TrainConfig(task="stacking-4", reward="sparse", practice_targets="paper-2,paper-3").resolve()
+    assert config.test_sets == ("paper-4",)
+    env, practice = config.make_env(), config.make_actor_env()
+    try:
+        assert sorted(t.name for t in practice.unwrapped.targets) == sorted(
+            t.name for t in env.unwrapped.targets + get_target_set("paper-2") + get_target_set("paper-3"))
+        assert practice.unwrapped.max_steps == env.unwrapped.max_steps == 128  # the largest target's
+        seen = {practice.reset(seed=s)[1]["target"][0] for s in range(60)}
+        assert seen == {"2", "3", "4"}  # every size is drawn
+    finally:
+        env.close()
+        practice.close()
+    plain = TrainConfig(task="stacking-4").resolve().make_actor_env()
+    assert plain.unwrapped.target_set == "paper-4"
+    plain.close()
+    with pytest.raises(ValueError, match="unknown set 'paper-9' in practice_targets 'paper-2,paper-9'"):
+        TrainConfig(task="stacking-4", practice_targets="paper-2,paper-9").resolve()
+    with pytest.raises(ValueError, match="names the training set 'paper-4'"):
+        TrainConfig(task="stacking-4", practice_targets="paper-4").resolve()
+    with pytest.raises(ValueError, match="names the held-out set 'random-3-heldout'"):
+        TrainConfig(task="stacking:random-3", practice_targets="random-3-heldout").resolve()
+    with pytest.raises(ValueError, match="grid world has no target sets"):
+        TrainConfig(task="grid-5", practice_targets="paper-2").resolve()
