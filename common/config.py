@@ -135,8 +135,9 @@ class TrainConfig:
         smaller structures give a sparse-reward agent successes to learn from long before it
         completes a target of the task; the evaluator still tests the task's targets (and the
         held-out set) only, so the best agent and every reported SR are about the task. Their
-        step limit is the one of the largest target. Stacking only; ``none`` (the default) =
-        the task's targets alone.
+        step limit is the one of the largest target. Measured at 4 blocks, sparse, egocentric:
+        no gain over two seeds (docs/RESULTS.md). Stacking only; ``none`` (the default) = the
+        task's targets alone.
     final_test_episodes: after the final test epoch the evaluator tests the final agent and
         the best one on at least this many episodes of each test set, spread evenly over the
         targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
