@@ -323,36 +323,31 @@ class TrainConfig:
             )
         if c.is_grid and c.grid_size < 2:
             raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
-        if not c.is_grid:
-            from envs.targets import target_set_names
-
-            if c.target_set not in target_set_names():  # by name: building a random set runs physics
-                raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(target_set_names())}")
         if c.heldout_targets is None:
             random_set = re.fullmatch(r"random-(\d+)(-more)?", "" if c.is_grid else c.target_set)
             c.heldout_targets = f"random-{random_set.group(1)}-heldout" if random_set else "none"
-        if c.heldout_targets != "none":
-            if c.is_grid:
-                raise ValueError(f"heldout_targets is for stacking tasks; the grid world has no target sets, "
-                                 f"got {c.heldout_targets!r}")
+        if c.is_grid:
+            for field, given in (("heldout_targets", c.heldout_targets != "none"),
+                                 ("practice_targets", bool(c.practice_sets))):
+                if given:
+                    raise ValueError(f"{field} is for stacking tasks; the grid world has no target sets, "
+                                     f"got {getattr(c, field)!r}")
+        else:
             from envs.targets import target_set_names
 
-            if c.heldout_targets not in target_set_names():
-                raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, "
-                                 f"{', '.join(target_set_names())}")
-            if c.heldout_targets == c.target_set:
-                raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
-                                 "needs targets the agent does not train on")
-        if c.practice_sets:
-            if c.is_grid:
-                raise ValueError(f"practice_targets is for stacking tasks; the grid world has no target sets, "
-                                 f"got {c.practice_targets!r}")
-            from envs.targets import target_set_names
-
+            known = target_set_names()  # by name: building a random set runs physics
+            if c.target_set not in known:
+                raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(known)}")
+            if c.heldout_targets != "none":
+                if c.heldout_targets not in known:
+                    raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, {', '.join(known)}")
+                if c.heldout_targets == c.target_set:
+                    raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
+                                     "needs targets the agent does not train on")
             for name in c.practice_sets:
-                if name not in target_set_names():
+                if name not in known:
                     raise ValueError(f"unknown set {name!r} in practice_targets {c.practice_targets!r}; allowed: "
-                                     f"none or a comma-separated list of {', '.join(target_set_names())}")
+                                     f"none or a comma-separated list of {', '.join(known)}")
                 if name in (c.target_set, c.heldout_targets):
                     role = "the training set" if name == c.target_set else "the held-out set"
                     raise ValueError(f"practice_targets {c.practice_targets!r} names {role} {name!r}")
