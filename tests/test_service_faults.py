@@ -142,6 +142,17 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     return out
 
 
+def alive_among(bus, expected: set[str], tries: int = 5) -> set[str]:
+    """Who is alive, asked up to ``tries`` times until all of ``expected`` answered: under the
+    loaded suite one liveliness query has missed a token whose holder was running throughout."""
+    seen: set[str] = set()
+    for _ in range(tries):
+        seen |= set(bus.alive(timeout=2.0))
+        if expected <= seen:
+            break
+    return seen
+
+
 def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_completes(tmp_path, port):
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
@@ -153,8 +164,9 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     sent = 0
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
-        alive_before = set(bus.alive())
-        assert {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"} <= alive_before
+        everyone = {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"}
+        alive_before = alive_among(bus, everyone)
+        assert everyone <= alive_before
         for _ in range(70):
             for key, payload in hostile_messages(bus, rng):
                 bus.put(key, payload)
@@ -162,7 +174,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
         for _ in range(50):  # garbage sample requests and weight queries
             for reply in bus.request(bus.keys.sample, rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), timeout=2.0):
                 pass
-        assert alive_before <= set(bus.alive()), "a service lost its liveliness token"
+        assert alive_before <= alive_among(bus, alive_before), "a service lost its liveliness token"
     finally:
         bus.close()
     summary, _ = finish(launcher, tmp_path, 300)
