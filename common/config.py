@@ -20,6 +20,9 @@ from envs import REWARD_MODES
 PRESETS = ("fast", "paper")
 AGENTS = ("gdqn", "dqn")
 NETWORKS = ("mlp", "cnn")
+# Fields a former version had, each with the value at which it changed nothing: saved agents
+# and run directories that carry one at that value still load (TrainConfig.from_json).
+REMOVED_FIELDS = {"egocentric_rows": False}
 
 
 @dataclasses.dataclass
@@ -448,7 +451,15 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
+        """A saved configuration. A field since removed is accepted at the value that made it a
+        no-op (``REMOVED_FIELDS``), so agents saved before the removal still load; at any other
+        value the agent needs code this version lacks, and that is an error naming the field."""
         data = json.loads(text)
+        for name, inert in REMOVED_FIELDS.items():
+            value = data.pop(name, inert)
+            if value != inert:
+                raise ValueError(f"it was trained with {name} = {value!r}, an option this version no "
+                                 f"longer has (only {name} = {inert!r} loads)")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

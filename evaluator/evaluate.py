@@ -12,7 +12,10 @@ count, ``random-N-heldout``). Every target of a set gets the same number of epis
 (``--episodes-per-target``, or enough for ``--episodes`` a set), at the run's test
 exploration unless ``--epsilon`` says otherwise. ``--break-loops`` tests the agent with a
 per-episode memory that stops it repeating an action in a state it already left that way
-(evaluator/testing.py, ``LoopBreaker``): a different agent, labelled so in the table. No
+(evaluator/testing.py, ``LoopBreaker``): a different agent, labelled so in the table.
+``--ensemble`` tests all the agents named as one, greedy on the mean of their Q-values
+(``Ensemble``; they must share the task's reward, discount and image size; the first one's
+configuration sets the test). No
 bus, no other process: this runs on its own. The table gives strict SR and the paper's SR (common/results.py) with 95% Wilson
 intervals; ``--json`` also writes every figure, per target included.
 """
@@ -78,6 +81,22 @@ def load_agent(path: str, targets_given: bool):
     return path, label, config, policy
 
 
+def ensemble_of(agents):
+    """The agents as one (path, label, config, policy) entry; exits naming what they disagree on."""
+    from evaluator.testing import Ensemble
+
+    if len(agents) < 2:
+        raise SystemExit(f"error: --ensemble needs at least two agents, got {len(agents)}")
+    first = agents[0][2]
+    for path, _, config, _ in agents[1:]:
+        for field in ("is_grid", "reward", "gamma", "grid_size" if first.is_grid else "image_size"):
+            if getattr(config, field) != getattr(first, field):
+                raise SystemExit(f"error: {path} has {field} = {getattr(config, field)!r}, "
+                                 f"{agents[0][0]} has {getattr(first, field)!r}: an ensemble's agents must agree")
+    label = f"ensemble of {len(agents)} (" + ", ".join(os.path.relpath(path) for path, *_ in agents) + ")"
+    return agents[0][0], label, first, Ensemble([policy for *_, policy in agents])
+
+
 def parse(argv):
     parser = argparse.ArgumentParser(prog="python -m evaluator.evaluate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,6 +111,8 @@ def parse(argv):
     parser.add_argument("--seed", type=int, default=0, help="seed of the test's environments and exploration")
     parser.add_argument("--break-loops", action="store_true",
                         help="in a state met before in the episode, take the best action not yet taken there")
+    parser.add_argument("--ensemble", action="store_true",
+                        help="test all the agents as one, acting on the mean of their Q-values")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write every result to this JSON file")
     args = parser.parse_args(argv)
     if args.episodes_per_target is not None and args.episodes_per_target < 1:
@@ -118,6 +139,8 @@ def main(argv=None) -> int:
         if name not in target_set_names():
             raise SystemExit(f"error: unknown target set {name!r}; allowed: {', '.join(target_set_names())}")
     agents = [load_agent(path, bool(args.targets)) for path in paths]  # every one checked before any test runs
+    if args.ensemble:
+        agents = [ensemble_of(agents)]
     rows, results, interrupted = [], [], False
     try:
         for path, label, config, policy in agents:
@@ -139,7 +162,7 @@ def main(argv=None) -> int:
                 if args.break_loops:
                     summary["loop_breaks"] = loop.policy.breaks
                 rows.append((label + (" + loop breaker" if args.break_loops else ""), set_name, summary))
-                results.append({"agent": path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
+                results.append({"agent": label if args.ensemble else path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
                                 "seed": args.seed, "break_loops": args.break_loops, **summary})
     except KeyboardInterrupt:
         print("interrupted: the table holds the tests that finished", file=sys.stderr)

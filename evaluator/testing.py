@@ -22,12 +22,19 @@ evaluator.evaluate --break-loops``), not to how it is measured: a greedy policy 
 deterministic task that comes back to a state it was in will go round the same loop until
 the step limit, so the breaker remembers, per episode, the actions taken in each state and on
 a return takes the best-valued action not yet tried there.
+
+``Ensemble`` is another test-time agent (``--ensemble``): several saved agents of the same
+task acting together, greedy on the mean of their Q-values, the usual way to combine
+value-based agents. Its cost is the training of every member; a table that reports one says
+how many members it has.
 """
 from __future__ import annotations
 
 import collections
 import math
 from typing import Callable
+
+import numpy as np
 
 from common.environment_loop import EnvironmentLoop, EpisodeResult
 from common.results import success_rates, wilson_interval
@@ -63,6 +70,26 @@ class LoopBreaker:
                 self.breaks += 1
         tried.add(action)
         return action, q
+
+
+class Ensemble:
+    """A policy that acts on the mean of its members' Q-values (``Policy`` objects of one
+    task: the same actions and the same reward, so their values are on one scale); epsilon
+    exploration as a single policy does. The loop breaker can wrap it like any policy."""
+
+    def __init__(self, members):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two agents, got {len(members)}")
+        counts = {m.n_actions for m in members}
+        if len(counts) > 1:
+            raise ValueError(f"ensemble members have different numbers of actions: {sorted(counts)}")
+        self.members, self.n_actions, self.version = list(members), members[0].n_actions, 0
+
+    def act(self, obs, goal, epsilon: float, rng):
+        q = np.mean([member.q(obs, goal) for member in self.members], axis=0)
+        if rng.random() < epsilon:
+            return int(rng.integers(self.n_actions)), q
+        return int(np.argmax(q)), q
 
 
 def agent_loop(env, policy, rng, break_loops: bool = False) -> EnvironmentLoop:

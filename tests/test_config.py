@@ -1,8 +1,9 @@
 import argparse
+import json
 
 import pytest
 
-from common.config import TrainConfig, add_config_arguments, config_from_args
+from common.config import REMOVED_FIELDS, TrainConfig, add_config_arguments, config_from_args
 
 
 def parse(*argv):
@@ -84,3 +85,12 @@ def test_the_learning_rate_falls_linearly_with_environment_steps_to_lr_final():
     assert c.learning_rate(50_000) == pytest.approx(5.5e-4) and c.learning_rate(200_000) == pytest.approx(1e-4)
     with pytest.raises(ValueError, match="lr_final must be > 0, got 0"):
         TrainConfig(task="stacking-2", lr_final=0.0).resolve()
+
+
+def test_a_saved_config_with_a_since_removed_option_loads_only_where_it_changed_nothing():
+    config = TrainConfig(task="stacking-2").resolve()
+    for name, inert in REMOVED_FIELDS.items():
+        saved = json.loads(config.to_json())
+        assert TrainConfig.from_json(json.dumps({**saved, name: inert})) == config
+        with pytest.raises(ValueError, match=f"trained with {name} = 'other', an option this version no longer has"):
+            TrainConfig.from_json(json.dumps({**saved, name: "other"}))

@@ -114,9 +114,9 @@ def test_the_held_out_set_defaults_and_is_checked():
         TrainConfig(final_test_episodes=-2).resolve()
 
 
-def saved_agent(path, task="stacking-2", epoch=3):
+def saved_agent(path, task="stacking-2", epoch=3, **fields):
     """An untrained agent saved as the evaluator saves best.pt (the test needs weights, not skill)."""
-    config = TrainConfig(task=task).resolve()
+    config = TrainConfig(task=task, **fields).resolve()
     policy = Policy(config, bus=None)
     checkpoint.save_atomic(str(path), {"online": policy.net.state_dict(), "arch": policy.net.arch,
                                        "config": config.to_json(), "epoch": epoch, "SR": 0.0, "OR": 0.0, "version": 7})
@@ -190,6 +190,45 @@ def test_the_evaluation_command_can_test_with_the_loop_breaker(tmp_path, capsys)
     assert "| best.pt (epoch 3) + loop breaker | paper-2 | 10 |" in capsys.readouterr().out
     result, = json.loads((tmp_path / "r.json").read_text())
     assert result["break_loops"] is True and result["loop_breaks"] >= 0 and result["episodes"] == 10
+
+
+def test_an_ensemble_acts_on_the_mean_of_its_members_q_values():
+    from evaluator.testing import Ensemble
+
+    class Member:
+        n_actions = 3
+
+        def __init__(self, values):
+            self.values = np.array(values)
+
+        def q(self, obs, goal):
+            return self.values
+
+    # Each member alone would take its own favourite (0, 2); together they agree on 1.
+    ensemble = Ensemble([Member([1.0, 0.9, -5.0]), Member([-5.0, 0.8, 1.0])])
+    action, q = ensemble.act(None, None, 0.0, np.random.default_rng(0))
+    assert action == 1 and np.allclose(q, [-2.0, 0.85, -2.0])
+    actions = {ensemble.act(None, None, 1.0, np.random.default_rng(seed))[0] for seed in range(30)}
+    assert actions == {0, 1, 2}  # epsilon 1: uniformly random, as a single policy explores
+    with pytest.raises(ValueError, match="at least two agents, got 1"):
+        Ensemble([Member([0.0, 0.0, 0.0])])
+
+
+def test_the_evaluation_command_tests_several_agents_as_one_ensemble(tmp_path, capsys):
+    for name in ("a.pt", "b.pt"):
+        saved_agent(tmp_path / name)
+    assert evaluate.main([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--ensemble", "--targets", "paper-2",
+                          "--episodes-per-target", "2", "--epsilon", "0", "--break-loops",
+                          "--json", str(tmp_path / "r.json")]) == 0
+    table = capsys.readouterr().out
+    assert "| ensemble of 2 (" in table and "b.pt) + loop breaker | paper-2 | 10 |" in table
+    result, = json.loads((tmp_path / "r.json").read_text())  # one agent, not two
+    assert result["agent"].startswith("ensemble of 2") and result["episodes"] == 10
+    with pytest.raises(SystemExit, match="at least two agents, got 1"):
+        evaluate.main([str(tmp_path / "a.pt"), "--ensemble"])
+    saved_agent(tmp_path / "sparse.pt", reward="sparse")
+    with pytest.raises(SystemExit, match="sparse.pt has reward = 'sparse'.*'overlap': an ensemble's agents must agree"):
+        evaluate.main([str(tmp_path / "a.pt"), str(tmp_path / "sparse.pt"), "--ensemble"])
 
 
 def test_the_final_test_can_add_the_final_agent_greedy_and_with_the_loop_breaker(tmp_path, monkeypatch):
