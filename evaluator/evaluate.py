@@ -162,8 +162,8 @@ def main(argv=None) -> int:
                 if args.break_loops:
                     summary["loop_breaks"] = loop.policy.breaks
                 rows.append((label + (" + loop breaker" if args.break_loops else ""), set_name, summary))
-                results.append({"agent": label if args.ensemble else path, "trained_on": config.task, "targets": set_name, "epsilon": epsilon,
-                                "seed": args.seed, "break_loops": args.break_loops, **summary})
+                results.append({"agent": label if args.ensemble else path, "trained_on": config.task,
+                                "targets": set_name, "epsilon": epsilon, "seed": args.seed, "break_loops": args.break_loops, **summary})
     except KeyboardInterrupt:
         print("interrupted: the table holds the tests that finished", file=sys.stderr)
         interrupted = True
