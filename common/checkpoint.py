@@ -61,5 +61,5 @@ def load_initial_weights(path: str, net) -> None:
         raise ValueError(f"init_weights {path!r} is not a saved agent: it holds no 'online' network")
     if state.get("arch") != net.arch:
         raise ValueError(f"init_weights {path!r} holds a {state.get('arch')} network, this run builds a {net.arch} "
-                         "(agent, network, hidden, pool, egocentric and image size must match)")
+                         "(agent, network, hidden, pool, egocentric, remaining_goal and image size must match)")
     net.load_state_dict(state["online"])

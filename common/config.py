@@ -47,6 +47,9 @@ class TrainConfig:
         column is always the same input (the outside of the scene marked as wall): one set of
         weights for every column, which is what lets a policy reach targets it never trained on
         (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).
+    remaining_goal: GDQN's MLP also sees what is left to build, the goal's cells that hold no
+        placed block yet, as a third image beside state and goal (in the egocentric view when
+        that is on). Stacking GDQN with the MLP only; off by default.
     mirror: the learner trains on every sampled transition mirrored left to right with
         probability 1/2 (state, goal and next state flipped, ``left`` and ``right`` swapped).
         The task is symmetric (random spawn column, kinematic moves, the stability check and
@@ -180,6 +183,7 @@ class TrainConfig:
     network: str = "mlp"
     hidden: tuple[int, ...] | None = None
     egocentric: bool = False
+    remaining_goal: bool = False
     mirror: bool = False
     pool: int | None = None
     image_size: int = 64
@@ -364,6 +368,9 @@ class TrainConfig:
         if c.egocentric and (c.is_grid or c.network != "mlp"):
             raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
                              f"got task {c.task!r} with network {c.network!r}")
+        if c.remaining_goal and (c.is_grid or c.network != "mlp" or not c.goal_conditioned):
+            raise ValueError(f"remaining_goal is for GDQN's MLP on stacking tasks (it shows the goal's unbuilt cells), "
+                             f"got task {c.task!r}, agent {c.agent!r}, network {c.network!r}")
         if c.is_grid and c.final_test_greedy:
             raise ValueError("final_test_greedy is for stacking tasks: the grid world's tests are greedy already")
         if c.is_grid and c.mirror:

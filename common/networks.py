@@ -9,7 +9,8 @@ once by the actor, before the wire): the learner's batches are 16x smaller, and 
 frames are grid-aligned, so pooling before or inside the network gives the same input.
 
 The egocentric view (``egocentric``, MLP only) re-centres every input on the moving block
-before the first layer: ``egocentric_view``.
+before the first layer: ``egocentric_view``. With ``remaining_goal`` (GDQN's MLP) a third image
+joins state and goal: the goal's cells that hold no placed block yet (``remaining_goal``).
 """
 from __future__ import annotations
 
@@ -31,20 +32,25 @@ class QNetwork(nn.Module):
         16x16, one input per grid cell), which keeps the first layer small.
     egocentric: the MLP sees its (pooled) images shifted sideways so that the moving block's
         left column is always the same input column (``egocentric_view``).
+    remaining_goal: the MLP also sees what is left to build (``remaining_goal``), in the same
+        view as state and goal.
     """
 
     def __init__(self, image_shape, n_actions: int, goal_conditioned: bool, kind: str = "mlp",
-                 hidden=(64, 64), pool: int = 1, egocentric: bool = False):
+                 hidden=(64, 64), pool: int = 1, egocentric: bool = False, remaining_goal: bool = False):
         super().__init__()
         height, width = image_shape
         if egocentric and kind != "mlp":
             raise ValueError(f"the egocentric view is for the MLP, not the {kind}")
+        if remaining_goal and (kind != "mlp" or not goal_conditioned):
+            raise ValueError(f"the remaining goal is for GDQN's MLP, not a {'GDQN' if goal_conditioned else 'DQN'} {kind}")
         self.goal_conditioned, self.kind, self.pool, self.egocentric = goal_conditioned, kind, pool, egocentric
+        self.remaining_goal = remaining_goal
         self.arch = (
-            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}"
+            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}{'-rem' if remaining_goal else ''}"
             f"-{'gdqn' if goal_conditioned else 'dqn'}-{height}x{width}-a{n_actions}"
         )
-        channels = 2 if goal_conditioned else 1
+        channels = (3 if remaining_goal else 2) if goal_conditioned else 1
         # What prepare() feeds the body, per image: pooled for the MLP.
         self.image_shape = (height, width)
         self.input_shape = (height // pool, width // pool) if kind == "mlp" else (height, width)
@@ -84,6 +90,8 @@ class QNetwork(nn.Module):
                 raise ValueError("GDQN needs a goal image")
             images.append(goal)
         pooled = [self._pooled(i.float()) for i in images]
+        if self.remaining_goal:
+            pooled.append(remaining_goal(pooled[0].round(), pooled[1]))  # rounded as pool_frames rounds
         if self.egocentric:
             shift = moving_block_column(pooled[0].round())  # as pool_frames rounds the actors' frames
             pooled = [egocentric_view(image, shift, WALL if i == 0 else 0.0) for i, image in enumerate(pooled)]
@@ -116,6 +124,23 @@ def moving_block_column(obs):
         found = column.any(-1)
         return torch.where(found, column.float().argmax(-1), torch.full_like(found, width // 2, dtype=torch.long))
     return int(column.argmax()) if column.any() else width // 2
+
+
+PLACED_BLOCK = 255  # a placed block's grey level in a stacking observation (envs/stacking.py)
+
+
+def remaining_goal(obs, goal):
+    """The goal's cells not yet built: ``goal`` where ``obs`` (pooled, same shape) holds no
+    placed block, 0 elsewhere. Torch or numpy, as given.
+
+    Why: with state and goal side by side the first layer has to learn "goal and not state"
+    for every input cell on its own; this image hands it what is left to do, the thing a
+    policy for "put the block where the goal still has a gap" acts on.
+    """
+    placed = obs == PLACED_BLOCK
+    if isinstance(obs, torch.Tensor):
+        return torch.where(placed, torch.zeros_like(goal), goal)
+    return np.where(placed, 0, goal).astype(np.float32)
 
 
 def egocentric_view(images, shift, pad: float):
@@ -164,7 +189,7 @@ def _summing_matrix(size: int, pool: int) -> np.ndarray:
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:
     return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool,
-                    config.egocentric)
+                    config.egocentric, config.remaining_goal)
 
 
 def export_weights(net: nn.Module) -> dict[str, np.ndarray]:
@@ -209,11 +234,13 @@ def q_function(net: QNetwork):
     # for a whole episode, so its part (goal weights times the pooled goal, plus the bias) is
     # computed once per goal: each step then pools and multiplies only the observation.
     # With the egocentric view the goal's part depends on the block's column too: one term per
-    # column, kept for the current goal.
+    # column, kept for the current goal. The remaining goal changes with every placement: its
+    # part is multiplied each step.
     (first_weight, first_bias), rest = layers[0], layers[1:]
     obs_inputs = int(np.prod(net.input_shape)) * (2 if net.egocentric else 1)
-    obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:]
-    goal_cache: list = [None, {}]  # [the goal image, {block column: its part of the first layer}]
+    obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:2 * obs_inputs]
+    remaining_weight = first_weight[2 * obs_inputs:] if net.remaining_goal else None
+    goal_cache: list = [None, {}, None]  # [the goal image, {block column: its first-layer part}, pooled goal]
     if net.egocentric:
         # The observation fills W of the canvas's 2W columns; the rest is wall. So per block
         # column: the weights of the W columns it lands on (contiguous, for one H*W product)
@@ -228,10 +255,10 @@ def q_function(net: QNetwork):
         if not net.goal_conditioned:
             return first_bias
         if goal_cache[0] is None or not np.array_equal(goal_cache[0], goal):
-            goal_cache[:] = [np.array(goal), {}]
+            goal_cache[:] = [np.array(goal), {}, pool_frames(goal, net.pool).astype(np.float32)]
         terms = goal_cache[1]
         if shift not in terms:
-            pooled = pool_frames(goal, net.pool).astype(np.float32)
+            pooled = goal_cache[2]
             if net.egocentric:
                 pooled = egocentric_view(pooled, shift, 0.0)
             terms[shift] = pooled.reshape(-1) / 255.0 @ goal_weight + first_bias
@@ -245,6 +272,11 @@ def q_function(net: QNetwork):
             x = x @ obs_weights[shift] + wall_terms[shift] + goal_term(goal, shift)
         else:
             x = x @ obs_weight + goal_term(goal, 0)
+        if remaining_weight is not None:  # goal_term above has pooled this goal
+            remaining = remaining_goal(pooled, goal_cache[2])
+            if net.egocentric:
+                remaining = egocentric_view(remaining, shift, 0.0)
+            x = x + remaining.reshape(-1) / 255.0 @ remaining_weight
         for weight, bias in rest:
             x = np.maximum(x, 0.0) @ weight + bias
         return x

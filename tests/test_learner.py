@@ -204,13 +204,16 @@ def test_adder_publishes_pooled_frames_and_goals():
     assert chunk["hindsight_goals"].shape == (0, 4, 4)
 
 
-@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden, egocentric", [
-    ("mlp", True, 64, 4, (64, 64), False), ("mlp", False, 64, 4, (64, 64), False), ("mlp", True, 7, 1, (64, 64), False),
-    ("mlp", True, 16, 4, (), False), ("cnn", True, 40, 1, (64, 64), False), ("mlp", True, 64, 4, (64, 64), True),
-    ("mlp", False, 64, 4, (8,), True)])
-def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden, egocentric):
+@pytest.mark.parametrize("kind, goal_conditioned, size, pool, hidden, egocentric, remaining", [
+    ("mlp", True, 64, 4, (64, 64), False, False), ("mlp", False, 64, 4, (64, 64), False, False),
+    ("mlp", True, 7, 1, (64, 64), False, False), ("mlp", True, 16, 4, (), False, False),
+    ("cnn", True, 40, 1, (64, 64), False, False), ("mlp", True, 64, 4, (64, 64), True, False),
+    ("mlp", False, 64, 4, (8,), True, False), ("mlp", True, 64, 4, (16,), False, True),
+    ("mlp", True, 64, 4, (64, 64), True, True)])
+def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, size, pool, hidden, egocentric, remaining):
     torch.manual_seed(0)
-    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden, egocentric=egocentric).eval()
+    net = QNetwork((size, size), 3, goal_conditioned, kind=kind, pool=pool, hidden=hidden, egocentric=egocentric,
+                   remaining_goal=remaining).eval()
     q = q_function(net)  # one function for every call: its per-goal cache must follow goal changes
     rng = np.random.default_rng(1)
 
@@ -233,6 +236,31 @@ def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, siz
             state = aligned.copy()
             state[:pool, x * pool:(x + 5) * pool] = 128
             np.testing.assert_allclose(q(state, aligned), torch_q(state, aligned), rtol=1e-5, atol=1e-6)
+
+
+def test_the_remaining_goal_is_the_goal_where_no_block_is_placed_yet():
+    from common.networks import remaining_goal
+
+    goal = np.zeros((4, 6), np.float32)
+    goal[3, 0:5] = goal[2, 1] = 255
+    obs = np.zeros((4, 6), np.float32)
+    obs[3, 0:2] = 255  # placed, in the goal
+    obs[3, 5] = 255  # placed, not in the goal: nothing to build there
+    obs[0, 1:3] = 128  # the moving block: not placed
+    expected = goal.copy()
+    expected[3, 0:2] = 0
+    np.testing.assert_array_equal(remaining_goal(obs, goal), expected)
+    batch = torch.from_numpy(np.stack([obs, np.zeros_like(obs)]))
+    torch_remaining = remaining_goal(batch, torch.from_numpy(np.stack([goal, goal])))
+    np.testing.assert_array_equal(torch_remaining[0].numpy(), expected)
+    np.testing.assert_array_equal(torch_remaining[1].numpy(), goal)  # nothing placed: all of it remains
+    with pytest.raises(ValueError, match="remaining goal is for GDQN's MLP, not a DQN mlp"):
+        QNetwork((16, 16), 3, False, remaining_goal=True)
+    with pytest.raises(ValueError, match="not a GDQN cnn"):
+        QNetwork((40, 40), 3, True, kind="cnn", remaining_goal=True)
+    with pytest.raises(ValueError, match="remaining_goal is for GDQN's MLP on stacking tasks"):
+        TrainConfig(task="stacking-2", agent="dqn", remaining_goal=True).resolve()
+    assert QNetwork((16, 16), 3, True, remaining_goal=True).body[0].in_features == 3 * 16 * 16
 
 
 def test_the_egocentric_view_puts_the_moving_block_at_one_column_and_marks_the_walls():
