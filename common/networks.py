@@ -47,7 +47,8 @@ class QNetwork(nn.Module):
         self.goal_conditioned, self.kind, self.pool, self.egocentric = goal_conditioned, kind, pool, egocentric
         self.remaining_goal = remaining_goal
         self.arch = (
-            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}{'-ego' if egocentric else ''}{'-rem' if remaining_goal else ''}"
+            f"{kind}-{'x'.join(map(str, hidden))}-pool{pool}"
+            f"{'-ego' if egocentric else ''}{'-rem' if remaining_goal else ''}"
             f"-{'gdqn' if goal_conditioned else 'dqn'}-{height}x{width}-a{n_actions}"
         )
         channels = (3 if remaining_goal else 2) if goal_conditioned else 1
