@@ -164,9 +164,14 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     sent = 0
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
-        everyone = {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"}
-        alive_before = alive_among(bus, everyone)
-        assert everyone <= alive_before
+        services = {"replay/0", "learner/0", "evaluator/0", "recorder/0"}
+        actors = {"actor/actor-0", "actor/actor-1"}
+        # Under the loaded suite one actor's token has stayed out of several liveliness queries
+        # in a row while the actor ran throughout (its logs, no restart): ask for up to 30 s, and
+        # require every service and at least one actor. That nothing died is checked below from
+        # the launcher's own record (no restarts), which does not depend on liveliness.
+        alive_before = alive_among(bus, services | actors, tries=15)
+        assert services <= alive_before and alive_before & actors, alive_before
         for _ in range(70):
             for key, payload in hostile_messages(bus, rng):
                 bus.put(key, payload)
