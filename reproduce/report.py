@@ -22,6 +22,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+def _shown_path(path: str) -> str:
+    """A path as a command line in the report shows it: relative when under the working
+    directory (so the line can be pasted from the repository root), absolute otherwise
+    (a chain of ../ from a worktree or another folder helps no one)."""
+    relative = os.path.relpath(path)
+    return path if relative.startswith("..") else relative
+
+
 def load_run(run_dir: str) -> dict | None:
     evals = read_evaluations(os.path.join(run_dir, "evaluations.jsonl"))
     if not evals:
@@ -109,7 +117,7 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
                 if "--listen" in argv:  # a free port picked for that run
                     i = argv.index("--listen")
                     del argv[i : i + 2]
-                argv = [os.path.relpath(a) if a.startswith("/") else a for a in argv]
+                argv = [_shown_path(a) if a.startswith("/") else a for a in argv]
                 lines.append(f"- `{c.name}` seed {s}: `python {' '.join(argv)}` ({r['wall_s'] / 60:.1f} min)")
     text = "\n".join(lines) + "\n"
     with open(os.path.join(root, "results.md"), "w") as f:

@@ -38,6 +38,7 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     assert (out / "curves-grid.png").stat().st_size > 10_000
     assert (out / "grid-5-gdqn-s0" / "evaluations.jsonl").exists()
     assert "python -m launcher --task grid-5 --agent gdqn" in results
+    assert f"--run-dir {out / 'grid-5-gdqn-s0'} " in results  # outside the repository: shown absolute
     again = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert again.returncode == 0 and "already done" in again.stdout + again.stderr
     bad = subprocess.run([sys.executable, "-m", "reproduce", "--only", "grid-9-gdqn", "--out", str(out)],
