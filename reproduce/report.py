@@ -71,8 +71,22 @@ def _percent(values) -> str:
     return f"{statistics.mean(values):.0%}" if values else "–"
 
 
+def seeds_on_disk(root: str, cells) -> set[int]:
+    """The seeds of every run directory of these cells in the sweep directory."""
+    names = {c.name for c in cells}
+    found = set()
+    for entry in os.listdir(root) if os.path.isdir(root) else ():
+        name, _, seed = entry.rpartition("-s")
+        if name in names and seed.isdigit():
+            found.add(int(seed))
+    return found
+
+
 def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_stacking: dict, publish: str | None) -> dict:
-    runs = {c.name: [r for s in seeds if (r := load_run(c.run_dir(root, s)))] for c in cells}
+    """The report covers every run in the sweep directory, not only this invocation's seeds:
+    a sweep run in pieces (``--only``, one seed at a time, across sessions) reports as a whole."""
+    seeds = sorted(set(seeds) | seeds_on_disk(root, cells))
+    runs = {c.name: [dict(r, seed=s) for s in seeds if (r := load_run(c.run_dir(root, s)))] for c in cells}
     lines = [f"# Results: profile `{profile}`, seeds {', '.join(map(str, seeds))}", "",
              "Each cell: mean over seeds, (min–max) beside it. *best* = the best test epoch of a run (the paper's",
              "figure); *last 3* = mean of its last three test epochs; *step limit* = share of all test",
@@ -111,14 +125,14 @@ def write_report(root: str, cells, seeds, profile: str, paper_grid: dict, paper_
                          f"{_percent(r['truncated'] for r in rs)} | {steps} | {wall} |")
     lines += ["", "## Commands", ""]
     for c in cells:
-        for s, r in zip(seeds, runs.get(c.name, [])):
+        for r in runs.get(c.name, []):
             if r.get("command"):
                 argv = list(r["command"][1:])
                 if "--listen" in argv:  # a free port picked for that run
                     i = argv.index("--listen")
                     del argv[i : i + 2]
                 argv = [_shown_path(a) if a.startswith("/") else a for a in argv]
-                lines.append(f"- `{c.name}` seed {s}: `python {' '.join(argv)}` ({r['wall_s'] / 60:.1f} min)")
+                lines.append(f"- `{c.name}` seed {r['seed']}: `python {' '.join(argv)}` ({r['wall_s'] / 60:.1f} min)")
     text = "\n".join(lines) + "\n"
     with open(os.path.join(root, "results.md"), "w") as f:
         f.write(text)
@@ -149,7 +163,7 @@ def plot_curves(root: str, cells, runs: dict) -> list[str]:
                         ys = [e[metric] for e in r["evals"]]
                         ax = axes[row][col]
                         ax.plot(xs, ys, alpha=0.8, lw=1.2, label=c.column if i == 0 else None,
-                                color=_colour(c.column), ls="-" if i == 0 else "--")
+                                color=_colour(c.column), ls=_LINE_STYLES[r["seed"] % len(_LINE_STYLES)])
             for row, metric in enumerate(metrics):
                 ax = axes[row][col]
                 ax.set_title(f"{group}: {metric}", fontsize=9)
@@ -158,13 +172,16 @@ def plot_curves(root: str, cells, runs: dict) -> list[str]:
                 ax.grid(alpha=0.3)
                 if ax.get_legend_handles_labels()[0]:
                     ax.legend(fontsize=7)
-        fig.suptitle("Test epochs (solid: seed 0, dashed: seed 1)", fontsize=10)
+        fig.suptitle("Test epochs (seed 0 solid, 1 dashed, 2 dotted, 3 dash-dot)", fontsize=10)
         fig.tight_layout()
         path = os.path.join(root, f"curves-{table}.png")
         fig.savefig(path, dpi=90)
         plt.close(fig)
         written.append(path)
     return written
+
+
+_LINE_STYLES = ("-", "--", ":", "-.")  # by seed, so one seed keeps its style in every plot
 
 
 def _colour(column: str) -> str:

@@ -90,3 +90,29 @@ def test_sparse_variants_beyond_the_paper_are_cells_run_only_by_name():
     assert per.optional and her.optional and not by_name["stacking-3-gdqn"].optional
     assert per.reward == her.reward == "sparse" and per.total_steps == 1_000_000
     assert per.flags[-2:] == ["--prioritized", "true"] and her.flags[-2:] == ["--her", "true"]
+
+
+def test_the_report_covers_every_run_in_the_sweep_not_only_this_invocations_seeds(tmp_path):
+    """A sweep run in pieces (one seed now, another next session) reports as one: each run under
+    its own seed, in the table, the commands and the curves."""
+    from reproduce.__main__ import PAPER_GRID, PAPER_STACKING, cells
+    from reproduce.report import write_report
+
+    profile_cells = cells("quick")
+    cell = next(c for c in profile_cells if c.name == "grid-5-gdqn")
+    for seed, sr in ((0, 0.25), (3, 0.75)):
+        run = tmp_path / f"grid-5-gdqn-s{seed}"
+        run.mkdir()
+        epochs = [{"epoch": e, "env_steps": 300 * e, "SR": sr, "SR_paper": sr, "OR": None, "episodes": 4,
+                   "finished": 4, "reasons": {"success": 1}} for e in (1, 2, 3)]
+        (run / "evaluations.jsonl").write_text("".join(json.dumps(e) + "\n" for e in epochs))
+        (run / "cell.json").write_text(json.dumps({"wall_s": 60.0, "command": [
+            "python", "-m", "launcher", "--seed", str(seed), "--run-dir", cell.run_dir(str(tmp_path), seed)]}))
+    write_report(str(tmp_path), profile_cells, [3], "quick", PAPER_GRID, PAPER_STACKING, None)
+    results = (tmp_path / "results.md").read_text()
+    assert "seeds 0, 3" in results.splitlines()[0]
+    row = next(line for line in results.splitlines() if line.startswith("| 5x5 | GDQN "))
+    assert "0.50 (0.25–0.75)" in row  # the mean over both seeds, their spread beside it
+    assert "`grid-5-gdqn` seed 0: `python -m launcher --seed 0 " in results
+    assert "`grid-5-gdqn` seed 3: `python -m launcher --seed 3 " in results
+    assert [r["seed"] for r in json.loads((tmp_path / "results.json").read_text())["grid-5-gdqn"]] == [0, 3]
