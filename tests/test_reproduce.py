@@ -94,7 +94,7 @@ def test_sparse_variants_beyond_the_paper_are_cells_run_only_by_name():
 
 def test_the_report_covers_every_run_in_the_sweep_not_only_this_invocations_seeds(tmp_path):
     """A sweep run in pieces (one seed now, another next session) reports as one: each run under
-    its own seed, in the table, the commands and the curves."""
+    its own seed, in the table, the commands and results.json."""
     from reproduce.__main__ import PAPER_GRID, PAPER_STACKING, cells
     from reproduce.report import write_report
 
