@@ -11,7 +11,14 @@ one torch thread. Variants, each adding one change to the one before:
 - pooled on the wire: the batch arrives at 16x16 (the actors pool before publishing);
 - fused Adam: ``torch.optim.Adam(fused=True)`` (the current update);
 - one online call: the online network evaluates s and s' in one batched call (tried, slower:
-  the backward pass then runs over both halves).
+  the backward pass then runs over both halves);
+- numpy gradients: the forward and backward pass written out in numpy, torch's fused Adam
+  (learner/mlp_gradients.py: the current update of the MLP on a CPU).
+
+Then the same two ways (autograd, numpy gradients) at each preset's own stacking settings:
+``paper`` (batch 32, 2 x 64, 1-step, no double DQN, one update per 4 environment steps) and
+``fast`` (batch 128, 2 x 128, double DQN, one update per 16 steps), with the cost per
+environment step that gives.
 """
 from __future__ import annotations
 
@@ -19,6 +26,7 @@ import argparse
 import statistics
 
 import numpy as np
+import threadpoolctl
 import torch
 from torch.nn import functional as F
 
@@ -34,7 +42,7 @@ def per_call_loss(self, b):
         next_target = self.target(b["next_obs"], b["goal"])
         best = self.online(b["next_obs"], b["goal"]).argmax(1, keepdim=True)
         y = b["reward"] + b["discount"] * next_target.gather(1, best).squeeze(1)
-    return F.smooth_l1_loss(q, y), q
+    return F.smooth_l1_loss(q, y), q, (y - q).detach().abs()
 
 
 def three_call_loss(self, b):
@@ -43,7 +51,7 @@ def three_call_loss(self, b):
     with torch.no_grad():
         best = self.online.body(x_next).argmax(1, keepdim=True)
         y = b["reward"] + b["discount"] * self.target.body(x_next).gather(1, best).squeeze(1)
-    return F.smooth_l1_loss(q, y), q
+    return F.smooth_l1_loss(q, y), q, (y - q).detach().abs()
 
 
 def one_call_loss(self, b):
@@ -53,7 +61,7 @@ def one_call_loss(self, b):
     with torch.no_grad():
         best = q_next_online.argmax(1, keepdim=True)
         y = b["reward"] + b["discount"] * self.target.body(x_next).gather(1, best).squeeze(1)
-    return F.smooth_l1_loss(q, y), q
+    return F.smooth_l1_loss(q, y), q, (y - q).detach().abs()
 
 
 def main(argv=None) -> None:
@@ -62,6 +70,7 @@ def main(argv=None) -> None:
     parser.add_argument("--updates", type=int, default=300)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    threadpoolctl.threadpool_limits(1, user_api="blas")  # as every service (common/service.py)
     rng = np.random.default_rng(0)
     # Grid-aligned random frames, like the environment's (4x4-pixel cells).
     obs = np.kron(rng.integers(0, 2, (32, 16, 16), dtype=np.uint8) * 255, np.ones((4, 4), np.uint8))
@@ -70,24 +79,52 @@ def main(argv=None) -> None:
             "discounts": np.full(32, 0.97, np.float32), "ids": np.arange(32), "weights": np.ones(32, np.float32)}
     pooled = dict(full, **{k: pool_frames(full[k], 4) for k in ("obs", "next_obs", "goals")})
     learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), TrainConfig(double_dqn=True).resolve(), torch.device("cpu"))
-    fused, stock = learner.optimizer, torch.optim.Adam(learner.online.parameters(), lr=learner.config.lr)
-    variants = {  # name: (loss, optimizer, batch)
-        "per call, 64x64": (per_call_loss, stock, full),
-        "prepared once": (three_call_loss, stock, full),
-        "pooled on the wire": (three_call_loss, stock, pooled),
-        "fused Adam (now)": (GDQNLearner.loss, fused, pooled),
-        "one online call": (one_call_loss, fused, pooled),
+    fused, stock, numpy_gradients = learner.optimizer, torch.optim.Adam(learner.online.parameters(), lr=learner.config.lr), learner.gradients
+    variants = {  # name: (loss, optimizer, numpy gradients, batch)
+        "per call, 64x64": (per_call_loss, stock, None, full),
+        "prepared once": (three_call_loss, stock, None, full),
+        "pooled on the wire": (three_call_loss, stock, None, pooled),
+        "fused Adam": (GDQNLearner.loss, fused, None, pooled),
+        "one online call": (one_call_loss, fused, None, pooled),
+        "numpy gradients (now)": (GDQNLearner.loss, fused, numpy_gradients, pooled),
     }
     results = {name: [] for name in variants}
     print(machine())
     for _ in range(args.rounds):
-        for name, (loss, optimizer, batch) in variants.items():
-            learner.loss, learner.optimizer = loss.__get__(learner), optimizer
+        for name, (loss, optimizer, gradients, batch) in variants.items():
+            learner.loss, learner.optimizer, learner.gradients = loss.__get__(learner), optimizer, gradients
             results[name].append(calls_per_second(lambda _: learner.update(batch), args.updates, warmup=20))
     base = statistics.median(results["per call, 64x64"])
     print("| variant | updates/s | vs first |\n|---|---|---|")
     for name, values in results.items():
         print(f"| {name} | {statistics.median(values):,.0f} | {statistics.median(values) / base:.2f}x |")
+    presets(args, pooled)
+
+
+def presets(args, pooled: dict) -> None:
+    """Autograd against numpy gradients at each preset's stacking settings, interleaved."""
+    rng = np.random.default_rng(1)
+    rows = {}
+    for preset in ("paper", "fast"):
+        config = TrainConfig(preset=preset, task="stacking-2", reward="sparse").resolve()
+        n = config.batch_size
+        pick = rng.integers(0, len(pooled["obs"]), n)
+        batch = {k: (v[pick] if k not in ("goals",) else v) for k, v in pooled.items()}
+        learner = GDQNLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
+        steps_per_update = config.batch_size / config.samples_per_insert
+        rows[preset] = (learner, learner.gradients, batch, steps_per_update, config)
+    results = {(p, way): [] for p in rows for way in ("autograd", "numpy gradients")}
+    for _ in range(args.rounds):
+        for preset, (learner, gradients, batch, _, _) in rows.items():
+            for way in ("autograd", "numpy gradients"):
+                learner.gradients = gradients if way == "numpy gradients" else None
+                results[preset, way].append(calls_per_second(lambda _: learner.update(batch), args.updates, warmup=20))
+    print("\n| preset (batch, MLP) | update | updates/s | ms of a core per 1,000 environment steps | vs autograd |\n|---|---|---|---|---|")
+    for (preset, way), values in results.items():
+        _, _, _, steps_per_update, config = rows[preset]
+        rate, base = statistics.median(values), statistics.median(results[preset, "autograd"])
+        print(f"| {preset} ({config.batch_size}, {'x'.join(map(str, config.hidden))}) | {way} | {rate:,.0f} | "
+              f"{1000 / steps_per_update / rate * 1000:.0f} | {rate / base:.2f}x |")
 
 
 if __name__ == "__main__":

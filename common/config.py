@@ -60,6 +60,10 @@ class TrainConfig:
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
         1 for the grid world.
     image_size: side of the stacking observation in pixels.
+    steps_per_block: a stacking episode's step limit, per block of the largest target (32: a
+        block spawned at the top needs ~15 moves down plus its moves sideways). The paper's
+        episodes have no limit; an episode cut off here is truncated (the learner bootstraps
+        from its last state) and the paper's SR leaves it out (common/results.py).
     gamma: discount factor (the paper does not give one). Default 0.95 for stacking: at 0.99
         a step spent moving sideways at the top costs 1% of the value, less than the
         network's error, and greedy agents looped left/right until the step limit
@@ -187,6 +191,7 @@ class TrainConfig:
     mirror: bool = False
     pool: int | None = None
     image_size: int = 64
+    steps_per_block: int = 32
     gamma: float | None = None
     n_step: int | None = None
     double_dqn: bool | None = None
@@ -262,6 +267,7 @@ class TrainConfig:
             "target_set": target_set or self.target_set,
             "reward": self.reward,
             "image_size": self.image_size,
+            "steps_per_block": self.steps_per_block,
         }
 
     def make_env(self, target_set: str | None = None, **extra):
@@ -412,7 +418,8 @@ class TrainConfig:
             c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
         for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
                      "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
-                     "send_every", "publish_every", "batches_per_request", "checkpoint_every", "pool", "episode_log_cache", "her_goals"):
+                     "send_every", "publish_every", "batches_per_request", "checkpoint_every", "pool", "episode_log_cache", "her_goals",
+                     "steps_per_block"):
             if getattr(c, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
         for name in ("test_episodes", "final_test_episodes"):

@@ -16,6 +16,8 @@ import sys
 import threading
 import time
 
+import threadpoolctl
+
 from common import bus as bus_module
 from common.bus import Bus, ZenohConfigError, endpoints
 from common.config import TrainConfig, add_config_arguments, config_from_args
@@ -38,8 +40,12 @@ def base_parser(description: str) -> argparse.ArgumentParser:
 
 
 def setup(args, role: str):
-    """Config, run name and run dir from the flags; logging to stderr."""
+    """Config, run name and run dir from the flags; logging to stderr; one BLAS thread."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {role} %(levelname)s %(message)s")
+    # numpy's OpenBLAS starts a thread per core and, for the learner's batch-128 products, spends
+    # ~10x the time of one thread keeping them in step; every service is one of several
+    # processes sharing the cores, as torch's single thread is (bench.learner_update).
+    threadpoolctl.threadpool_limits(1, user_api="blas")
     config = config_from_args(args)
     run_dir = args.run_dir or os.path.join("runs", args.run or "default")
     run = args.run or os.path.basename(os.path.abspath(run_dir))

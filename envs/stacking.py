@@ -84,7 +84,9 @@ class TargetStackingEnv(gym.Env):
     targets: explicit targets instead of a named set (each is checked to be buildable).
     reward: ``sparse``, ``overlap`` or ``distance`` (see ``envs.shaping``).
     image_size: side of the square observation in pixels (8..512).
-    max_steps: step limit; default 32 per block of the largest target.
+    max_steps: step limit; default ``steps_per_block`` per block of the largest target.
+    steps_per_block: the default step limit's allowance per block (32: a block spawned at the
+        top needs ~15 moves down plus its moves sideways).
     grid_width, grid_height: scene size in grid units (block length is 5 units).
     physics: ``PhysicsParams`` or a dict of its fields.
     render_mode: ``rgb_array`` renders the pybullet scene with TinyRenderer (orthographic).
@@ -100,6 +102,7 @@ class TargetStackingEnv(gym.Env):
         reward: str = "sparse",
         image_size: int = 64,
         max_steps: int | None = None,
+        steps_per_block: int = 32,
         grid_width: int = GRID_WIDTH,
         grid_height: int = GRID_HEIGHT,
         physics: PhysicsParams | dict | None = None,
@@ -122,7 +125,9 @@ class TargetStackingEnv(gym.Env):
         for target in self.targets:
             self._check_spawnable(target, grid_width, grid_height)
         self.n_blocks = max(len(t.blocks) for t in self.targets)
-        self.max_steps = int(max_steps) if max_steps is not None else 32 * self.n_blocks
+        if not isinstance(steps_per_block, (int, np.integer)) or steps_per_block < 1:
+            raise ValueError(f"steps_per_block must be an integer >= 1, got {steps_per_block!r}")
+        self.max_steps = int(max_steps) if max_steps is not None else steps_per_block * self.n_blocks
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         self.grid_width, self.grid_height = grid_width, grid_height

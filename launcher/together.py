@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import threading
 
+import threadpoolctl
 import torch
 
 from common.bus import Bus, ZenohConfigError
@@ -24,6 +25,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     config, run, run_dir = setup(args, "+".join(args.roles))
     torch.set_num_threads(1)
+    threadpoolctl.threadpool_limits(1, user_api="blas")  # as every service (common/service.py)
     stop = stop_on_signals()
     where = bus_arguments(args)
     if where["listen"] and not args.connect:  # this process is the hub

@@ -31,31 +31,34 @@ from torch.nn import functional as F
 
 from common.networks import QNetwork
 from envs.blocks import LEFT, RIGHT
+from learner import mlp_gradients
+
+
+def batch_arrays(batch: dict) -> dict[str, np.ndarray]:
+    """A decoded ``batch`` message as the update's named arrays; goals expanded from their index."""
+    return {"obs": batch["obs"], "next_obs": batch["next_obs"], "goal": batch["goals"][batch["goal_index"]],
+            "action": batch["actions"].astype(np.int64), "reward": batch["rewards"],
+            "discount": batch["discounts"], "weight": batch["weights"]}
+
+
+def to_tensors(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    # a copy each: wire arrays are read-only
+    return {name: torch.from_numpy(np.array(value)).to(device) for name, value in b.items()}
 
 
 def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
-    """A decoded ``batch`` message as tensors; goals expanded from their index."""
-    goals = batch["goals"][batch["goal_index"]]
-    as_tensor = lambda a: torch.from_numpy(np.array(a)).to(device)  # noqa: E731  (a copy: wire arrays are read-only)
-    return {
-        "obs": as_tensor(batch["obs"]),
-        "next_obs": as_tensor(batch["next_obs"]),
-        "goal": as_tensor(goals),
-        "action": as_tensor(batch["actions"].astype(np.int64)),
-        "reward": as_tensor(batch["rewards"]),
-        "discount": as_tensor(batch["discounts"]),
-        "weight": as_tensor(batch["weights"]),
-    }
+    """A decoded ``batch`` message as tensors (``batch_arrays`` on ``device``)."""
+    return to_tensors(batch_arrays(batch), device)
 
 
-def mirror_transitions(b: dict[str, torch.Tensor], mask: torch.Tensor) -> dict[str, torch.Tensor]:
+def mirror_transitions(b: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
     """The transitions where ``mask`` is True mirrored left to right: their images (..., H, W)
     flipped along W, ``left`` and ``right`` swapped; the others unchanged."""
-    flip = lambda images: torch.where(mask.view(-1, *[1] * (images.dim() - 1)), images.flip(-1), images)  # noqa: E731
+    flip = lambda images: np.where(mask.reshape(-1, *[1] * (images.ndim - 1)), images[..., ::-1], images)  # noqa: E731
     action = b["action"]
-    swapped = torch.where(action == LEFT, RIGHT, torch.where(action == RIGHT, LEFT, action))
+    swapped = np.where(action == LEFT, RIGHT, np.where(action == RIGHT, LEFT, action))
     return {**b, "obs": flip(b["obs"]), "next_obs": flip(b["next_obs"]), "goal": flip(b["goal"]),
-            "action": torch.where(mask, swapped, action)}
+            "action": np.where(mask, swapped, action)}
 
 
 class GDQNLearner:
@@ -68,7 +71,11 @@ class GDQNLearner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr,
                                           fused=device.type in ("cpu", "cuda"))
         self.updates = 0
-        self.mirror_random = torch.Generator(device=device).manual_seed(config.seed)
+        self.mirror_random = torch.Generator().manual_seed(config.seed)
+        # The plain MLP on a CPU trains through hand-written numpy gradients (the same loss,
+        # a third of the time: learner/mlp_gradients.py); everything else through autograd.
+        self.gradients = (mlp_gradients.MLPGradients(self.online, self.target, config.double_dqn, config.grad_clip)
+                          if mlp_gradients.supports(self.online, device) else None)
 
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
@@ -99,21 +106,25 @@ class GDQNLearner:
     def update(self, batch: dict) -> dict:
         """One gradient step on a decoded batch; returns metrics, and with prioritized replay
         ``td_abs`` (numpy, per transition: the new priorities)."""
-        b = batch_to_tensors(batch, self.device)
+        b = batch_arrays(batch)
         if self.config.mirror:
-            b = mirror_transitions(b, torch.rand(len(b["action"]), generator=self.mirror_random,
-                                                 device=self.device) < 0.5)
-        loss, q, td_abs = self.loss(b)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.grad_clip)
+            b = mirror_transitions(b, torch.rand(len(b["action"]), generator=self.mirror_random).numpy() < 0.5)
+        if self.gradients is not None:
+            out = self.gradients.compute(b)
+            loss, q_mean, td_abs, grad_norm = out["loss"], float(out["q"].mean()), out["td_abs"], out["grad_norm"]
+        else:
+            loss, q, td = self.loss(to_tensors(b, self.device))
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.grad_clip))
+            loss, q_mean, td_abs = loss.item(), q.mean().item(), td
         self.optimizer.step()
         self.updates += 1
         if self.updates % self.config.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())
-        metrics = {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": float(grad_norm)}
+        metrics = {"loss": loss, "q_mean": q_mean, "grad_norm": grad_norm}
         if self.config.prioritized:
-            metrics["td_abs"] = td_abs.cpu().numpy()
+            metrics["td_abs"] = td_abs.cpu().numpy() if isinstance(td_abs, torch.Tensor) else td_abs
         return metrics
 
     # -- checkpoints ------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from common import checkpoint, wire
 from common.config import TrainConfig
 from actors.adder import NStepAdder
 from common.networks import QNetwork, export_weights, load_weights, pool_frames, q_function
-from learner.gdqn import GDQNLearner, batch_to_tensors, mirror_transitions
+from learner.gdqn import GDQNLearner, batch_arrays, batch_to_tensors, mirror_transitions
 
 
 def fixed_batch(rng, n=32, size=16):
@@ -37,24 +37,63 @@ def test_learner_step_lowers_the_loss_on_a_fixed_batch(double_dqn, kind):
 
 
 def test_mirror_flips_the_images_and_swaps_left_and_right_where_asked():
-    b = batch_to_tensors(fixed_batch(np.random.default_rng(5), n=6), torch.device("cpu"))
-    b["action"] = torch.tensor([0, 1, 2, 0, 1, 2])  # left, right, down
-    mask = torch.tensor([True, True, True, False, False, False])
+    b = batch_arrays(fixed_batch(np.random.default_rng(5), n=6))
+    b["action"] = np.array([0, 1, 2, 0, 1, 2])  # left, right, down
+    mask = np.array([True, True, True, False, False, False])
     m = mirror_transitions(b, mask)
     assert m["action"].tolist() == [1, 0, 2, 0, 1, 2]
     for key in ("obs", "next_obs", "goal"):
-        assert torch.equal(m[key][:3], b[key][:3].flip(-1)) and torch.equal(m[key][3:], b[key][3:])
+        assert np.array_equal(m[key][:3], b[key][:3, :, ::-1]) and np.array_equal(m[key][3:], b[key][3:])
     for key in ("reward", "discount", "weight"):
-        assert torch.equal(m[key], b[key])
+        assert np.array_equal(m[key], b[key])
     # A learner with mirror on trains on about half of each batch mirrored.
     learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), TrainConfig(mirror=True).resolve(), torch.device("cpu"))
     batch = fixed_batch(np.random.default_rng(6), n=256)
     batch["actions"][:] = 0  # left: a mirrored row is one whose action became right
     seen = []
-    loss = learner.loss
-    learner.loss = lambda b: seen.append(b["action"].clone()) or loss(b)
+    compute = learner.gradients.compute
+    learner.gradients.compute = lambda b: seen.append(b["action"].copy()) or compute(b)
     learner.update(batch)
-    assert 0.35 < seen[0].float().mean().item() < 0.65
+    assert 0.35 < seen[0].mean() < 0.65
+
+
+@pytest.mark.parametrize("goal_conditioned, double_dqn", [(True, False), (True, True), (False, True)])
+def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
+    """The CPU's hand-written MLP update (learner/mlp_gradients.py) is the torch loss's
+    update: the same loss, TD errors and clipped gradients on one batch, and the same weights
+    after many Adam steps with importance weights, mirroring and target syncs."""
+    config = TrainConfig(double_dqn=double_dqn, mirror=True, target_update_every=7, lr=3e-3, grad_clip=0.5,
+                         prioritized=True).resolve()
+    learners = []
+    for backend in ("numpy", "torch"):
+        torch.manual_seed(0)
+        learner = GDQNLearner(QNetwork((16, 16), 3, goal_conditioned, hidden=(64, 32), pool=4), config,
+                              torch.device("cpu"))
+        if backend == "torch":
+            learner.gradients = None
+        learners.append(learner)
+    assert learners[0].gradients is not None
+    rng = np.random.default_rng(1)
+    batch = fixed_batch(rng, n=32)
+    batch["weights"] = rng.uniform(0.2, 1.0, 32).astype(np.float32)
+    torch_loss, _, torch_td = learners[1].loss(batch_to_tensors(batch, torch.device("cpu")))
+    torch_loss.backward()
+    torch.nn.utils.clip_grad_norm_(learners[1].online.parameters(), config.grad_clip)
+    out = learners[0].gradients.compute(batch_arrays(batch))
+    assert out["loss"] == pytest.approx(torch_loss.item(), rel=1e-5)
+    np.testing.assert_allclose(out["td_abs"], torch_td.numpy(), rtol=1e-5, atol=1e-6)
+    for mine, theirs in zip(learners[0].online.parameters(), learners[1].online.parameters()):
+        np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), rtol=1e-4, atol=1e-7)
+    for _ in range(40):
+        batch = fixed_batch(rng, n=32)
+        batch["weights"] = rng.uniform(0.2, 1.0, 32).astype(np.float32)
+        metrics = [learner.update(batch) for learner in learners]
+        assert metrics[0]["loss"] == pytest.approx(metrics[1]["loss"], rel=1e-3, abs=1e-6)
+        np.testing.assert_allclose(metrics[0]["td_abs"], metrics[1]["td_abs"], rtol=1e-3, atol=1e-5)
+    for mine, theirs in zip(learners[0].online.state_dict().values(), learners[1].online.state_dict().values()):
+        np.testing.assert_allclose(mine.numpy(), theirs.numpy(), rtol=1e-3, atol=1e-5)
+    for mine, theirs in zip(learners[0].target.state_dict().values(), learners[1].target.state_dict().values()):
+        np.testing.assert_allclose(mine.numpy(), theirs.numpy(), rtol=1e-3, atol=1e-5)
 
 
 def test_target_network_syncs_every_k_updates():

@@ -1,0 +1,127 @@
+"""The GDQN loss and its gradient for the plain MLP, by hand in numpy: the CPU's fast path.
+
+For the networks this project trains on a CPU (an MLP of 2 x 64 or 2 x 128 ReLU units on
+16 x 16 frames, batches of 32-128) torch spends most of an update dispatching ~100 small
+operations through autograd, not computing: an update of the paper preset costs ~1.2 ms in
+torch and ~0.45 ms with the forward and backward pass written out here (``bench.learner_update``,
+docs/BENCHMARKS.md). The arithmetic is the one of ``GDQNLearner.loss`` in learner/gdqn.py,
+which stays the reference (and the path for the CNN, the egocentric view, the remaining goal
+and CUDA); tests/test_learner.py checks that both give the same loss, TD errors and gradients.
+
+What it computes, for a batch of n transitions with inputs x = [s, g] / 255 (flattened; s
+alone for DQN):
+
+    Q(x) = W_L relu(... relu(W_1 x + b_1) ...) + b_L
+    y    = R + γ_n · Q(x', θ⁻)[a*],  a* = argmax Q(x', θ) (double DQN) or argmax Q(x', θ⁻)
+    δ    = Q(x)[a] - y,  loss = Σ_i w_i huber(δ_i) / n,  ∂loss/∂Q(x)[a] = w_i clip(δ_i, -1, 1) / n
+
+and back-propagates ∂loss/∂Q through the layers into the torch parameters' ``.grad`` (numpy
+views of their storage, so torch's optimizer steps on them as after ``loss.backward()``), then
+clips the gradient's global norm as ``torch.nn.utils.clip_grad_norm_`` does.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.networks import QNetwork
+
+
+def supports(net: QNetwork, device: torch.device) -> bool:
+    """Whether ``net`` can train on this path: the plain MLP on the CPU (no egocentric view,
+    no remaining goal: their input preparation lives in torch only)."""
+    return net.kind == "mlp" and not net.egocentric and not net.remaining_goal and device.type == "cpu"
+
+
+class MLPGradients:
+    """Loss and gradients of ``online`` (with ``target`` for the bootstrap), written into
+    ``online``'s parameters' ``.grad``. Both networks are read through numpy views of their
+    weights, so optimizer steps and target syncs (in-place copies) are seen at once."""
+
+    def __init__(self, online: QNetwork, target: QNetwork, double_dqn: bool, grad_clip: float):
+        self.double_dqn, self.grad_clip = double_dqn, grad_clip
+        self.input_shape, self.goal_conditioned = tuple(online.input_shape), online.goal_conditioned
+        self.image_shape, self.pool = tuple(online.image_shape), online.pool
+        layers = [m for m in online.body if isinstance(m, nn.Linear)]
+        self.online = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in layers]
+        self.target = [(m.weight.detach().numpy(), m.bias.detach().numpy())
+                       for m in target.body if isinstance(m, nn.Linear)]
+        self.grads = []
+        for m in layers:
+            for p in (m.weight, m.bias):
+                p.grad = torch.zeros_like(p)
+                self.grads.append(p.grad.numpy())
+        self.parameters = [p for m in layers for p in (m.weight, m.bias)]
+
+    def _rebind_grads(self) -> None:
+        """``optimizer.zero_grad(set_to_none=True)`` elsewhere drops the ``.grad`` tensors."""
+        for i, p in enumerate(self.parameters):
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+                self.grads[i] = p.grad.numpy()
+
+    def inputs(self, frames: np.ndarray, goals: np.ndarray | None) -> np.ndarray:
+        """The network's input, as ``QNetwork.prepare`` makes it: frames (n, H, W) and goals
+        pooled (unless replay's are already), flattened side by side, in [0, 1]."""
+        images = [frames] + ([goals] if self.goal_conditioned else [])
+        return np.concatenate([self._pooled(i) for i in images], axis=1) * np.float32(1 / 255)
+
+    def _pooled(self, images: np.ndarray) -> np.ndarray:
+        n, shape = len(images), tuple(images.shape[1:])
+        if shape == self.input_shape:
+            return images.reshape(n, -1).astype(np.float32)
+        if shape == self.image_shape:
+            (h, w), k = self.input_shape, self.pool
+            return images.reshape(n, h, k, w, k).mean((2, 4), dtype=np.float32).reshape(n, -1)
+        raise ValueError(f"images of {shape}: this network takes {self.image_shape} or, pooled, {self.input_shape}")
+
+    @staticmethod
+    def forward(layers, x: np.ndarray, keep: list | None = None) -> np.ndarray:
+        """Q-values of inputs ``x``; ``keep`` collects each layer's input (for the backward pass)."""
+        last = len(layers) - 1
+        for i, (weight, bias) in enumerate(layers):
+            if keep is not None:
+                keep.append(x)
+            x = x @ weight.T + bias
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        return x
+
+    def compute(self, batch: dict) -> dict:
+        """Gradients of the batch's loss into ``.grad``; returns the loss, Q(s, g, a), |δ| and
+        the gradient norm before clipping (numpy and floats)."""
+        self._rebind_grads()
+        goals = batch["goal"] if self.goal_conditioned else None
+        x, x_next = self.inputs(batch["obs"], goals), self.inputs(batch["next_obs"], goals)
+        n, rows = len(x), np.arange(len(x))
+        action = batch["action"]
+        layer_inputs: list = []
+        q_all = self.forward(self.online, x, layer_inputs)
+        q = q_all[rows, action]
+        next_target = self.forward(self.target, x_next)
+        if self.double_dqn:
+            next_value = next_target[rows, self.forward(self.online, x_next).argmax(1)]
+        else:
+            next_value = next_target.max(1)
+        y = batch["reward"] + batch["discount"] * next_value
+        delta = q - y
+        abs_delta = np.abs(delta)
+        weight = batch["weight"]
+        huber = np.where(abs_delta < 1.0, 0.5 * delta * delta, abs_delta - 0.5)
+        loss = float(huber @ weight) / n
+        grad = np.zeros_like(q_all)
+        grad[rows, action] = np.clip(delta, -1.0, 1.0) * weight / np.float32(n)
+        for i in range(len(self.online) - 1, -1, -1):
+            below = layer_inputs[i]
+            np.matmul(grad.T, below, out=self.grads[2 * i])
+            np.sum(grad, axis=0, out=self.grads[2 * i + 1])
+            if i:
+                grad = grad @ self.online[i][0]
+                grad *= below > 0  # the ReLU that made this layer's input
+        norm = float(np.sqrt(sum(float(np.vdot(g, g)) for g in self.grads)))
+        scale = min(1.0, self.grad_clip / (norm + 1e-6))  # as clip_grad_norm_ clamps it
+        if scale < 1.0:
+            for g in self.grads:
+                g *= np.float32(scale)
+        return {"loss": loss, "q": q, "td_abs": abs_delta, "grad_norm": norm}
