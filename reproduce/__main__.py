@@ -53,6 +53,50 @@ VARIANTS = {"DQN": ("dqn", "sparse"), "GDQN": ("gdqn", "sparse"), "GDQN+OR": ("g
 # with hindsight relabelling (HER's "future" strategy).
 SPARSE_VARIANTS = {"GDQN+PER": ["--prioritized", "true"], "GDQN+HER": ["--her", "true"]}
 
+# Every setting a profile's runs depend on, written out on each run's command line, so that a
+# table's commands recreate it at any later commit whatever the presets' defaults have become.
+# The paper states the budget, the epochs, the exploration schedule and the replay size; the
+# rest (marked) it leaves unstated, and these are our picks (docs/RESULTS.md, sensitivity).
+PINNED = {
+    "paper": {
+        "stacking": ["--preset", "paper", "--hidden", "64,64", "--n-step", "1", "--double-dqn", "false",
+                     "--epsilon-start", "1.0", "--epsilon-end", "0.1", "--epsilon-anneal-fraction", "0.2",
+                     # unstated by the paper:
+                     "--gamma", "0.95", "--lr", "5e-4", "--lr-final", "5e-4", "--batch-size", "32",
+                     "--samples-per-insert", "8", "--target-update-every", "2000", "--steps-per-block", "32",
+                     "--pool", "4", "--image-size", "64", "--eval-epsilon", "0.05"],
+        "grid": ["--preset", "paper", "--hidden", "64,64", "--n-step", "1", "--double-dqn", "false",
+                 "--epsilon-start", "1.0", "--epsilon-end", "0.1", "--epsilon-anneal-fraction", "0.2",
+                 # unstated by the paper:
+                 "--gamma", "0.9", "--lr", "5e-4", "--lr-final", "5e-4", "--batch-size", "32",
+                 "--samples-per-insert", "8", "--target-update-every", "500", "--eval-epsilon", "0"],
+    },
+    "quick": {
+        "stacking": ["--preset", "fast", "--hidden", "64,64", "--lr", "5e-4", "--lr-final", "5e-4"],
+        "grid": ["--preset", "fast"],
+    },
+}
+
+# The sensitivity of sparse GDQN at the paper profile to each choice the paper leaves unstated:
+# one change at a time from PINNED["paper"], on ABLATION_CELLS (``--ablation``). Name:
+# (what changes, the flags that change it; later flags win over the pinned ones).
+ABLATIONS = {  # in the order they run: the likeliest levers first
+    "gamma-0.99": ("discount 0.99 (pinned 0.95)", ["--gamma", "0.99"]),
+    "steps-128": ("step limit 128 per block (pinned 32): closer to the paper's none", ["--steps-per-block", "128"]),
+    "sync-2k": ("target sync every 2,000 environment steps (pinned 8,000)", ["--target-update-every", "500"]),
+    "replay-ratio-4x": ("one update per environment step (32 samples per insert; pinned 8: one per 4 steps)",
+                        ["--samples-per-insert", "32", "--target-update-every", "8000"]),
+    "lr-1e-3": ("learning rate 1e-3 (pinned 5e-4)", ["--lr", "1e-3", "--lr-final", "1e-3"]),
+    "lr-2.5e-4": ("learning rate 2.5e-4, Nature DQN's (pinned 5e-4)", ["--lr", "2.5e-4", "--lr-final", "2.5e-4"]),
+    "eps-0.01": ("final epsilon 0.01 (the paper: 0.1)", ["--epsilon-end", "0.01"]),
+    "anneal-0.5": ("epsilon annealed over the first 50 epochs (the paper: 20)", ["--epsilon-anneal-fraction", "0.5"]),
+    "sync-40k": ("target sync every 40,000 environment steps, Nature DQN's 10,000 updates", ["--target-update-every", "10000"]),
+    "batch-128": ("batch 128 at the same samples per insert (one update per 16 steps)",
+                  ["--batch-size", "128", "--target-update-every", "500"]),
+    "pool-2": ("network input 32 x 32 (pool 2; pinned 16 x 16, one input per grid cell)", ["--pool", "2"]),
+}
+ABLATION_CELLS = ("stacking-2-gdqn", "stacking-3-gdqn")
+
 
 @dataclasses.dataclass
 class Cell:
@@ -64,6 +108,12 @@ class Cell:
     column: str
     flags: list
     optional: bool = False  # run only when named with --only
+    variant: str = ""  # an ABLATIONS name: this cell is ``base`` with one setting changed
+    base: str = ""  # the cell a variant changes (its own name when not a variant)
+    description: str = ""  # what the variant changes, in words
+
+    def __post_init__(self):
+        self.base = self.base or self.name
 
     @property
     def total_steps(self) -> int:
@@ -78,17 +128,24 @@ def cells(profile: str) -> list[Cell]:
     for size, epoch in (("grid-5", 1000), ("grid-7", 3000)):
         epochs = 100 if profile == "paper" else 20
         for agent in ("dqn", "gdqn"):
-            flags = ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
+            flags = PINNED[profile]["grid"] + ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
             out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
     for n in (2, 3, 4):
         epochs = 100 if profile == "paper" else (15 if n == 2 else 25)
+        flags = PINNED[profile]["stacking"] + ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
         for column, (agent, reward) in VARIANTS.items():
-            flags = ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             out.append(Cell(name, "stacking", f"stacking-{n}", agent, reward, column, flags))
         for column, extra in SPARSE_VARIANTS.items():
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             out.append(Cell(name, "stacking", f"stacking-{n}", "gdqn", "sparse", column, flags + extra, optional=True))
+    if profile == "paper":
+        bases = {c.name: c for c in out}
+        for variant, (description, extra) in ABLATIONS.items():  # both cells of a variant in turn
+            for base in ABLATION_CELLS:
+                c = bases[base]
+                out.append(dataclasses.replace(c, name=f"{base}~{variant}", table="ablation", flags=c.flags + extra,
+                                               optional=True, variant=variant, base=base, description=description))
     return out
 
 
@@ -169,7 +226,7 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
         shutil.rmtree(run_dir, ignore_errors=True)
         os.makedirs(run_dir)
     argv = [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
-            "--seed", str(seed), "--preset", "paper" if profile == "paper" else "fast", "--actors", str(actors),
+            "--seed", str(seed), "--actors", str(actors),
             "--run-dir", run_dir, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-episode-logs", *cell.flags, *extra]
     started = time.time()
     with open(os.path.join(run_dir, "launcher.log"), "ab") as log:
@@ -193,6 +250,9 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side")
     parser.add_argument("--actors", type=int, default=None, help="actors per run (quick: 1, paper: 2)")
     parser.add_argument("--only", default=None, help="comma-separated cell names (default: all)")
+    parser.add_argument("--ablation", action="store_true",
+                        help="the paper profile's sensitivity runs: every ABLATIONS variant of "
+                             f"{', '.join(ABLATION_CELLS)}, and those cells as they are")
     parser.add_argument("--extra", default="", help="more launcher flags for every run, e.g. '--total-steps 600'")
     parser.add_argument("--publish", default=None, help="also copy results.md and plots here (e.g. docs)")
     args = parser.parse_args(argv)
@@ -207,7 +267,11 @@ def main(argv=None) -> int:
     except ValueError:
         raise SystemExit(f"error: --seeds must be integers like 0,1, got {args.seeds!r}") from None
     all_cells = cells(args.profile)
-    if args.only:
+    if args.ablation:
+        if args.profile != "paper":
+            raise SystemExit("error: --ablation is for --profile paper")
+        all_cells = [c for c in all_cells if c.base in ABLATION_CELLS]
+    elif args.only:
         wanted = args.only.split(",")
         unknown = sorted(set(wanted) - {c.name for c in all_cells})
         if unknown:
