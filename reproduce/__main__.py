@@ -9,9 +9,13 @@ with a fixed seed, two runs side by side by default (--jobs). Finished runs (a s
 that says neither failed nor interrupted) are kept, and a run that was interrupted (Ctrl-C,
 or killed) is continued from its checkpoints and replay snapshot, so an interrupted sweep
 resumes where it stopped; a failed run starts again. A continued run's wall clock is the sum
-of its parts. At the end it writes ``results.md`` (tables: the paper's numbers beside ours, the
-best test epoch as the paper reports it and the mean of the last three test epochs, mean
-and spread over seeds), ``results.json`` and learning-curve PNGs into the sweep directory.
+of its parts. At the end it writes ``results.md`` (reproduce/report.py: beside each of the
+paper's numbers ours by the same measure, the best test epoch's; our steady measure, the final
+agent on 200+ episodes, in tables of its own; per run and over seeds, with mean, IQM and
+bootstrap intervals; GDQN's probability of improvement over DQN; the sensitivity table of
+``--ablation``), ``results.json`` and learning-curve PNGs into the sweep directory. Every
+setting a run depends on is on its command line (``PINNED``), so the report's commands
+recreate its runs at any later commit.
 
 Profiles:
   paper  the paper's protocol: 100 epochs (10,000 steps stacking; 1,000 / 3,000 grid),
@@ -305,7 +309,8 @@ def main(argv=None) -> int:
         pool.shutdown(wait=True, cancel_futures=True)
         return 130
     pool.shutdown()
-    write_report(root, cells(args.profile), seeds, args.profile, PAPER_GRID, PAPER_STACKING, args.publish)
+    write_report(root, cells(args.profile), seeds, args.profile, PAPER_GRID, PAPER_STACKING, args.publish,
+                 command=" ".join(["python -m reproduce", *(argv if argv is not None else sys.argv[1:])]))
     print(f"wrote {os.path.join(root, 'results.md')}")
     return 1 if failed else 0
 

@@ -219,7 +219,7 @@ def test_evaluator_keeps_the_best_epoch_and_its_weights_ties_go_to_the_earlier(o
 
 
 def test_report_figures_from_a_hand_made_evaluations_file(tmp_path):
-    from reproduce.report import _agg, load_run
+    from reproduce.report import load_run
 
     rows = [(1, 0.2, 0.5, 1, 10), (2, 0.9, 0.8, 0, 10), (3, 0.9, 0.95, 1, 10), (4, 0.4, 0.6, 2, 10), (5, 0.6, 0.7, 2, 10)]
     with open(tmp_path / "evaluations.jsonl", "w") as f:
@@ -230,14 +230,13 @@ def test_report_figures_from_a_hand_made_evaluations_file(tmp_path):
                                             "collision": episodes - truncated - successes}}) + "\n")
         f.write('{"epoch": 6, "SR": 0.')  # a line cut short by a crash is ignored
     run = load_run(str(tmp_path))
-    assert run["best_epoch"] == 3 and run["best_SR"] == 0.9 and run["best_OR"] == 0.95  # OR breaks the SR tie
-    assert run["last3_SR"] == pytest.approx((0.9 + 0.4 + 0.6) / 3) and run["last3_OR"] == pytest.approx(0.75)
-    assert run["truncated"] == pytest.approx(6 / 50) and run["env_steps"] == 5000
+    # The evaluator's best agent: OR breaks the strict SR tie.
+    assert run["best_strict_epoch"] == 3 and run["best_strict_SR"] == 0.9 and run["best_strict_OR"] == 0.95
+    assert run["last3_strict_SR"] == pytest.approx((0.9 + 0.4 + 0.6) / 3)
+    assert run["step_limit_share"] == pytest.approx(6 / 50) and run["env_steps"] == 5000
     # The paper's SR, from the reason counts (these results predate SR_paper): 2/9, 9/10, 9/9, 4/8, 6/8.
-    assert run["best_SR_paper"] == pytest.approx(1.0) and run["last3_SR_paper"] == pytest.approx((1.0 + 0.5 + 0.75) / 3)
-    assert run["final_SR"] is None  # no final_test.json
-    assert _agg([0.5, 0.7, 0.9]) == "0.70 (0.50–0.90)" and _agg([0.25]) == "0.25" and _agg([None]) == "–"
-    assert math.isclose(float(_agg([0.1, 0.2]).split()[0]), 0.15)
+    assert run["best_paper_epoch"] == 3 and run["best_paper_SR"] == pytest.approx(1.0) and run["best_paper_OR"] == 0.95
+    assert run["final_strict_SR"] is None and not run["finished"]  # no final_test.json, no summary.json
 
 
 @pytest.mark.parametrize("reward", ["sparse", "overlap"])

@@ -25,16 +25,19 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     results = (out / "results.md").read_text()
     row = next(line for line in results.splitlines() if line.startswith("| 5x5 | GDQN "))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    # Our cells are this run's figures: its best epoch's SR, the mean of its last three (both
-    # strict and as the paper counts), and its final agent's final test.
+    # Beside the paper's figure, ours by the same measure (in the grid world the best epoch's
+    # strict SR); one seed: its value, no interval. The run's own row has the rest.
     evaluations = read_evaluations(str(out / "grid-5-gdqn-s0" / "evaluations.jsonl"))
     assert len(evaluations) >= 2
-    assert cells[3] == f"{best_evaluation(evaluations)['SR']:.2f}"
-    assert cells[4] == f"{max(paper_sr(e) for e in evaluations):.2f}"
-    assert cells[5] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
+    assert cells[2] == "0.97"  # the paper's GDQN
+    assert cells[3] == f"{best_evaluation(evaluations)['SR']:.2f} (1 seed)" and cells[5] == "1"
+    run = next(line for line in results.splitlines() if line.startswith("| `grid-5-gdqn` | 0 |"))
+    run = [c.strip() for c in run.strip("|").split("|")]
+    assert run[3] == f"{max(paper_sr(e) for e in evaluations):.2f}"
+    assert run[5] == f"{best_evaluation(evaluations)['SR']:.2f}"
+    assert run[6] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
     final = json.loads((out / "grid-5-gdqn-s0" / "final_test.json").read_text())["agents"]["final"]["tests"]["grid-5"]
-    assert cells[7] == f"{final['SR']:.2f}" and final["episodes"] >= 200
-    assert cells[2] == "0.97"  # the paper's GDQN, beside them
+    assert run[7].startswith(f"{final['SR']:.2f} [") and run[9] == str(final["episodes"]) and final["episodes"] >= 200
     assert (out / "curves-grid.png").stat().st_size > 10_000
     assert (out / "grid-5-gdqn-s0" / "evaluations.jsonl").exists()
     assert "python -m launcher --task grid-5 --agent gdqn" in results
@@ -106,13 +109,14 @@ def test_the_report_covers_every_run_in_the_sweep_not_only_this_invocations_seed
         epochs = [{"epoch": e, "env_steps": 300 * e, "SR": sr, "SR_paper": sr, "OR": None, "episodes": 4,
                    "finished": 4, "reasons": {"success": 1}} for e in (1, 2, 3)]
         (run / "evaluations.jsonl").write_text("".join(json.dumps(e) + "\n" for e in epochs))
+        (run / "summary.json").write_text(json.dumps({"failed": False, "interrupted": False, "final_evaluation": epochs[-1]}))
         (run / "cell.json").write_text(json.dumps({"wall_s": 60.0, "command": [
             "python", "-m", "launcher", "--seed", str(seed), "--run-dir", cell.run_dir(str(tmp_path), seed)]}))
     write_report(str(tmp_path), profile_cells, [3], "quick", PAPER_GRID, PAPER_STACKING, None)
     results = (tmp_path / "results.md").read_text()
     assert "seeds 0, 3" in results.splitlines()[0]
     row = next(line for line in results.splitlines() if line.startswith("| 5x5 | GDQN "))
-    assert "0.50 (0.25–0.75)" in row  # the mean over both seeds, their spread beside it
+    assert "0.50 [0.25, 0.75]" in row  # the mean over both seeds, its bootstrap interval (2 seeds: their range)
     assert "`grid-5-gdqn` seed 0: `python -m launcher --seed 0 " in results
     assert "`grid-5-gdqn` seed 3: `python -m launcher --seed 3 " in results
-    assert [r["seed"] for r in json.loads((tmp_path / "results.json").read_text())["grid-5-gdqn"]] == [0, 3]
+    assert [r["seed"] for r in json.loads((tmp_path / "results.json").read_text())["runs"]["grid-5-gdqn"]] == [0, 3]
