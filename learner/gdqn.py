@@ -76,6 +76,8 @@ class GDQNLearner:
         # a third of the time: learner/mlp_gradients.py); everything else through autograd.
         self.gradients = (mlp_gradients.MLPGradients(self.online, self.target, config.double_dqn, config.grad_clip)
                           if mlp_gradients.supports(self.online, device) else None)
+        if self.gradients is not None:
+            mlp_gradients.check_fusable(self.optimizer)
 
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
@@ -112,13 +114,14 @@ class GDQNLearner:
         if self.gradients is not None:
             out = self.gradients.compute(b)
             loss, q_mean, td_abs, grad_norm = out["loss"], float(out["q"].mean()), out["td_abs"], out["grad_norm"]
+            mlp_gradients.fused_adam_step(self.optimizer)
         else:
             loss, q, td = self.loss(to_tensors(b, self.device))
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.grad_clip))
             loss, q_mean, td_abs = loss.item(), q.mean().item(), td
-        self.optimizer.step()
+            self.optimizer.step()
         self.updates += 1
         if self.updates % self.config.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())

@@ -125,3 +125,33 @@ class MLPGradients:
             for g in self.grads:
                 g *= np.float32(scale)
         return {"loss": loss, "q": q, "td_abs": abs_delta, "grad_norm": norm}
+
+
+def fused_adam_step(optimizer: torch.optim.Adam) -> None:
+    """``optimizer.step()`` of a fused Adam (one parameter group, no AMSGrad, no weight decay,
+    as GDQNLearner makes it), as the two kernels that step runs and without the Python around
+    them (hooks, grouping by device, argument checks: over half of its cost for this MLP).
+    The optimizer's own state is what it updates, so its state_dict and checkpoints stay as
+    they are. The first step goes through ``optimizer.step()``, which creates that state."""
+    group = optimizer.param_groups[0]
+    params = group["params"]
+    if len(optimizer.state) < len(params):
+        optimizer.step()
+        return
+    states = [optimizer.state[p] for p in params]
+    steps = [s["step"] for s in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
+                       [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=group["lr"], beta1=beta1,
+                       beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
+
+
+def check_fusable(optimizer: torch.optim.Optimizer) -> None:
+    """``fused_adam_step`` applies to this optimizer, or ValueError."""
+    groups = optimizer.param_groups
+    options = groups[0] if len(groups) == 1 else {}
+    if not (isinstance(optimizer, torch.optim.Adam) and options.get("fused") and not options.get("amsgrad")
+            and not options.get("weight_decay") and not options.get("maximize") and not options.get("differentiable")
+            and not options.get("decoupled_weight_decay")):
+        raise ValueError("fused_adam_step is for a fused Adam of one group without AMSGrad, weight decay or maximize")
