@@ -146,6 +146,9 @@ def load_run(run_dir: str) -> dict | None:
     final = _with_intervals(final_tests[final_targets]) if final_targets else {}
     return {
         "best_paper_epoch": by_paper["epoch"], "best_paper_SR": paper_sr(by_paper), "best_paper_OR": by_paper["OR"],
+        # How few episodes may stand behind it: the best of 100 epochs of a handful of finished
+        # episodes each is often 1.00 (k of k) for an agent that mostly loops to the step limit.
+        "best_paper_successes": by_paper.get("successes"), "best_paper_finished": by_paper.get("finished"),
         "best_strict_epoch": by_strict["epoch"], "best_strict_SR": by_strict["SR"], "best_strict_OR": by_strict["OR"],
         "last3_strict_SR": statistics.mean(e["SR"] for e in last),
         "final_targets": final_targets, "final_episodes": final.get("episodes"),
@@ -524,7 +527,7 @@ def _ablation_lines(results: dict) -> list[str]:
 def _runs_lines(results: dict, table: str) -> list[str]:
     measure, stacking = paper_measure(table), table == "stacking"
     mark = {m: " (the paper's measure)" if m == measure else "" for m in MEASURES}
-    header = ["cell", "seed", "best epoch by paper SR", f"paper SR{mark['best_paper_SR']}", *(["OR"] if stacking else []),
+    header = ["cell", "seed", "best epoch by paper SR", f"paper SR{mark['best_paper_SR']} (successes of finished episodes)", *(["OR"] if stacking else []),
               "best epoch by strict SR", f"strict SR{mark['best_strict_SR']}", "last 3 strict SR",
               "final agent strict SR [95% Wilson]", "final agent paper SR", "final test episodes", "step limit",
               "env steps", "wall"]
@@ -534,7 +537,9 @@ def _runs_lines(results: dict, table: str) -> list[str]:
             continue
         for r in results["runs"][s["name"]]:
             ci = r["final_strict_SR_CI"]
-            rows.append([f"`{s['name']}`", str(r["seed"]), str(r["best_paper_epoch"]), _number(r["best_paper_SR"]),
+            finished = (f" ({r['best_paper_successes']} of {r['best_paper_finished']})"
+                        if None not in (r.get("best_paper_successes"), r.get("best_paper_finished")) else "")
+            rows.append([f"`{s['name']}`", str(r["seed"]), str(r["best_paper_epoch"]), _number(r["best_paper_SR"]) + finished,
                          *([_number(r["best_paper_OR"])] if stacking else []), str(r["best_strict_epoch"]),
                          _number(r["best_strict_SR"]), _number(r["last3_strict_SR"]),
                          _number(r["final_strict_SR"]) + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),

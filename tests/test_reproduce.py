@@ -33,7 +33,7 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     assert cells[3] == f"{best_evaluation(evaluations)['SR']:.2f} (1 seed)" and cells[5] == "1"
     run = next(line for line in results.splitlines() if line.startswith("| `grid-5-gdqn` | 0 |"))
     run = [c.strip() for c in run.strip("|").split("|")]
-    assert run[3] == f"{max(paper_sr(e) for e in evaluations):.2f}"
+    assert run[3].startswith(f"{max(paper_sr(e) for e in evaluations):.2f} (")  # (k of n finished episodes)
     assert run[5] == f"{best_evaluation(evaluations)['SR']:.2f}"
     assert run[6] == f"{sum(e['SR'] for e in evaluations[-3:]) / len(evaluations[-3:]):.2f}"
     final = json.loads((out / "grid-5-gdqn-s0" / "final_test.json").read_text())["agents"]["final"]["tests"]["grid-5"]
