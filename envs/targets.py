@@ -151,6 +151,19 @@ def is_held_out(target: Target, width: int = GRID_WIDTH, height: int = GRID_HEIG
     return zlib.crc32(np.packbits(target.occupancy(width, height)).tobytes()) % 5 == 0
 
 
+def shape(target: Target) -> tuple:
+    """The target with its leftmost column moved to 0: two targets of one shape are sideways
+    translations of each other (the egocentric view sees them as the same input)."""
+    left = min(b.x for b in target.blocks)
+    return tuple((b.orientation, b.x - left, b.z) for b in target.blocks)
+
+
+def translations_of(targets: Iterable[Target], of: Iterable[Target]) -> list[Target]:
+    """The targets that are sideways translations of one of ``of`` (same blocks, same order)."""
+    shapes = {shape(t) for t in of}
+    return [t for t in targets if shape(t) in shapes]
+
+
 def random_targets(
     n_blocks: int,
     attempts: int,

@@ -335,3 +335,13 @@ def test_gridworld_rules():
     elsewhere[(gr + 1) % env.size, gc] = 255  # a goal the agent is not on
     batch = env.compute_reward(np.stack([obs["achieved_goal"]] * 2), np.stack([obs["desired_goal"], elsewhere]), None)
     assert batch.tolist() == [1.0, 0.0]
+
+
+def test_a_translation_is_the_same_blocks_in_the_same_order_moved_sideways():
+    from envs.targets import LYING, STANDING, Block, Target, translations_of
+
+    base = Target("base", (Block(LYING, 2, 0), Block(STANDING, 3, 1)))
+    moved = Target("moved", (Block(LYING, 7, 0), Block(STANDING, 8, 1)))
+    other_order = Target("order", (Block(STANDING, 8, 1), Block(LYING, 7, 0)))
+    raised = Target("raised", (Block(LYING, 2, 1), Block(STANDING, 3, 2)))
+    assert translations_of([moved, other_order, raised, base], of=[base]) == [moved, base]
