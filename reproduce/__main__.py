@@ -259,6 +259,8 @@ def main(argv=None) -> int:
                              f"{', '.join(ABLATION_CELLS)}, and those cells as they are")
     parser.add_argument("--extra", default="", help="more launcher flags for every run, e.g. '--total-steps 600'")
     parser.add_argument("--publish", default=None, help="also copy results.md and plots here (e.g. docs)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="run nothing: write the report of the finished runs in the sweep directory")
     args = parser.parse_args(argv)
     # Ctrl-C, and SIGTERM alike, stop the sweep (even when started in the background, where
     # the shell leaves SIGINT ignored).
@@ -286,7 +288,7 @@ def main(argv=None) -> int:
     if args.jobs < 1:
         raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
     actors = args.actors or (1 if args.profile == "quick" else 2)
-    jobs = sorted(((c, s) for c in all_cells for s in seeds), key=lambda job: -job[0].total_steps)
+    jobs = [] if args.report_only else sorted(((c, s) for c in all_cells for s in seeds), key=lambda job: -job[0].total_steps)
     print(f"{len(jobs)} runs ({len(all_cells)} cells x {len(seeds)} seeds), {args.jobs} at a time, into {root}", flush=True)
     failed = []
     pool = ThreadPoolExecutor(args.jobs)
