@@ -8,7 +8,9 @@ Checks the baseline commit out into a temporary git worktree and, round after ro
 alternates a launcher run of each tree with the same flags (same venv, fresh run directory
 and port each time). A run's rate is its environment steps (summary.json) over the launcher's
 whole wall clock, start-up and shutdown included, as a user would time it. Prints each run and
-the median per tree; the ratio of medians is the figure to quote.
+the median per tree; the ratio of medians is the figure to quote. Round k runs seed k in both
+trees (unless ``--seed`` is given), so the test SR by epoch beside each rate compares learning
+per step across seeds, pair by pair.
 """
 from __future__ import annotations
 
@@ -66,10 +68,11 @@ def main(argv=None) -> None:
               + " (+ uncommitted changes, if any)")
         rates: dict[str, list[float]] = {name: [] for name, _, _ in variants}
         for k in range(args.rounds):
+            seeded = [] if "--seed" in flags else ["--seed", str(k)]
             for name, tree, variant_flags in variants:
-                rate, steps, wall, sr = one_run(tree, variant_flags)
+                rate, steps, wall, sr = one_run(tree, variant_flags + seeded)
                 rates[name].append(rate)
-                print(f"  round {k + 1}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s; "
+                print(f"  round {k + 1}{f' (seed {k})' if seeded else ''}, {name}: {steps:,} steps in {wall:.0f} s = {rate:,.0f} steps/s; "
                       f"test SR by epoch {sr}", flush=True)
     (first, _, _), (second, _, _) = variants
     base, this = statistics.median(rates[first]), statistics.median(rates[second])
