@@ -257,11 +257,22 @@ class Bus:
         publisher.put(wire.encode(kind, **fields))
 
     # -- receiving -----------------------------------------------------------------------------
-    def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256, history: int = 0) -> "Inbox":
+    def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256, history: int = 0,
+                  drop_oldest: bool = False) -> "Inbox":
         """A pull inbox of decoded messages. ``latest_only`` keeps just the newest one.
         ``history``: also ask every ``send_cached`` publisher of ``key``, now and whenever
-        one appears, for up to that many of its cached messages (they may repeat ones seen)."""
-        handler = zenoh.handlers.RingChannel(1) if latest_only else zenoh.handlers.FifoChannel(capacity)
+        one appears, for up to that many of its cached messages (they may repeat ones seen).
+
+        A full inbox holds its senders (back-pressure: nothing is lost), unless
+        ``drop_oldest``: then it drops its oldest message and never holds anyone. Take that
+        for monitoring, and for every subscription whose keys this process publishes on
+        itself: Zenoh delivers a local put in the putting thread, so a put into a full inbox
+        that the same thread drains waits forever (a flood of junk on ``stats/**`` froze the
+        launcher's loop that way, in its own heartbeat's put)."""
+        if latest_only:
+            handler = zenoh.handlers.RingChannel(1)
+        else:
+            handler = zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
         if history:
             subscriber = zenoh.ext.declare_advanced_subscriber(
                 self.session, key, handler,

@@ -143,8 +143,9 @@ def serve(args, run: str, role: str, source: str, build, config: TrainConfig | N
 
 
 def watch_control(bus: Bus, stop: threading.Event):
-    """An inbox of control messages; call ``check()`` in the loop to honour ``stop``."""
-    inbox = bus.subscribe(bus.keys.control, "control")
+    """An inbox of control messages; call ``check()`` in the loop to honour ``stop``. It drops
+    its oldest when full: the evaluator itself sends ``stop`` from the loop that drains it."""
+    inbox = bus.subscribe(bus.keys.control, "control", drop_oldest=True)
 
     def check() -> bool:
         for _, message in inbox.poll():

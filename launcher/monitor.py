@@ -25,9 +25,13 @@ MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 class Monitor:
     def __init__(self, bus: Bus, total_steps: int, curves=None):
         self.bus, self.total_steps, self.curves = bus, total_steps, curves
-        self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=1024)
-        self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation")
-        self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096)
+        # Monitoring: a flood must not hold the senders, nor the launcher's own heartbeat (a
+        # put on stats/** from the thread that drains this inbox: Bus.subscribe). A heartbeat
+        # lost to a flood is one of many before a service counts as hung; a lost evaluation is
+        # read back from evaluations.jsonl (Launcher.final_epoch_in).
+        self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=8192, drop_oldest=True)
+        self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation", drop_oldest=True)
+        self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096, drop_oldest=True)
         self.stats: dict[str, dict] = {}
         self.seen_at: dict[str, float] = {}
         self.evaluations: list[dict] = []
@@ -149,7 +153,7 @@ def main(argv=None) -> int:
             print(f"run {args.run} is already over: its final test epoch ({final}) is in {results}; "
                   "start a new run under another name (see the README)", flush=True)
             return 0
-        control = bus.subscribe(bus.keys.control, "control")
+        control = bus.subscribe(bus.keys.control, "control", drop_oldest=True)
         bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True,
                    mininterval=0.5 if sys.stderr.isatty() else 15.0)
         last_check = 0.0

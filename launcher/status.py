@@ -21,7 +21,7 @@ from common.service import add_zenoh_config_argument, bus_arguments, container_i
 
 
 def collect(bus: Bus, seconds: float) -> dict[str, dict]:
-    inbox = bus.subscribe(bus.keys.stats + "/**", "stats")
+    inbox = bus.subscribe(bus.keys.stats + "/**", "stats", drop_oldest=True)
     seen: dict[str, dict] = {}
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:

@@ -105,3 +105,53 @@ def test_stats_are_typed_by_role_and_free_form_otherwise():
         with pytest.raises(wire.WireError):
             wire.decode(wire.encode("stats", role="replay", source="0", fields=bad))
     assert wire.decode(wire.encode("stats", role="listener", source="0", fields={"anything": [1]}))["fields"]
+
+
+def test_a_flood_on_its_own_keys_never_freezes_a_process_that_publishes_there():
+    """Zenoh delivers a local put in the putting thread. The launcher drains its stats inbox
+    and puts its own heartbeat on stats/** from one loop: with a holding (FIFO) inbox a flood
+    that filled it froze that put, and the launcher, for good. Its inboxes drop their oldest;
+    the same put then returns, the newest message is kept, and the flood is what was lost."""
+    import threading
+
+    from common.bus import Bus
+    from launcher.monitor import Monitor
+
+    bus = Bus("flood-test")  # no endpoints: every put is a local delivery
+    try:
+        monitor = Monitor(bus, total_steps=1000)
+        junk = wire.encode("stats", role="actor", source="9", fields={"steps": 1})  # malformed: dropped, counted
+
+        def flood():
+            for _ in range(9000):  # more than the monitor's inbox holds
+                bus.put(bus.keys.stats_of("actor", "9"), junk)
+
+        flooder = threading.Thread(target=flood, daemon=True)
+        flooder.start()
+        flooder.join(timeout=30)
+        assert not flooder.is_alive(), "a put into the process's own full inbox held its thread"
+        bus.send(bus.keys.stats_of("launcher", "0"), "stats", role="launcher", source="0",
+                 fields={"restarts": 0, "recent_restarts": [], "children": 3, "dropped": {}})
+        monitor.poll()
+        assert monitor.stats["launcher/0"]["children"] == 3  # the newest message is kept
+    finally:
+        bus.close()
+
+
+def test_a_holding_inbox_does_hold_a_local_put_when_full():
+    """The control for the test above: the FIFO kind does hold the putting thread."""
+    import threading
+
+    from common.bus import Bus
+
+    bus = Bus("hold-test")
+    try:
+        bus.subscribe(bus.keys.stats + "/**", "stats", capacity=4)
+        message = wire.encode("stats", role="actor", source="9", fields={"steps": 1, "dropped": {}})
+        putter = threading.Thread(target=lambda: [bus.put(bus.keys.stats_of("actor", "9"), message) for _ in range(50)],
+                                  daemon=True)
+        putter.start()
+        putter.join(timeout=3)
+        assert putter.is_alive()  # held: nobody drains the inbox
+    finally:
+        pass  # the held daemon thread keeps the session; the process ends it
