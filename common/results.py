@@ -107,11 +107,19 @@ def rank(result: dict) -> tuple[float, float]:
     return result["SR"], result["OR"] if result["OR"] is not None else 0.0
 
 
+def trained(result: dict) -> bool:
+    """Whether a test epoch tested weights the learner had trained (``learner_updates`` > 0):
+    the evaluator tests whatever weights it holds, and early in a run, or after a restart,
+    that can be the untrained network. Such an epoch stays on the curve but is never the best
+    agent. (Results written before the field was recorded count as trained.)"""
+    return result.get("learner_updates", 1) > 0
+
+
 def best_evaluation(results: list[dict]) -> dict | None:
-    """The best of a run's test epochs, as the evaluator chose it."""
+    """The best of a run's trained test epochs, as the evaluator chose it."""
     best = None
     for result in results:
-        if best is None or rank(result) > rank(best):
+        if trained(result) and (best is None or rank(result) > rank(best)):
             best = result
     return best
 

@@ -42,7 +42,7 @@ from common.config import TrainConfig
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
-from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations
+from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations, trained
 from common.service import Heartbeat
 from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
@@ -85,7 +85,7 @@ class Evaluator:
                 self.best = result
 
     def _better(self, result: dict) -> bool:
-        return self.best is None or rank(result) > rank(self.best)
+        return trained(result) and (self.best is None or rank(result) > rank(self.best))
 
     def boundary(self, env_steps: int) -> int:
         """The newest epoch boundary reached (the final one is at total_steps)."""

@@ -406,8 +406,11 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
         print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f} "
               f"(paper's SR {paper_sr(last):.3f}){orr} over {last['episodes']} episodes (weights v{last['weight_version']})")
         best = best_evaluation(evaluations)
-        print(f"best epoch {best['epoch']}: SR {best['SR']:.3f} (paper's SR {paper_sr(best):.3f})"
-              + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
+        if best is None:
+            print("best epoch: none (no test epoch had trained weights)")
+        else:
+            print(f"best epoch {best['epoch']}: SR {best['SR']:.3f} (paper's SR {paper_sr(best):.3f})"
+                  + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
         last3 = evaluations[-3:]
 
         def mean(value) -> float:

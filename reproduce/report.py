@@ -29,7 +29,7 @@ import statistics
 
 import matplotlib
 
-from common.results import TRUNCATED, best_evaluation, paper_sr, read_evaluations, read_final_test, test_table, wilson_interval
+from common.results import TRUNCATED, best_evaluation, paper_sr, read_evaluations, read_final_test, test_table, trained, wilson_interval
 from reproduce import stats
 
 matplotlib.use("Agg")
@@ -108,8 +108,10 @@ def _command_line(argv: list[str] | None) -> str | None:
 
 
 def best_by_paper_sr(evaluations: list[dict]) -> dict:
-    """The test epoch the paper would report: highest paper SR, then OR; ties to the earlier."""
-    return max(evaluations, key=lambda e: (paper_sr(e), e["OR"] if e["OR"] is not None else 0.0))
+    """The test epoch the paper would report: highest paper SR, then OR; ties to the earlier;
+    of the epochs that tested trained weights (``common.results.trained``), when there are any."""
+    candidates = [e for e in evaluations if trained(e)] or evaluations
+    return max(candidates, key=lambda e: (paper_sr(e), e["OR"] if e["OR"] is not None else 0.0))
 
 
 def _with_intervals(test: dict) -> dict:
@@ -139,7 +141,7 @@ def load_run(run_dir: str) -> dict | None:
     if not evals:
         return None
     meta = _read_json(os.path.join(run_dir, "cell.json"))
-    by_paper, by_strict, last = best_by_paper_sr(evals), best_evaluation(evals), evals[-3:]
+    by_paper, by_strict, last = best_by_paper_sr(evals), best_evaluation(evals) or evals[-1], evals[-3:]
     agents = (read_final_test(run_dir) or {}).get("agents", {})
     final_tests = agents.get("final", {}).get("tests", {})
     final_targets = next(iter(final_tests), None)  # the training set comes first

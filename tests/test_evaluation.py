@@ -345,3 +345,15 @@ def test_practice_targets_join_the_actors_targets_but_not_the_tests():
         TrainConfig(task="stacking:random-3", practice_targets="random-3-heldout").resolve()
     with pytest.raises(ValueError, match="grid world has no target sets"):
         TrainConfig(task="grid-5", practice_targets="paper-2").resolve()
+
+
+def test_an_epoch_that_tested_untrained_weights_is_never_the_best():
+    from common.results import best_evaluation
+    from reproduce.report import best_by_paper_sr
+
+    untrained = {"epoch": 1, "SR": 1.0, "SR_paper": 1.0, "OR": 1.0, "learner_updates": 0}
+    trained_epoch = {"epoch": 2, "SR": 0.3, "SR_paper": 0.4, "OR": 0.5, "learner_updates": 900}
+    older = {"epoch": 3, "SR": 0.2, "SR_paper": 0.2, "OR": 0.5}  # written before learner_updates was: trained
+    assert best_evaluation([untrained, trained_epoch, older]) is trained_epoch
+    assert best_by_paper_sr([untrained, trained_epoch, older]) is trained_epoch
+    assert best_evaluation([untrained]) is None
