@@ -47,6 +47,22 @@ def newest_checkpoint(directory: str) -> str | None:
     return paths[-1] if paths else None
 
 
+def newest_readable(directory: str, device="cpu", log=None) -> tuple[str | None, dict | None, list[str]]:
+    """The newest checkpoint that loads: (its path, its state, the newer ones that did not).
+    A checkpoint cut short or damaged on disk is passed over (and named through ``log``, a
+    logger), so a learner resumes from the one before instead of failing at every restart."""
+    unreadable = []
+    for path in reversed(list_checkpoints(directory)):
+        try:
+            return path, load(path, device), unreadable
+        except Exception as error:  # torch raises several types for a damaged file
+            unreadable.append(path)
+            if log is not None:
+                log.warning("checkpoint %s is unreadable (%s: %s); trying the one before",
+                            path, type(error).__name__, str(error)[:200])
+    return None, None, unreadable
+
+
 def load_initial_weights(path: str, net) -> None:
     """Start ``net`` from the online network of a saved agent (``best.pt``, ``final.pt`` or a
     learner checkpoint): the ``init_weights`` of a run. ValueError naming the file and what is

@@ -45,7 +45,7 @@ from common.config import TrainConfig
 from common.contract import DataContract
 from common.networks import build_network, export_weights
 from common import checkpoint
-from common.service import Heartbeat
+from common.service import Heartbeat, refuse_configuration
 from learner.gdqn import GDQNLearner
 
 log = logging.getLogger(__name__)
@@ -70,9 +70,11 @@ class LearnerService:
         self.version = 0
         self.incarnation = time.time_ns()
         self.checkpoint_dir = os.path.join(run_dir, "checkpoints")
-        newest = checkpoint.newest_checkpoint(self.checkpoint_dir)
+        newest, state, self.unreadable_checkpoints = checkpoint.newest_readable(self.checkpoint_dir, device, log)
+        if self.unreadable_checkpoints and newest is None:  # a restart would fail the same way
+            refuse_configuration(f"no checkpoint in {self.checkpoint_dir} can be read "
+                                 f"({', '.join(self.unreadable_checkpoints)}); move them away to start the learner afresh")
         if newest:
-            state = checkpoint.load(newest, device)
             if state.get("arch") != net.arch:
                 raise SystemExit(f"error: checkpoint {newest} is for {state.get('arch')}, this run builds {net.arch}")
             self.learner.load_state(state)
@@ -154,6 +156,7 @@ class LearnerService:
             "loss": mean("loss"), "q_mean": mean("q_mean"), "updates_per_s": self._rate.update(self.learner.updates),
             "device": str(self.learner.device), "wait_s": round(self.wait_seconds, 1),
             "lr": self.learner.optimizer.param_groups[0]["lr"],
+            "unreadable_checkpoints": len(self.unreadable_checkpoints),
         }
 
     def _follow_schedule(self) -> None:

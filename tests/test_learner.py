@@ -1,4 +1,5 @@
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -391,3 +392,19 @@ def test_learner_service_trains_on_every_batch_of_a_request(tmp_path):
     finally:
         stop.set()
         bus.close()
+
+
+def test_an_unreadable_newest_checkpoint_is_passed_over_for_the_one_before(tmp_path, caplog):
+    directory = str(tmp_path / "checkpoints")
+    older = checkpoint.save_checkpoint(directory, 100, {"updates": 100})
+    newer = checkpoint.save_checkpoint(directory, 200, {"updates": 200})
+    with open(newer, "r+b") as f:  # cut short, as a full disk or a crash of the machine leaves it
+        f.truncate(1000 if os.path.getsize(newer) > 1000 else 10)
+    import logging
+
+    path, state, unreadable = checkpoint.newest_readable(directory, log=logging.getLogger("test"))
+    assert (path, state["updates"], unreadable) == (older, 100, [newer])
+    assert "unreadable" in caplog.text and newer in caplog.text
+    with open(older, "wb") as f:
+        f.write(b"not a checkpoint")
+    assert checkpoint.newest_readable(directory) == (None, None, [newer, older])
