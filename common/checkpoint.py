@@ -25,7 +25,16 @@ def save_atomic(path: str, state: dict) -> None:
 
 
 def load(path: str, device="cpu") -> dict:
-    return torch.load(path, map_location=device, weights_only=True)
+    """A saved state; ValueError when the file is not one (damaged, cut short, or something
+    else: torch's own message would advise loading it with code execution allowed, which a
+    file of unknown origin must never be)."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as error:
+        raise ValueError(f"{path} is not a saved agent or checkpoint of this project (torch cannot read it as "
+                         f"plain tensors: {type(error).__name__})") from None
 
 
 def save_checkpoint(directory: str, updates: int, state: dict, keep: int = 3) -> str:
@@ -72,7 +81,7 @@ def load_initial_weights(path: str, net) -> None:
     try:
         state = load(path)
     except Exception as error:  # anything torch refuses to read as plain tensors
-        raise ValueError(f"init_weights {path!r} is not a saved agent ({type(error).__name__}: {error})") from None
+        raise ValueError(f"init_weights {path!r}: {error}") from None
     if not isinstance(state, dict) or not isinstance(state.get("online"), dict):
         raise ValueError(f"init_weights {path!r} is not a saved agent: it holds no 'online' network")
     if state.get("arch") != net.arch:

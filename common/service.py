@@ -49,12 +49,17 @@ def setup(args, role: str):
     config = config_from_args(args)
     run_dir = args.run_dir or os.path.join("runs", args.run or "default")
     run = args.run or os.path.basename(os.path.abspath(run_dir))
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-    except OSError as error:
-        raise SystemExit(f"error: cannot create the run directory {run_dir}: {error.strerror} (user id {os.getuid()}; "
-                         "in Docker the bind-mounted runs/ must be writable by the image's user, uid 1000)") from None
+    make_run_dir(run_dir)
     return config, run, run_dir
+
+
+def make_run_dir(path: str) -> None:
+    """Create a run directory (and parents), or exit with a message saying why it cannot be."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as error:
+        raise SystemExit(f"error: cannot create the run directory {path}: {error.strerror} (user id {os.getuid()}; "
+                         "in Docker the bind-mounted runs/ must be writable by the image's user, uid 1000)") from None
 
 
 def add_zenoh_config_argument(parser) -> None:

@@ -67,6 +67,9 @@ def load_agent(path: str, targets_given: bool):
 
     try:
         state = checkpoint.load(path)
+    except (OSError, ValueError) as error:
+        raise SystemExit(f"error: {error}") from None
+    try:
         config = TrainConfig.from_json(state["config"]).resolve()
     except Exception as error:  # anything that is not a saved agent of this project
         raise SystemExit(f"error: {path} is not a saved agent ({type(error).__name__}: {error})") from None

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from common.bus import Bus, ZenohConfigError, open_bus
 from common.config import add_config_arguments, config_from_args
-from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument
+from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, make_run_dir
 from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
 from launcher.curves import TrainingCurves
 from launcher.monitor import Monitor
@@ -128,7 +128,7 @@ class Launcher:
         self.continued = os.path.exists(config_path)
         if c.init_weights and not self.continued:
             _check_initial_weights(c)
-        os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
+        make_run_dir(os.path.join(self.run_dir, "logs"))
         if self.continued:
             self.changed = _changed_fields(config_path, json.loads(c.to_json()))
         with open(config_path, "w") as f:

@@ -357,3 +357,13 @@ def test_an_epoch_that_tested_untrained_weights_is_never_the_best():
     assert best_evaluation([untrained, trained_epoch, older]) is trained_epoch
     assert best_by_paper_sr([untrained, trained_epoch, older]) is trained_epoch
     assert best_evaluation([untrained]) is None
+
+
+def test_a_file_that_is_not_a_saved_agent_is_named_so_without_torchs_advice(tmp_path):
+    from common import checkpoint
+
+    junk = tmp_path / "random.pt"
+    junk.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ValueError, match="random.pt is not a saved agent or checkpoint of this project") as caught:
+        checkpoint.load(str(junk))
+    assert "weights_only" not in str(caught.value)
