@@ -24,6 +24,7 @@ generated into <run-dir>/secrets (owner-only) unless --secrets names a directory
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -37,7 +38,7 @@ import time
 from tqdm import tqdm
 
 from common.bus import Bus, ZenohConfigError, open_bus
-from common.config import add_config_arguments, config_from_args
+from common.config import TrainConfig, add_config_arguments, config_from_args
 from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, make_run_dir
 from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
 from launcher.curves import TrainingCurves
@@ -130,6 +131,7 @@ class Launcher:
             _check_initial_weights(c)
         make_run_dir(os.path.join(self.run_dir, "logs"))
         if self.continued:
+            self.config = c = _keep_replay_capacity(config_path, c, given=args.replay_capacity is not None)
             self.changed = _changed_fields(config_path, json.loads(c.to_json()))
         with open(config_path, "w") as f:
             json.dump(json.loads(c.to_json()), f, indent=1, sort_keys=True)
@@ -387,6 +389,20 @@ def main(argv=None) -> int:
         print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
               + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
     return 130 if launcher.interrupted else 0
+
+
+def _keep_replay_capacity(path: str, config: TrainConfig, given: bool) -> TrainConfig:
+    """A continued run keeps the replay capacity it had (which followed its first budget),
+    unless ``--replay-capacity`` is given: training longer then carries its replay over, where
+    a capacity following the new budget would make replay refuse its own snapshot."""
+    try:
+        with open(path) as f:
+            kept = json.load(f).get("replay_capacity")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return config
+    if given or not isinstance(kept, int) or kept == config.replay_capacity or kept < config.min_replay:
+        return config
+    return dataclasses.replace(config, replay_capacity=kept).resolve()
 
 
 def _changed_fields(path: str, new: dict) -> list[str]:

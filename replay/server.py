@@ -28,7 +28,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import Heartbeat
+from common.service import Heartbeat, refuse_configuration
 from replay import snapshot
 from replay.buffer import OrphanChunk, ReplayBuffer
 from replay.rate_limiter import SampleToInsertRatio
@@ -72,8 +72,8 @@ class ReplayServer:
             if arrays is None:
                 return
             self.buffer.restore(arrays)
-        except ValueError as error:
-            raise SystemExit(f"error: {error}; move it away to start this run's replay empty") from None
+        except ValueError as error:  # a restart would meet the same file: refuse, do not loop
+            refuse_configuration(f"{error}; move it away to start this run's replay empty")
         self.limiter.inserts, self.limiter.samples = int(arrays["limiter_inserts"]), int(arrays["limiter_samples"])
         log.info("restored %s: %d transitions, %d environment steps, %d inserts, %d samples", self.snapshot_path,
                  len(self.buffer), self.buffer.env_steps, self.limiter.inserts, self.limiter.samples)

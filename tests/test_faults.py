@@ -2,6 +2,8 @@
 versions across learner restarts, the supervisor's rules, bounded per-sender state."""
 import numpy as np
 import pytest
+
+from common.service import CONFIG_ERROR_EXIT_CODE
 import torch
 
 from common import wire
@@ -93,8 +95,15 @@ def test_replay_snapshot_round_trip_keeps_contents_and_the_run_clock(offline_bus
         np.testing.assert_array_equal(a[key], b[key])
     # Another data contract (here gamma) must not mix its transitions in.
     other = TrainConfig(task="grid-5", min_replay=5, gamma=0.5).resolve()
-    with pytest.raises(SystemExit, match="contract"):
+    with pytest.raises(SystemExit) as refused:
         ReplayServer(other, offline_bus, run_dir=str(tmp_path))
+    assert refused.value.code == CONFIG_ERROR_EXIT_CODE  # refused for good: a restart would meet the same file
+    # A snapshot damaged on disk: refused the same way, naming the file.
+    path = tmp_path / "replay-snapshot.npz"
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(SystemExit) as damaged:
+        ReplayServer(config, offline_bus, run_dir=str(tmp_path))
+    assert damaged.value.code == CONFIG_ERROR_EXIT_CODE
 
 
 def test_snapshot_of_a_wrapped_ring_restores_the_same_samples():

@@ -81,3 +81,19 @@ def test_init_weights_the_learner_cannot_start_from_stops_the_run_before_it_star
                                          "--no-episode-logs"), tmp_path, 60)
     assert code != 0 and "init_weights" in log and "absent.pt" in log and "no such file" in log, log
     assert not (tmp_path / "run").exists()  # nothing started, nothing written
+
+
+def test_a_run_continued_with_a_larger_budget_keeps_its_replay_capacity(tmp_path):
+    """Training longer is the commonest reason to continue a run: its replay (whose capacity
+    followed the first budget) must carry over, not be refused as another buffer's."""
+    from launcher.__main__ import Launcher, parse
+
+    run = tmp_path / "run"
+    first = Launcher(parse(["--run-dir", str(run), "--task", "grid-5", "--total-steps", "20000"]))
+    longer = Launcher(parse(["--run-dir", str(run), "--task", "grid-5", "--total-steps", "40000"]))
+    assert longer.continued and longer.config.total_steps == 40000
+    assert longer.config.replay_capacity == first.config.replay_capacity == 4000
+    assert json.loads((run / "config.json").read_text())["replay_capacity"] == 4000
+    asked = Launcher(parse(["--run-dir", str(run), "--task", "grid-5", "--total-steps", "40000",
+                            "--replay-capacity", "9000"]))
+    assert asked.config.replay_capacity == 9000
