@@ -2,8 +2,6 @@
 versions across learner restarts, the supervisor's rules, bounded per-sender state."""
 import numpy as np
 import pytest
-
-from common.service import CONFIG_ERROR_EXIT_CODE
 import torch
 
 from common import wire
@@ -11,6 +9,7 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
 from common.networks import build_network, export_weights
+from common.service import CONFIG_ERROR_EXIT_CODE
 from launcher.supervisor import Supervisor
 from replay.buffer import ReplayBuffer
 from replay.server import ReplayServer
