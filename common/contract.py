@@ -103,6 +103,16 @@ class DataContract:
         if n > MAX_CHUNK_TRANSITIONS or chunk["episode"] < 0 or chunk["chunk"] < 0 or chunk["frame_start"] < 0:
             raise WireError("bad_field", "negative counters or an oversized chunk")
         self._images("frames", chunk["frames"], self.frame_shape)
+        # Each environment step makes one frame and, n steps later at most, one transition for
+        # the episode's own goal (goal_ref -1); the first chunk also carries the first frame.
+        # So a chunk's frames are bounded by its own transitions: more would be frames no step
+        # made (and would advance replay's clock, which follows steps, for nothing).
+        steps = int((np.asarray(chunk["goal_ref"]) == -1).sum())
+        if len(chunk["frames"]) > steps + self.n_step + 1:
+            raise WireError("bad_field", f"{len(chunk['frames'])} frames for {steps} steps' transitions "
+                                         f"(at most {steps + self.n_step + 1} at n-step {self.n_step})")
+        if len(chunk["hindsight_goals"]) > n:
+            raise WireError("bad_field", f"{len(chunk['hindsight_goals'])} hindsight goals for {n} transitions")
         if chunk["goal"] is not None:
             self._images("goal", chunk["goal"], self.frame_shape)
         if len(chunk["hindsight_goals"]):

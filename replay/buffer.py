@@ -42,8 +42,10 @@ on by a multiple of the capacity (the slots stay), so that updates for ids hande
 the restart, some of them transitions lost with it, are stale too instead of landing on
 whatever is inserted under those ids next.
 
-Clock. ``env_steps`` counts the environment steps behind the stored data (new frames, less
-each episode's first): relabelled transitions add inserts but no steps.
+Clock. ``env_steps`` counts the environment steps behind the stored data: each step makes
+exactly one transition for its episode's own goal (``goal_ref`` -1; the n-step adder emits the
+last n at the episode's end), so those are counted, never frames, which a sender could inflate.
+Relabelled transitions add inserts but no steps.
 """
 from __future__ import annotations
 
@@ -172,7 +174,7 @@ class ReplayBuffer:
         priorities = np.asarray(chunk["priorities"], np.float32)
         self._set_priorities(slots, np.where(priorities < 0, self.max_priority, priorities))
         self.head += n
-        self.env_steps += len(frames) - (1 if chunk["chunk"] == 0 and len(frames) else 0)
+        self.env_steps += int((chunk["goal_ref"] == -1).sum())
         self._episodes.pop(actor, None)  # re-inserted last: the dict's order is recency
         if chunk["last"]:
             self.episodes_completed += 1

@@ -186,3 +186,35 @@ def test_hindsight_relabelling_future_strategy_uses_every_later_structure():
     assert len(buffer) == 15
     batch = buffer.sample(400, np.random.default_rng(0))
     assert len(batch["goals"]) == 3  # the real target and the two hindsight goals
+
+
+@pytest.mark.parametrize("n, length, send_every", [(1, 40, 4), (3, 40, 4), (3, 5, 32), (5, 70, 32)])
+def test_the_clock_counts_environment_steps_and_real_chunks_pass_the_frame_bound(n, length, send_every):
+    """Every step makes one own-goal transition, so the clock is exact at each episode's end,
+    and an actor's chunks never carry more frames than the contract allows."""
+    from common.config import TrainConfig
+    from common.contract import DataContract
+
+    contract = DataContract.from_config(TrainConfig(task="grid-4", n_step=n, gamma=0.5).resolve())
+    buffer = ReplayBuffer(1000)
+    for episode in range(3):
+        for chunk in episode_chunks("actor-0", episode, length, n=n, send_every=send_every):
+            frames = np.zeros((len(chunk["frames"]), 4, 4), np.uint8)
+            goal = None if chunk["goal"] is None else np.zeros((4, 4), np.uint8)
+            contract.check_transitions(dict(chunk, frames=frames, goal=goal, contract=contract.tag))
+            buffer.insert_chunk(chunk)
+        assert buffer.env_steps == (episode + 1) * length
+
+
+def test_a_chunk_with_frames_no_step_made_is_refused_and_moves_no_clock():
+    """An actor's credential once ended a run: chunks of 240,000 frames and one transition each
+    advanced replay's clock (which counted frames) past the budget."""
+    from common.config import TrainConfig
+    from common.contract import DataContract
+
+    contract = DataContract.from_config(TrainConfig(task="grid-4", n_step=1, gamma=0.5).resolve())
+    chunk = episode_chunks("actor-0", 0, 3, n=1, send_every=8)[0]
+    huge = dict(chunk, frames=np.zeros((10_000, 4, 4), np.uint8), goal=np.zeros((4, 4), np.uint8), contract=contract.tag)
+    with pytest.raises(wire.WireError, match="frames for 3 steps") as refused:
+        contract.check_transitions(huge)
+    assert refused.value.reason == "bad_field"
