@@ -17,14 +17,17 @@ from common.config import TrainConfig
 from common.contract import DataContract, frame_pool
 
 
-def machine() -> str:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
-        model = platform.processor() or platform.machine()
-    return f"commit {commit}; {model}; {os.cpu_count()} cores; python {platform.python_version()}"
+        return platform.processor() or platform.machine()
+
+
+def machine() -> str:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return f"commit {commit}; {cpu_model()}; {os.cpu_count()} cores; python {platform.python_version()}"
 
 
 def calls_per_second(call, n: int, warmup: int = 0) -> float:

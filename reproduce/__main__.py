@@ -44,6 +44,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from tqdm import tqdm
 
+from bench.common import cpu_model
 from reproduce.report import write_report
 
 PAPER_GRID = {"grid-5": {"dqn": 0.67, "gdqn": 0.97}, "grid-7": {"dqn": 0.67, "gdqn": 0.95}}
@@ -206,6 +207,17 @@ class Runs:
 RUNS = Runs()
 
 
+def _commit() -> str:
+    """The commit the sweep runs (with ``+`` when the tree has uncommitted changes)."""
+    def git(*args):
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=os.path.dirname(__file__)).stdout.strip()
+    head = git("rev-parse", "--short", "HEAD")
+    return head + ("+" if git("status", "--porcelain", "--untracked-files=no") else "") if head else ""
+
+
+COMMIT, MACHINE = _commit(), f"{cpu_model()}, {os.cpu_count()} cores"
+
+
 def resumable(run_dir: str) -> bool:
     """A run stopped before its end (Ctrl-C, or killed with the machine): its checkpoints and
     replay snapshot let the launcher continue it. One that failed starts again."""
@@ -241,6 +253,7 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
     elapsed = time.time() - started + earlier_s
     with open(os.path.join(run_dir, "cell.json"), "w") as f:
         json.dump({"cell": dataclasses.asdict(cell), "seed": seed, "command": argv, "exit_code": code,
+                   "commit": COMMIT, "machine": MACHINE,
                    "wall_s": round(elapsed, 1), "continued_after_s": round(earlier_s, 1) if earlier_s else None,
                    "profile": profile}, f, indent=1)
     return {"cell": cell.name, "seed": seed, "exit_code": code, "wall_s": elapsed}

@@ -160,6 +160,7 @@ def load_run(run_dir: str) -> dict | None:
         "step_limit_share": sum(e["reasons"].get(TRUNCATED, 0) for e in evals) / max(1, sum(e["episodes"] for e in evals)),
         "env_steps": evals[-1]["env_steps"], "wall_s": meta.get("wall_s"), "finished": run_finished(run_dir),
         "command": meta.get("command"), "command_line": _command_line(meta.get("command")),
+        "commit": meta.get("commit"), "machine": meta.get("machine"),
         "other_agents": [dict(_with_intervals(test), agent=name, label=agent.get("label", name), targets=targets)
                          for name, agent in agents.items() if name not in MEASURED_AGENTS
                          for targets, test in agent.get("tests", {}).items()],
@@ -566,7 +567,9 @@ def _commands_lines(results: dict) -> list[str]:
         for r in rs:
             if r["command_line"]:
                 wall = "" if r["wall_s"] is None else f" ({r['wall_s'] / 60:.1f} min)"
-                lines.append(f"- `{name}` seed {r['seed']}: `{r['command_line']}`{wall}")
+                made = f", commit `{r['commit']}`" if r.get("commit") else ""
+                made += f", {r['machine']}" if r.get("machine") else ""
+                lines.append(f"- `{name}` seed {r['seed']}: `{r['command_line']}`{wall}{made}")
     return lines
 
 
