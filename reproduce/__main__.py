@@ -87,6 +87,7 @@ PINNED = {
 # (what changes, the flags that change it; later flags win over the pinned ones).
 ABLATIONS = {  # in the order they run: the likeliest levers first
     "gamma-0.99": ("discount 0.99 (pinned 0.95)", ["--gamma", "0.99"]),
+    "gamma-0.9": ("discount 0.9 (pinned 0.95)", ["--gamma", "0.9"]),
     "steps-128": ("step limit 128 per block (pinned 32): closer to the paper's none", ["--steps-per-block", "128"]),
     "sync-2k": ("target sync every 2,000 environment steps (pinned 8,000)", ["--target-update-every", "500"]),
     "replay-ratio-4x": ("one update per environment step (32 samples per insert; pinned 8: one per 4 steps)",
