@@ -20,6 +20,7 @@ import dataclasses
 import numpy as np
 
 from common.wire import WireError
+from envs import STEP_REWARD_BOUNDS
 
 STACKING_ACTIONS = ("left", "right", "down")
 GRID_ACTIONS = ("left", "right", "up", "down")
@@ -40,6 +41,8 @@ class DataContract:
     frame_shape: a frame as replay stores it (pooled by the actors to the MLP's input).
     action_names: the task's actions; their number bounds every action id.
     gamma, n_step: how the actors' adder computed the returns and discounts.
+    reward: the reward mode: with gamma and n_step it bounds every stored return
+        (``return_bounds``), and so the largest priority that means anything.
     """
 
     observation_shape: tuple[int, int]
@@ -47,6 +50,7 @@ class DataContract:
     action_names: tuple[str, ...]
     gamma: float
     n_step: int
+    reward: str = "sparse"
 
     @classmethod
     def from_config(cls, config) -> "DataContract":
@@ -58,6 +62,7 @@ class DataContract:
             action_names=GRID_ACTIONS if config.is_grid else STACKING_ACTIONS,
             gamma=float(config.gamma),
             n_step=int(config.n_step),
+            reward=config.reward,
         )
 
     @property
@@ -68,7 +73,26 @@ class DataContract:
     def tag(self) -> str:
         """A short string that differs whenever stored transitions would mean something else."""
         h, w = self.frame_shape
-        return f"frames{h}x{w}-a{self.n_actions}-gamma{self.gamma:g}-n{self.n_step}"
+        return f"frames{h}x{w}-a{self.n_actions}-gamma{self.gamma:g}-n{self.n_step}-r{self.reward}"
+
+    @property
+    def return_bounds(self) -> tuple[float, float]:
+        """The lowest and highest n-step return a transition can carry: k <= n steps of the
+        mode's step rewards, discounted (HER's relabelled rewards come from the same
+        ``compute_reward``). A little slack covers float32 rounding."""
+        low, high = STEP_REWARD_BOUNDS[self.reward]
+        horizon = sum(self.gamma ** i for i in range(self.n_step))
+        return min(0.0, low * horizon) - 1e-4, max(0.0, high * horizon) + 1e-4
+
+    @property
+    def max_priority(self) -> float:
+        """A bound on any |TD error| a sound network gives: the largest return plus a
+        bootstrap of at most the largest discounted sum of rewards, twice over (Q(s, a) and
+        Q(s', a')). Replay clamps priorities to it, so no sender can make one transition the
+        whole of every batch."""
+        low, high = STEP_REWARD_BOUNDS[self.reward]
+        largest = max(abs(low), abs(high)) / (1.0 - self.gamma) if self.gamma < 1 else 1e4
+        return 2.0 * largest + max(map(abs, self.return_bounds))
 
     # -- checks ---------------------------------------------------------------------------------
     def _images(self, name: str, images: np.ndarray, shape: tuple[int, int]) -> None:
@@ -83,6 +107,13 @@ class DataContract:
     def _finite(name: str, values: np.ndarray) -> None:
         if not np.isfinite(values).all():
             raise WireError("not_finite", f"{name} holds NaN or inf")
+
+    def _returns(self, rewards: np.ndarray) -> None:
+        self._finite("rewards", rewards)
+        low, high = self.return_bounds
+        if len(rewards) and (rewards.min() < low or rewards.max() > high):
+            raise WireError("bad_reward", f"a return outside [{low:.3f}, {high:.3f}], the {self.reward} reward's "
+                                          f"at n-step {self.n_step} and gamma {self.gamma:g}")
 
     @staticmethod
     def _discounts(discounts: np.ndarray) -> None:
@@ -118,7 +149,7 @@ class DataContract:
         if len(chunk["hindsight_goals"]):
             self._images("hindsight goals", chunk["hindsight_goals"], self.frame_shape)
         self._actions(chunk["actions"])
-        self._finite("rewards", chunk["rewards"])
+        self._returns(chunk["rewards"])
         self._discounts(chunk["discounts"])
         priorities = chunk["priorities"]
         if len(priorities) and not (np.isfinite(priorities).all() and ((priorities >= 0) | (priorities == -1)).all()):
@@ -135,7 +166,7 @@ class DataContract:
         if n and (batch["goal_index"].min() < 0 or batch["goal_index"].max() >= len(batch["goals"])):
             raise WireError("bad_batch", "goal_index outside the batch's goals")
         self._actions(batch["actions"])
-        self._finite("rewards", batch["rewards"])
+        self._returns(batch["rewards"])
         self._discounts(batch["discounts"])
         weights = batch["weights"]
         if n and not (np.isfinite(weights).all() and weights.min() > 0 and weights.max() <= 1):

@@ -13,6 +13,9 @@ Modules: ``stacking`` (the task), ``physics`` (pybullet: placement, stability, r
 from __future__ import annotations
 
 REWARD_MODES = ("sparse", "overlap", "distance")
+# The lowest and highest reward of one step, per mode (envs/shaping.py): the completion reward
+# (0 or 1) plus, when shaped, a term of -1, 0 or +1. The grid world pays 0 or 1, as sparse.
+STEP_REWARD_BOUNDS = {"sparse": (0.0, 1.0), "overlap": (-1.0, 2.0), "distance": (-1.0, 2.0)}
 ENV_IDS = {"TargetStacking-v0": "envs.stacking:TargetStackingEnv", "GoalGridWorld-v0": "envs.gridworld:GoalGridWorldEnv"}
 
 

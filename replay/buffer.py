@@ -67,7 +67,10 @@ class ReplayBuffer:
     COUNTERS = ("frames_written", "head", "tail", "episodes_completed", "env_steps")
 
     def __init__(self, capacity: int, frame_capacity: int | None = None, max_open_episodes: int = 1024,
-                 prioritized: bool = False, priority_exponent: float = 0.6, importance_exponent: float = 0.4):
+                 prioritized: bool = False, priority_exponent: float = 0.6, importance_exponent: float = 0.4,
+                 priority_limit: float = float("inf")):
+        self.priority_limit = priority_limit  # larger priorities are clamped (and counted)
+        self.clamped_priorities = 0
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         if priority_exponent < 0 or importance_exponent < 0:
@@ -191,7 +194,8 @@ class ReplayBuffer:
 
     # -- priorities -------------------------------------------------------------------------------
     def _set_priorities(self, slots: np.ndarray, priorities: np.ndarray) -> None:
-        priorities = np.maximum(priorities, MIN_PRIORITY).astype(np.float32)
+        self.clamped_priorities += int(np.count_nonzero(priorities > self.priority_limit))
+        priorities = np.clip(priorities, MIN_PRIORITY, self.priority_limit).astype(np.float32)
         self._priority[slots] = priorities
         if len(priorities):
             self.max_priority = max(self.max_priority, float(priorities.max()))

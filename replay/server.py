@@ -43,7 +43,8 @@ class ReplayServer:
         self.contract = DataContract.from_config(config)
         self.buffer = ReplayBuffer(config.replay_capacity, prioritized=config.prioritized,
                                    priority_exponent=config.priority_exponent,
-                                   importance_exponent=config.importance_exponent)
+                                   importance_exponent=config.importance_exponent,
+                                   priority_limit=self.contract.max_priority)
         self.limiter = SampleToInsertRatio(config.samples_per_insert, config.min_replay, config.rate_error_buffer)
         self.rng = np.random.default_rng(config.seed + 7)
         self.snapshot_path = os.path.join(run_dir, snapshot.FILE) if run_dir else None
@@ -162,6 +163,7 @@ class ReplayServer:
             "actors": self.active_actors(), "memory_mb": round(self.buffer.nbytes / 2**20, 1),
             "refused": dict(self.refusals), "snapshot": self.snapshot_info,
             "priority_updates": self.buffer.priority_updates, "stale_priority_updates": self.buffer.stale_priority_updates,
+            "clamped_priorities": self.buffer.clamped_priorities,
         }
 
     def run(self, stop, check_control=lambda: False) -> None:

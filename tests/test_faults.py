@@ -48,6 +48,7 @@ def grid_chunks(config, episodes=3, length=6):
             fields.update(frames=np.zeros((len(fields["frames"]), 5, 5), np.uint8),
                           goal=None if fields["goal"] is None else np.zeros((5, 5), np.uint8))
             fields["contract"] = tag
+            fields["rewards"] = np.minimum(fields["rewards"], 1.0)  # synthetic (t); the grid world pays 0 or 1
             out.append(wire.decode(wire.encode("transitions", **fields)))
     return out
 
@@ -61,6 +62,7 @@ def test_replay_rejects_what_would_poison_training_and_keeps_ingesting(offline_b
         "not_finite": dict(first, rewards=np.where(np.arange(len(first["rewards"])) == 0, np.nan, first["rewards"]).astype(np.float32)),
         "bad_action": dict(first, actions=np.full_like(first["actions"], 9)),
         "bad_discount": dict(first, discounts=np.full_like(first["discounts"], 7.0)),
+        "bad_reward": dict(first, rewards=np.full_like(first["rewards"], 3e38)),  # finite, and far out of range
         "wrong_contract": dict(first, contract="frames5x5-a4-gamma0.5-n1"),
         "wrong_shape": dict(first, frames=np.zeros((len(first["frames"]), 6, 6), np.uint8), goal=np.zeros((6, 6), np.uint8)),
         "bad_name": dict(first, source="../../etc"),
@@ -72,6 +74,10 @@ def test_replay_rejects_what_would_poison_training_and_keeps_ingesting(offline_b
     for chunk in good:
         server.insert(chunk)
     assert len(server.buffer) == 18 and server.buffer.env_steps == 18
+    # A priority far above what any sound network gives is clamped, not obeyed.
+    server.insert(dict(good[0], episode=99, priorities=np.full_like(good[0]["priorities"], 3e38)))
+    assert server.buffer.clamped_priorities == len(good[0]["priorities"])
+    assert server.buffer.max_priority <= server.contract.max_priority * (1 + 1e-6)  # float32
     batch = server.buffer.sample(256, np.random.default_rng(0))
     assert np.isfinite(batch["rewards"]).all() and batch["actions"].max() < 4
 

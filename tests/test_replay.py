@@ -201,7 +201,8 @@ def test_the_clock_counts_environment_steps_and_real_chunks_pass_the_frame_bound
         for chunk in episode_chunks("actor-0", episode, length, n=n, send_every=send_every):
             frames = np.zeros((len(chunk["frames"]), 4, 4), np.uint8)
             goal = None if chunk["goal"] is None else np.zeros((4, 4), np.uint8)
-            contract.check_transitions(dict(chunk, frames=frames, goal=goal, contract=contract.tag))
+            contract.check_transitions(dict(chunk, frames=frames, goal=goal, contract=contract.tag,
+                                            rewards=np.zeros_like(chunk["rewards"])))  # synthetic rewards: t
             buffer.insert_chunk(chunk)
         assert buffer.env_steps == (episode + 1) * length
 
@@ -218,3 +219,18 @@ def test_a_chunk_with_frames_no_step_made_is_refused_and_moves_no_clock():
     with pytest.raises(wire.WireError, match="frames for 3 steps") as refused:
         contract.check_transitions(huge)
     assert refused.value.reason == "bad_field"
+
+
+def test_returns_are_bounded_by_the_reward_mode_and_the_tag_names_it():
+    from common.config import TrainConfig
+    from common.contract import DataContract
+
+    shaped = DataContract.from_config(TrainConfig(task="stacking-2", reward="overlap", n_step=3, gamma=0.5).resolve())
+    low, high = shaped.return_bounds  # steps of -1..2: 3 of them at gamma 0.5 sum to 1.75 at most
+    assert low == pytest.approx(-1.75, abs=1e-3) and high == pytest.approx(3.5, abs=1e-3)
+    sparse = DataContract.from_config(TrainConfig(task="stacking-2", reward="sparse", n_step=1).resolve())
+    assert sparse.return_bounds[0] == pytest.approx(0, abs=1e-3) and sparse.return_bounds[1] == pytest.approx(1, abs=1e-3)
+    assert shaped.tag.endswith("-roverlap") and sparse.tag.endswith("-rsparse")  # a continued run of another mode refuses
+    with pytest.raises(wire.WireError) as refused:
+        sparse._returns(np.array([0.0, 1.5], np.float32))
+    assert refused.value.reason == "bad_reward"

@@ -88,7 +88,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     k = run_bus.keys
     good_tensors = {"body.0.weight": np.zeros((64, 512), np.float32)}
     frames = np.zeros((3, 16, 16), np.uint8)
-    chunk = dict(source="actor-0", contract="frames16x16-a3-gamma0.95-n3", episode=0, chunk=0, frame_start=0, frames=frames,
+    chunk = dict(source="actor-0", contract="frames16x16-a3-gamma0.95-n3-roverlap", episode=0, chunk=0, frame_start=0, frames=frames,
                  goal=frames[0], obs_index=np.array([0, 1], np.int32), next_index=np.array([1, 2], np.int32),
                  actions=np.array([1, 2], np.uint8), rewards=np.array([0.5, 1.0], np.float32),
                  discounts=np.array([0.9, 0.0], np.float32), last=True, hindsight_goals=np.zeros((0, 16, 16), np.uint8),
