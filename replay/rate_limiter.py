@@ -15,11 +15,18 @@ samples`` (samples are sampled *transitions*: a batch of 32 is 32 samples) insid
   *credit* (inserts still allowed now) and actors hold back while theirs is used up.
 
 ``error_buffer`` is the slack that keeps both sides from alternating step by step; it must
-also absorb the chunks in flight from several actors.
+also absorb the chunks in flight from several actors. An actor that ignores its credit is not
+obeyed: inserts more than ``OVER_CREDIT_SLACK`` error buffers past the allowance are refused
+(``over_credit``), so no sender can outrun the ratio the run's configuration promises by more
+than a constant. The slack is wide because honest actors overshoot a little: each takes its
+share of the credit in *steps* and, with hindsight relabelling, inserts up to 1 + her_goals
+transitions a step, until the next ``flow`` message.
 """
 from __future__ import annotations
 
 import math
+
+OVER_CREDIT_SLACK = 4  # error buffers of inserts past the allowance before a sender is refused
 
 
 class SampleToInsertRatio:
@@ -35,6 +42,7 @@ class SampleToInsertRatio:
             )
         self.samples_per_insert = samples_per_insert
         self.min_size = min_size
+        self.error_buffer = error_buffer
         self.min_diff = min_size * samples_per_insert - error_buffer
         self.max_diff = min_size * samples_per_insert + error_buffer
         self.inserts = 0
@@ -56,6 +64,12 @@ class SampleToInsertRatio:
         """How many more transitions may be inserted right now."""
         allowed_total = math.floor((self.max_diff + self.samples) / self.samples_per_insert)
         return max(0, allowed_total - self.inserts)
+
+    def over_credit(self, n: int) -> bool:
+        """Whether inserting ``n`` transitions now would take the inserts past the allowance by
+        more than the slack honest actors need (``OVER_CREDIT_SLACK`` error buffers)."""
+        allowed_total = (self.max_diff + self.samples) / self.samples_per_insert
+        return self.inserts + n - allowed_total > OVER_CREDIT_SLACK * self.error_buffer / self.samples_per_insert
 
     def record_insert(self, n: int) -> None:
         self.inserts += n

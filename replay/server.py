@@ -100,6 +100,8 @@ class ReplayServer:
     def insert(self, message: dict) -> None:
         try:
             self.contract.check_transitions(message)
+            if self.limiter.over_credit(len(message["actions"])):  # a sender ignoring its credit
+                raise wire.WireError("over_credit", f"{len(message['actions'])} transitions with the credit spent")
             n = self.buffer.insert_chunk(message)
         except wire.WireError as error:
             self.bus.drop(error.reason, f"a chunk from {message['source'][:40]!r}: {error}")

@@ -317,3 +317,20 @@ def test_a_service_whose_loop_stops_beating_exits_for_a_restart():
                "start_watchdog(1.0, threading.Event())\ntime.sleep(30)\n")
     result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == HUNG_EXIT_CODE and "no progress" in result.stderr
+
+
+def test_an_actor_that_ignores_its_credit_is_not_obeyed(offline_bus, tmp_path):
+    """The credit replay publishes is enforced: inserts more than another error buffer past it
+    are refused and counted; once the learner samples, inserts are taken again."""
+    config = TrainConfig(task="grid-5", min_replay=10, samples_per_insert=8, rate_error_buffer=16).resolve()
+    server = ReplayServer(config, offline_bus, run_dir=str(tmp_path))
+    firsts = [c for c in grid_chunks(config, episodes=24) if c["chunk"] == 0]  # 4 transitions each
+    for episode, chunk in enumerate(firsts):
+        server.insert(dict(chunk, episode=episode, last=True))
+    # allowance: (10 * 8 + 16) / 8 = 12 inserts, slack another 4 x 16 / 8 = 8: at most 20 of 96 go in
+    assert 12 <= server.limiter.inserts <= 20 and offline_bus.dropped["over_credit"] > 0
+    assert set(offline_bus.dropped) == {"over_credit"}
+    server.limiter.record_sample(400)  # the learner took 50 inserts' worth
+    before = server.limiter.inserts
+    server.insert(dict(firsts[0], episode=500, last=True))
+    assert server.limiter.inserts > before
