@@ -22,6 +22,7 @@ intervals; ``--json`` also writes every figure, per target included.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -112,6 +113,9 @@ def parse(argv):
                        help="at least this many episodes a set, spread evenly over its targets (default 200)")
     parser.add_argument("--epsilon", type=float, default=None, help="exploration during the test (default: the run's eval_epsilon)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the test's environments and exploration")
+    parser.add_argument("--steps-per-block", type=int, default=None, metavar="N",
+                        help="test with this step limit per block instead of the agent's own (stacking): agents "
+                             "trained with different limits compared on one test")
     parser.add_argument("--break-loops", action="store_true",
                         help="in a state met before in the episode, take the best action not yet taken there")
     parser.add_argument("--ensemble", action="store_true",
@@ -124,6 +128,8 @@ def parse(argv):
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.epsilon is not None and not 0 <= args.epsilon <= 1:
         parser.error(f"--epsilon must be in [0, 1], got {args.epsilon}")
+    if args.steps_per_block is not None and args.steps_per_block < 1:
+        parser.error(f"--steps-per-block must be >= 1, got {args.steps_per_block}")
     return args
 
 
@@ -144,6 +150,12 @@ def main(argv=None) -> int:
     agents = [load_agent(path, bool(args.targets)) for path in paths]  # every one checked before any test runs
     if args.ensemble:
         agents = [ensemble_of(agents)]
+    if args.steps_per_block is not None:
+        if any(config.is_grid for _, _, config, _ in agents):
+            raise SystemExit("error: --steps-per-block is for stacking agents")
+        agents = [(path, f"{label}, step limit {args.steps_per_block}/block",
+                   dataclasses.replace(config, steps_per_block=args.steps_per_block), policy)
+                  for path, label, config, policy in agents]
     rows, results, interrupted = [], [], False
     try:
         for path, label, config, policy in agents:
@@ -166,7 +178,8 @@ def main(argv=None) -> int:
                     summary["loop_breaks"] = loop.policy.breaks
                 rows.append((label + (" + loop breaker" if args.break_loops else ""), set_name, summary))
                 results.append({"agent": label if args.ensemble else path, "trained_on": config.task,
-                                "targets": set_name, "epsilon": epsilon, "seed": args.seed, "break_loops": args.break_loops, **summary})
+                                "targets": set_name, "epsilon": epsilon, "seed": args.seed, "break_loops": args.break_loops,
+                                "steps_per_block": None if config.is_grid else config.steps_per_block, **summary})
     except KeyboardInterrupt:
         print("interrupted: the table holds the tests that finished", file=sys.stderr)
         interrupted = True
