@@ -89,6 +89,7 @@ ABLATIONS = {  # in the order they run: the likeliest levers first
     "gamma-0.99": ("discount 0.99 (pinned 0.95)", ["--gamma", "0.99"]),
     "gamma-0.9": ("discount 0.9 (pinned 0.95)", ["--gamma", "0.9"]),
     "steps-128": ("step limit 128 per block (pinned 32): closer to the paper's none", ["--steps-per-block", "128"]),
+    "steps-512": ("step limit 512 per block (pinned 32): closer still", ["--steps-per-block", "512"]),
     "sync-2k": ("target sync every 2,000 environment steps (pinned 8,000)", ["--target-update-every", "500"]),
     "replay-ratio-4x": ("one update per environment step (32 samples per insert; pinned 8: one per 4 steps)",
                         ["--samples-per-insert", "32", "--target-update-every", "8000"]),
