@@ -1,6 +1,6 @@
 """What two cores could do: a run's environment steps/s if acting and learning cost nothing else.
 
-    python -m bench.ceiling [--presets fast paper] [--seconds 8] [--rounds 3]
+    python -m bench.ceiling [--presets fast paper] [--seconds 8] [--rounds 3] [--run-steps 150000]
 
 Per environment step of a run, at each preset's stacking settings (2 blocks, its network,
 batch and samples per insert), in one process, one thread:
@@ -17,7 +17,10 @@ batch and samples per insert), in one process, one thread:
 The ceiling is then cores / (acting + learning) environment steps/s: what the run would reach
 if messaging, encoding, replay, the evaluator, the recorder and the launcher were free and
 both cores did nothing but act and learn. A run's measured rate divided by it is the fraction
-of the ceiling the service reaches (docs/BENCHMARKS.md).
+of the ceiling the service reaches (docs/BENCHMARKS.md): with ``--run-steps N`` each preset
+then runs ``python -m launcher`` for N steps (2 blocks; episode logs on for the fast preset, as
+``make run`` has them, off for the paper's, as ``reproduce`` runs it) and the fraction is printed,
+the rate taken over the launcher's whole wall clock as ``bench.run_speed`` takes it.
 """
 from __future__ import annotations
 
@@ -101,14 +104,26 @@ def main(argv=None) -> None:
     parser.add_argument("--seconds", type=float, default=8.0, help="per measurement")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cores", type=int, default=os.cpu_count())
+    parser.add_argument("--run-steps", type=int, default=0, help="also run each preset for this many steps (0: no run)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     threadpoolctl.threadpool_limits(1, user_api="blas")  # as every service (common/service.py)
     print(machine())
     print("| preset (2 blocks) | acting, us per step | learning, us per step | ceiling on "
           f"{args.cores} cores, steps/s |\n|---|---|---|---|")
-    for preset, (a, l, ceiling) in ceilings(args.presets, args.seconds, args.rounds, args.cores).items():
+    found = ceilings(args.presets, args.seconds, args.rounds, args.cores)
+    for preset, (a, l, ceiling) in found.items():
         print(f"| {preset} | {a * 1e6:.0f} | {l * 1e6:.0f} | {ceiling:,.0f} |", flush=True)
+    if args.run_steps:
+        from bench.common import ROOT
+        from bench.run_speed import one_run
+
+        print("\n| preset (2 blocks) | run, steps/s (whole launcher) | fraction of the ceiling |\n|---|---|---|")
+        for preset, (_, _, ceiling) in found.items():
+            flags = ["--preset", preset, "--task", "stacking-2", "--total-steps", str(args.run_steps)]
+            flags += ["--reward", "sparse", "--no-episode-logs"] if preset == "paper" else []
+            rate, *_ = one_run(ROOT, flags)
+            print(f"| {preset} | {rate:,.0f} | {rate / ceiling:.0%} |", flush=True)
 
 
 if __name__ == "__main__":
