@@ -20,6 +20,10 @@ With ``mirror`` (stacking) each sampled transition is, with probability 1/2, rep
 mirror image before the loss: s, g and s' flipped left to right and the actions ``left`` and
 ``right`` swapped (``mirror_transitions``). The reward and discount stay: the environment is
 symmetric, so the mirrored transition is one it could have produced.
+
+``loss`` below is the update as torch computes it. For the plain MLP on a CPU the same loss
+and its gradient are computed by hand in numpy (learner/mlp_gradients.py, a third of the time;
+tested to agree): ``update`` takes that path where ``mlp_gradients.supports`` says so.
 """
 from __future__ import annotations
 
