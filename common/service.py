@@ -143,6 +143,9 @@ def serve(args, run: str, role: str, source: str, build, config: TrainConfig | N
         if args.hang_timeout > 0:
             start_watchdog(args.hang_timeout, stop)
         service.run(stop, watch_control(bus, stop))
+        heartbeat, stats = getattr(service, "heartbeat", None), getattr(service, "stats", None)
+        if heartbeat is not None and stats is not None:  # the last stats, due or not: the run's final ones
+            heartbeat.beat(stats, force=True)
     finally:
         bus.close()
 
@@ -232,10 +235,10 @@ class Heartbeat:
 
     last_beat = 0.0  # the process's newest call to beat(), for the watchdog
 
-    def beat(self, fields) -> bool:
+    def beat(self, fields, force: bool = False) -> bool:
         now = time.monotonic()
         Heartbeat.last_beat = now
-        if now - self._last < self.every:
+        if now - self._last < self.every and not force:
             return False
         self._last = now
         self.bus.send(self.key, "stats", role=self.role, source=self.source, fields=dict(fields(), dropped=dict(self.bus.dropped)))

@@ -99,7 +99,7 @@ EPISODE_FIELDS = Record(**{"return": float, "length": int, "success": bool, "OR"
                            "target": str, "epsilon": float, "weight_version": int})
 EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, SR_paper=float, OR=(float, None), episodes=int,
                            weight_version=int,
-                           best_epoch=int, best_SR=float, best_OR=(float, None))
+                           best_epoch=(int, None), best_SR=(float, None), best_OR=(float, None))
 # A service's stats, by role (what each service's ``stats()`` returns; ``dropped`` is added by
 # its heartbeat). Stats of other roles are free-form maps.
 _DROPPED = {"dropped": dict}

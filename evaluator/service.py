@@ -49,6 +49,7 @@ from evaluator.testing import agent_loop, episodes_per_target_for, run_test, sum
 log = logging.getLogger(__name__)
 
 # The agents of a final test (``final_test.json``'s ``agents``), as tables name them.
+TRAINED_WEIGHTS_WAIT_S = 30.0  # a learner's start (torch, a checkpoint) takes a few seconds
 AGENT_LABELS = {"final": "final agent", "best": "best agent", "final_greedy": "final agent, greedy",
                 "final_greedy_loop_breaker": "final agent, greedy + loop breaker"}
 
@@ -112,11 +113,28 @@ class Evaluator:
             result["episodes_per_target"] = per_target
         return result
 
+    def _wait_for_trained_weights(self) -> None:
+        """Early in a run (the learner still starting) the evaluator may hold only the
+        untrained network: wait up to ``TRAINED_WEIGHTS_WAIT_S`` for weights that have seen an
+        update. Past that the epoch is tested as it is; its ``learner_updates`` of 0 keeps it
+        from ever being the best agent (common/results.py ``trained``)."""
+        deadline = time.monotonic() + TRAINED_WEIGHTS_WAIT_S
+        while self.policy.updates == 0 and time.monotonic() < deadline:
+            self._beat()
+            if not self.policy.refresh():
+                self.policy.fetch_latest(timeout=0.5)
+            time.sleep(0.05)
+        if self.policy.updates == 0:
+            log.warning("testing untrained weights: no weights with an update arrived within %.0f s",
+                        TRAINED_WEIGHTS_WAIT_S)
+
     def test_epoch(self, epoch: int, env_steps: int) -> dict:
         """Every test set once with the newest weights; the training set's figures at the top
         level (they choose the best agent), the held-out set's under ``heldout``."""
         if not self.policy.fetch_latest():  # ask: a broadcast may have gone by unseen
             self.policy.refresh()
+        if env_steps >= self.config.min_replay:  # before that the learner cannot have trained
+            self._wait_for_trained_weights()
         c = self.config
         sets = {}
         for role, test in self.tests.items():
@@ -149,7 +167,8 @@ class Evaluator:
             checkpoint.save_atomic(os.path.join(self.run_dir, "best.pt"), self._agent_state(result))
         if result["epoch"] >= self.config.final_epoch:  # the end-of-training agent, for the final test
             checkpoint.save_atomic(os.path.join(self.run_dir, "final.pt"), self._agent_state(result))
-        message = dict(result, best_epoch=self.best["epoch"], best_SR=self.best["SR"], best_OR=self.best["OR"])
+        best = self.best or {}  # none yet while every epoch so far tested untrained weights
+        message = dict(result, best_epoch=best.get("epoch"), best_SR=best.get("SR"), best_OR=best.get("OR"))
         self.bus.send(self.bus.keys.evaluation, "evaluation", fields=message)
         held = result.get("heldout")
         log.info("epoch %d at %d steps: SR %.3f (paper %.3f) OR %s (%d episodes, weights v%d)%s", result["epoch"],

@@ -363,6 +363,8 @@ def main(argv=None) -> int:
         if launcher.interrupted:
             print("interrupted: stopping every service ...", flush=True)
         launcher.stop_all(launcher.bus)
+        if monitor is not None:  # each service's last stats, sent as it stopped
+            monitor.poll()
         if curves is not None:
             curves.close()
         if launcher.bus is not None:

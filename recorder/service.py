@@ -169,6 +169,10 @@ class Recorder:
             if self.bus.dropped["write_failed"] == 1:
                 log.exception("could not write an episode of %r: %s", message.get("source"), error)
 
+    def stats(self) -> dict:
+        return {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers),
+                "repeats_skipped": self.repeats}
+
     def run(self, stop, check_control=lambda: False) -> None:
         try:
             while not stop.is_set() and not check_control():
@@ -178,8 +182,7 @@ class Recorder:
                     busy = True
                 if time.monotonic() - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
                     self.flush_rrd()
-                self.heartbeat.beat(lambda: {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers),
-                                             "repeats_skipped": self.repeats})
+                self.heartbeat.beat(self.stats)
                 if not busy:
                     stop.wait(0.005)
             for _, message in self.inbox.poll():  # what already arrived is written, not lost
