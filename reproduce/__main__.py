@@ -229,6 +229,43 @@ def resumable(run_dir: str) -> bool:
     return summary is None or not summary.get("failed")  # no summary: it was killed, not failed
 
 
+def launcher_argv(cell: Cell, seed: int, run_dir: str, actors: int, extra: list[str], listen: str) -> list[str]:
+    return [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
+            "--seed", str(seed), "--actors", str(actors),
+            "--run-dir", run_dir, "--listen", listen, "--no-episode-logs", *cell.flags, *extra]
+
+
+def settings(argv: list[str]) -> list[str]:
+    """What a run's launcher command says about the run: its flags, less the interpreter, the
+    run directory and the port (which differ between machines, checkouts and tries)."""
+    out, skip = [], False
+    for a in argv[1:]:
+        if skip:
+            skip = False
+        elif a in ("--run-dir", "--listen"):
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
+def runs_of_other_settings(jobs, root: str, actors: int, extra: list[str]) -> list[str]:
+    """Runs in the sweep directory made with other settings than these cells have now (a
+    profile's pinned values changed since): a finished one would be kept as if it were this
+    cell's, an unfinished one continued under new settings."""
+    stale = []
+    for cell, seed in jobs:
+        run_dir = cell.run_dir(root, seed)
+        try:
+            with open(os.path.join(run_dir, "cell.json")) as f:
+                recorded = json.load(f)["command"]
+        except (OSError, json.JSONDecodeError, KeyError):
+            continue
+        if settings(recorded) != settings(launcher_argv(cell, seed, run_dir, actors, extra, "")):
+            stale.append(f"{cell.name} seed {seed}")
+    return stale
+
+
 def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra: list[str]) -> dict:
     run_dir = cell.run_dir(root, seed)
     if finished(run_dir) or RUNS.stopping:
@@ -243,9 +280,7 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
     else:
         shutil.rmtree(run_dir, ignore_errors=True)
         os.makedirs(run_dir)
-    argv = [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
-            "--seed", str(seed), "--actors", str(actors),
-            "--run-dir", run_dir, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-episode-logs", *cell.flags, *extra]
+    argv = launcher_argv(cell, seed, run_dir, actors, extra, f"tcp/127.0.0.1:{_free_port()}")
     started = time.time()
     with open(os.path.join(run_dir, "launcher.log"), "ab") as log:
         process = RUNS.start(argv, log)
@@ -304,6 +339,11 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
     actors = args.actors or (1 if args.profile == "quick" else 2)
     jobs = [] if args.report_only else sorted(((c, s) for c in all_cells for s in seeds), key=lambda job: -job[0].total_steps)
+    stale = runs_of_other_settings(jobs, root, actors, args.extra.split())
+    if stale:
+        raise SystemExit(f"error: {root} holds runs made with other settings than these cells have now: "
+                         f"{', '.join(stale[:8])}{' ...' if len(stale) > 8 else ''}; give another --out for the new "
+                         "settings (or move those runs away)")
     print(f"{len(jobs)} runs ({len(all_cells)} cells x {len(seeds)} seeds), {args.jobs} at a time, into {root}", flush=True)
     failed = []
     pool = ThreadPoolExecutor(args.jobs)

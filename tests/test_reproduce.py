@@ -120,3 +120,20 @@ def test_the_report_covers_every_run_in_the_sweep_not_only_this_invocations_seed
     assert "`grid-5-gdqn` seed 0: `python -m launcher --seed 0 " in results
     assert "`grid-5-gdqn` seed 3: `python -m launcher --seed 3 " in results
     assert [r["seed"] for r in json.loads((tmp_path / "results.json").read_text())["runs"]["grid-5-gdqn"]] == [0, 3]
+
+
+def test_runs_made_with_other_settings_are_named_not_kept(tmp_path):
+    """A sweep directory's runs are matched to cells by name; when a profile's pinned values
+    change, the old runs must not pass for the new cells' (nor be continued under them)."""
+    from reproduce.__main__ import cells, launcher_argv, runs_of_other_settings
+
+    cell = next(c for c in cells("paper") if c.name == "stacking-2-gdqn")
+    run_dir = cell.run_dir(str(tmp_path), 0)
+    os.makedirs(run_dir)
+    same = launcher_argv(cell, 0, run_dir, 2, [], "tcp/127.0.0.1:1234")
+    with open(os.path.join(run_dir, "cell.json"), "w") as f:
+        json.dump({"command": ["/elsewhere/python", *same[1:]]}, f)  # another interpreter and port: the same run
+    assert runs_of_other_settings([(cell, 0)], str(tmp_path), 2, []) == []
+    with open(os.path.join(run_dir, "cell.json"), "w") as f:
+        json.dump({"command": same[:-1] + ["999"]}, f)  # another budget
+    assert runs_of_other_settings([(cell, 0)], str(tmp_path), 2, []) == ["stacking-2-gdqn seed 0"]
