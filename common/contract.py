@@ -16,6 +16,7 @@ message, counts the reason and goes on.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -75,7 +76,7 @@ class DataContract:
         h, w = self.frame_shape
         return f"frames{h}x{w}-a{self.n_actions}-gamma{self.gamma:g}-n{self.n_step}-r{self.reward}"
 
-    @property
+    @functools.cached_property  # checked on every chunk replay inserts
     def return_bounds(self) -> tuple[float, float]:
         """The lowest and highest n-step return a transition can carry: k <= n steps of the
         mode's step rewards, discounted (HER's relabelled rewards come from the same

@@ -62,10 +62,13 @@ class MLPGradients:
                 self.grads[i] = p.grad.numpy()
 
     def inputs(self, frames: np.ndarray, goals: np.ndarray | None) -> np.ndarray:
-        """The network's input, as ``QNetwork.prepare`` makes it: frames (n, H, W) and goals
-        pooled (unless replay's are already), flattened side by side, in [0, 1]."""
-        images = [frames] + ([goals] if self.goal_conditioned else [])
-        return np.concatenate([self._pooled(i) for i in images], axis=1) * np.float32(1 / 255)
+        """The network's input, as ``QNetwork.prepare`` makes it: frames (n, H, W) and the
+        goals' part (``goal_part``, pooled once for s and s'), side by side, in [0, 1]."""
+        x = self._pooled(frames) * np.float32(1 / 255)
+        return x if goals is None else np.concatenate([x, goals], axis=1)
+
+    def goal_part(self, goals: np.ndarray) -> np.ndarray | None:
+        return self._pooled(goals) * np.float32(1 / 255) if self.goal_conditioned else None
 
     def _pooled(self, images: np.ndarray) -> np.ndarray:
         n, shape = len(images), tuple(images.shape[1:])
@@ -92,7 +95,7 @@ class MLPGradients:
         """Gradients of the batch's loss into ``.grad``; returns the loss, Q(s, g, a), |δ| and
         the gradient norm before clipping (numpy and floats)."""
         self._rebind_grads()
-        goals = batch["goal"] if self.goal_conditioned else None
+        goals = self.goal_part(batch["goal"])
         x, x_next = self.inputs(batch["obs"], goals), self.inputs(batch["next_obs"], goals)
         n, rows = len(x), np.arange(len(x))
         action = batch["action"]
