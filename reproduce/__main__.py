@@ -85,22 +85,22 @@ PINNED = {
 # The sensitivity of sparse GDQN at the paper profile to each choice the paper leaves unstated:
 # one change at a time from PINNED["paper"], on ABLATION_CELLS (``--ablation``). Name:
 # (what changes, the flags that change it; later flags win over the pinned ones).
-ABLATIONS = {  # in the order they run: the likeliest levers first
+ABLATIONS = {  # in the order they run: those run first were thought the likeliest levers
     "gamma-0.99": ("discount 0.99 (pinned 0.95)", ["--gamma", "0.99"]),
     "gamma-0.9": ("discount 0.9 (pinned 0.95)", ["--gamma", "0.9"]),
     "steps-128": ("step limit 128 per block (pinned 32): closer to the paper's none", ["--steps-per-block", "128"]),
-    "steps-512": ("step limit 512 per block (pinned 32): closer still", ["--steps-per-block", "512"]),
     "sync-2k": ("target sync every 2,000 environment steps (pinned 8,000)", ["--target-update-every", "500"]),
+    "lr-1e-3": ("learning rate 1e-3 (pinned 5e-4)", ["--lr", "1e-3", "--lr-final", "1e-3"]),
     "replay-ratio-4x": ("one update per environment step (32 samples per insert; pinned 8: one per 4 steps)",
                         ["--samples-per-insert", "32", "--target-update-every", "8000"]),
-    "lr-1e-3": ("learning rate 1e-3 (pinned 5e-4)", ["--lr", "1e-3", "--lr-final", "1e-3"]),
-    "lr-2.5e-4": ("learning rate 2.5e-4, Nature DQN's (pinned 5e-4)", ["--lr", "2.5e-4", "--lr-final", "2.5e-4"]),
+    "steps-512": ("step limit 512 per block (pinned 32): closer still", ["--steps-per-block", "512"]),
     "eps-0.01": ("final epsilon 0.01 (the paper: 0.1)", ["--epsilon-end", "0.01"]),
     "anneal-0.5": ("epsilon annealed over the first 50 epochs (the paper: 20)", ["--epsilon-anneal-fraction", "0.5"]),
-    "sync-40k": ("target sync every 40,000 environment steps, Nature DQN's 10,000 updates", ["--target-update-every", "10000"]),
     "batch-128": ("batch 128 at the same samples per insert (one update per 16 steps)",
                   ["--batch-size", "128", "--target-update-every", "500"]),
     "pool-2": ("network input 32 x 32 (pool 2; pinned 16 x 16, one input per grid cell)", ["--pool", "2"]),
+    "lr-2.5e-4": ("learning rate 2.5e-4, Nature DQN's (pinned 5e-4)", ["--lr", "2.5e-4", "--lr-final", "2.5e-4"]),
+    "sync-40k": ("target sync every 40,000 environment steps, Nature DQN's 10,000 updates", ["--target-update-every", "10000"]),
 }
 ABLATION_CELLS = ("stacking-2-gdqn", "stacking-3-gdqn")
 
