@@ -45,6 +45,10 @@ MEASURES = {
     "final_paper_SR": "final agent's paper SR on its final test",
 }
 STEADY = "final_strict_SR"  # our steady measure
+# A target counts as solved by the final agent at this strict SR or more. At the paper profile
+# a target's SR is nearly all or nothing (0.9-1.0 or 0-0.05): the count says how many of the
+# task's targets the agent learned at all, which a mean SR over targets hides.
+SOLVED_SR = 0.5
 # (X, Y) pairs of columns of one table, compared on the same task as P(X > Y).
 IMPROVEMENTS = (("GDQN", "DQN"), ("GDQN+OR", "GDQN"), ("GDQN+DT", "GDQN"))
 TABLES = {"grid": "Table 1: grid world, shortest-path success ratio",
@@ -156,6 +160,9 @@ def load_run(run_dir: str) -> dict | None:
         "final_targets": final_targets, "final_episodes": final.get("episodes"),
         "final_strict_SR": final.get("SR"), "final_strict_SR_CI": final.get("SR_CI"),
         "final_paper_SR": final.get("SR_paper"), "final_OR": final.get("OR"),
+        "final_SR_by_target": final.get("SR_by_target"),
+        "final_targets_solved": (None if final.get("SR_by_target") is None
+                                 else sum(sr >= SOLVED_SR for sr in final["SR_by_target"].values())),
         # How many test episodes ran into the step limit (greedy loops), over the whole run.
         "step_limit_share": sum(e["reasons"].get(TRUNCATED, 0) for e in evals) / max(1, sum(e["episodes"] for e in evals)),
         "env_steps": evals[-1]["env_steps"], "wall_s": meta.get("wall_s"), "finished": run_finished(run_dir),
@@ -227,6 +234,8 @@ def cell_summary(cell, table: str, runs: list[dict], paper: dict | None) -> dict
         "paper": paper, "seeds": [r["seed"] for r in runs],
         "measures": {m: mean_and_iqm([_values(runs, m)]) for m in MEASURES},
         "step_limit_share": _mean_or_none(r["step_limit_share"] for r in runs),
+        "targets_solved": _mean_or_none(r.get("final_targets_solved") for r in runs),
+        "targets": max((len(r["final_SR_by_target"] or {}) for r in runs), default=None),
         "env_steps": round(statistics.mean(r["env_steps"] for r in runs)) if runs else None,
         "wall_min": None if not runs or any(r["wall_s"] is None for r in runs) else statistics.mean(r["wall_s"] for r in runs) / 60,
     }
@@ -365,6 +374,13 @@ def _of(summary: dict, measure: str, statistic: str = "mean") -> dict | None:
     return (summary["measures"].get(measure) or {}).get(statistic)
 
 
+def _solved(solved, targets) -> str:
+    """Targets the final agent solved, "k of n" (a mean over seeds may be fractional)."""
+    if solved is None or not targets:
+        return "–"
+    return f"{solved:.3g} of {targets}"
+
+
 def _markdown_table(header: list[str], rows: list[list[str]], empty: str = "") -> list[str]:
     """A Markdown table; without rows, the sentence ``empty`` instead (where one is given)."""
     if not rows and empty:
@@ -458,6 +474,7 @@ def _steady_table_lines(results: dict, table: str) -> list[str]:
         rows.append([_task_label(table, s["task"]), s["column"], _estimate(_of(s, STEADY), n),
                      _estimate(_of(s, STEADY, "IQM"), n), _estimate(_of(s, "final_paper_SR"), n),
                      _estimate(_of(s, other), n), _estimate(_of(s, "last3_strict_SR"), n),
+                     _solved(s["targets_solved"], s["targets"]),
                      "–" if s["step_limit_share"] is None else f"{s['step_limit_share']:.0%}",
                      "–" if s["env_steps"] is None else f"{s['env_steps']:,}",
                      "–" if s["wall_min"] is None else f"{s['wall_min']:.1f} min", str(n)])
@@ -465,7 +482,8 @@ def _steady_table_lines(results: dict, table: str) -> list[str]:
     header = ["grid" if table == "grid" else "blocks", "agent" if table == "grid" else "variant",
               "final agent strict SR, mean [95% CI]", "final agent strict SR, IQM [95% CI]",
               "final agent paper SR, mean [95% CI]", f"{other_label}, mean [95% CI]",
-              "last 3 strict SR, mean [95% CI]", "step limit", "env steps", "wall", "seeds"]
+              "last 3 strict SR, mean [95% CI]", f"targets solved (final SR ≥ {SOLVED_SR}), mean",
+              "step limit", "env steps", "wall", "seeds"]
     return ["### Steady measure (ours, not comparable with the paper's column)", "",
             *_markdown_table(header, rows, "No run yet."), ""]
 
@@ -506,19 +524,19 @@ def _ablation_lines(results: dict) -> list[str]:
     header = ["variant", "description"]
     for base in bases:
         header += [f"`{base}`: paper's measure, mean [95% CI]", "IQM [95% CI]", "steady (final strict SR), mean [95% CI]",
-                   "seeds", "Δ paper's measure [95% CI]", "Δ steady [95% CI]"]
+                   "targets solved, mean", "seeds", "Δ paper's measure [95% CI]", "Δ steady [95% CI]"]
     rows = []
     for r in results["ablation"]:
         row = [r["label"], r["description"]]
         for base in bases:
             s = cells.get(r["cells"][base]) if r["cells"][base] else None
             if s is None:
-                row += ["–"] * 6
+                row += ["–"] * 7
                 continue
             measure, n = paper_measure(s["table"]), len(s["seeds"])
             difference = r["difference"].get(base, {})
             row += [_estimate(_of(s, measure), n), _estimate(_of(s, measure, "IQM"), n), _estimate(_of(s, STEADY), n),
-                    str(n), _estimate(difference.get(measure), signed=True) if r["variant"] else "–",
+                    _solved(s["targets_solved"], s["targets"]), str(n), _estimate(difference.get(measure), signed=True) if r["variant"] else "–",
                     _estimate(difference.get(STEADY), signed=True) if r["variant"] else "–"]
         rows.append(row)
     return ["## Sensitivity (ablation)", "",
@@ -532,7 +550,8 @@ def _runs_lines(results: dict, table: str) -> list[str]:
     mark = {m: " (the paper's measure)" if m == measure else "" for m in MEASURES}
     header = ["cell", "seed", "best epoch by paper SR", f"paper SR{mark['best_paper_SR']} (successes of finished episodes)", *(["OR"] if stacking else []),
               "best epoch by strict SR", f"strict SR{mark['best_strict_SR']}", "last 3 strict SR",
-              "final agent strict SR [95% Wilson]", "final agent paper SR", "final test episodes", "step limit",
+              "final agent strict SR [95% Wilson]", "final agent paper SR", f"targets solved (final SR ≥ {SOLVED_SR})",
+              "final test episodes", "step limit",
               "env steps", "wall"]
     rows = []
     for s in results["cells"].values():
@@ -546,7 +565,9 @@ def _runs_lines(results: dict, table: str) -> list[str]:
                          *([_number(r["best_paper_OR"])] if stacking else []), str(r["best_strict_epoch"]),
                          _number(r["best_strict_SR"]), _number(r["last3_strict_SR"]),
                          _number(r["final_strict_SR"]) + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
-                         _number(r["final_paper_SR"]), str(r["final_episodes"] or "–"), f"{r['step_limit_share']:.0%}",
+                         _number(r["final_paper_SR"]),
+                         _solved(r.get("final_targets_solved"), len(r.get("final_SR_by_target") or {})),
+                         str(r["final_episodes"] or "–"), f"{r['step_limit_share']:.0%}",
                          f"{r['env_steps']:,}", "–" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"])
     if not rows:
         return []

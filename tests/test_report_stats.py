@@ -241,9 +241,9 @@ def test_ablation_rows_are_variants_of_base_cells_with_differences_from_the_prof
     difference = variant["difference"]["grid-5-gdqn"]["best_strict_SR"]  # the grid's paper measure
     assert difference["value"] == pytest.approx(-0.3) and difference["CI"] == pytest.approx([-0.4, -0.2])
     section = md.split("## Sensitivity (ablation)")[1]
-    assert row(section, "| profile as is |")[2:6] == ["0.70 [0.60, 0.80]", "0.70 [0.60, 0.80]", "0.70 [0.60, 0.80]", "2"]
+    assert row(section, "| profile as is |")[2:7] == ["0.70 [0.60, 0.80]", "0.70 [0.60, 0.80]", "0.70 [0.60, 0.80]", "–", "2"]
     assert row(section, "| lr/2 |")[:2] == ["lr/2", "half the learning rate"]
-    assert row(section, "| lr/2 |")[6] == "-0.30 [-0.40, -0.20]"
+    assert row(section, "| lr/2 |")[7] == "-0.30 [-0.40, -0.20]"
     paper_table = md.split("## Table 1")[1].split("###")[0]
     assert [line for line in paper_table.splitlines() if line.startswith("| 5x5 | GDQN |")] == [
         "| 5x5 | GDQN | 0.97 | 0.70 [0.60, 0.80] | 0.70 [0.60, 0.80] | 2 |"]  # the base cell's alone
@@ -287,3 +287,13 @@ def test_a_run_not_finished_is_in_no_figure_and_is_listed(tmp_path, monkeypatch)
     assert [r["seed"] for r in results["runs"]["grid-5-gdqn"]] == [0]
     assert results["unfinished"] == [{"cell": "grid-5-gdqn", "seed": 1, "env_steps": 1000}]
     assert "Not finished, so in no figure: `grid-5-gdqn` seed 1" in markdown
+
+
+def test_targets_solved_counts_the_final_agents_targets_at_or_above_half(tmp_path, monkeypatch):
+    final = final_test(60, 200, 150, targets="paper-2")
+    final["agents"]["final"]["tests"]["paper-2"]["SR_by_target"] = {"2-a": 1.0, "2-b": 0.5, "2-c": 0.45, "2-d": 0.0}
+    write_run(tmp_path, STACK_GDQN, 0, [epoch(1, 0.3, 0.4, 0.5)], final)
+    assert report.load_run(str(tmp_path / "stacking-2-gdqn-s0"))["final_targets_solved"] == 2
+    results, markdown = write(tmp_path, [STACK_GDQN], monkeypatch=monkeypatch)
+    assert results["cells"]["stacking-2-gdqn"]["targets_solved"] == 2
+    assert "2 of 4" in row(markdown, "| `stacking-2-gdqn` | 0 |")
