@@ -4,8 +4,8 @@ Run several with distinct --index values; on another machine, point --connect at
     python -m actors --connect tcp/HUB:7447 --run RUN --index 3
 With no run flags the actor takes the run's whole configuration from the bus (its replay
 server serves it), so it cannot drift from the run's task, gamma, n-step or schedule. Run
-flags (or --config-json) are used as given instead; transitions that break the run's data
-contract are then refused by replay, counted and logged there.
+flags (or --config FILE, --config-json TEXT) are used as given instead; transitions that
+break the run's data contract are then refused by replay, counted and logged there.
 """
 import argparse
 import zlib

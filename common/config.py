@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
+import tomllib
 from typing import Any
 
 from common import wire
@@ -20,6 +22,10 @@ from envs import REWARD_MODES
 PRESETS = ("fast", "paper")
 AGENTS = ("gdqn", "dqn")
 NETWORKS = ("mlp", "cnn")
+DEVICES = ("auto", "cpu", "cuda")
+# The fields with a fixed set of values: resolve() checks them, --help lists them.
+CHOICES = {"reward": REWARD_MODES, "agent": AGENTS, "preset": PRESETS, "network": NETWORKS, "device": DEVICES}
+TASK_FORMS = ("stacking-2", "stacking-3", "stacking-4", "stacking:SET", "grid-N")
 # Fields a former version had, each with the value at which it changed nothing: saved agents
 # and run directories that carry one at that value still load (TrainConfig.from_json).
 REMOVED_FIELDS = {"egocentric_rows": False}
@@ -350,7 +356,7 @@ class TrainConfig:
 
             known = target_set_names()  # by name: building a random set runs physics
             if c.target_set not in known:
-                raise ValueError(f"unknown target set {c.target_set!r}; allowed: {', '.join(known)}")
+                raise ValueError(f"unknown target set {c.target_set!r} (task {c.task!r}); allowed: {', '.join(known)}")
             if c.heldout_targets != "none":
                 if c.heldout_targets not in known:
                     raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, {', '.join(known)}")
@@ -364,13 +370,11 @@ class TrainConfig:
                 if name in (c.target_set, c.heldout_targets):
                     role = "the training set" if name == c.target_set else "the held-out set"
                     raise ValueError(f"practice_targets {c.practice_targets!r} names {role} {name!r}")
-        _choice("agent", c.agent, AGENTS)
-        _choice("preset", c.preset, PRESETS)
-        _choice("network", c.network, NETWORKS)
-        _choice("device", c.device, ("auto", "cpu", "cuda"))
+        for name in ("agent", "preset", "network", "device"):
+            _choice(name, getattr(c, name), CHOICES[name])
         if c.reward is None:
             c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
-        _choice("reward", c.reward, REWARD_MODES)
+        _choice("reward", c.reward, CHOICES["reward"])
         if c.egocentric and (c.is_grid or c.network != "mlp"):
             raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
                              f"got task {c.task!r} with network {c.network!r}")
@@ -465,22 +469,29 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
-        """A saved configuration. A field since removed is accepted at the value that made it a
-        no-op (``REMOVED_FIELDS``), so agents saved before the removal still load; at any other
-        value the agent needs code this version lacks, and that is an error naming the field."""
-        data = json.loads(text)
+        return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        """A saved configuration (``config.json``, a ``--config`` file), field names as keys;
+        fields it leaves out keep their defaults. Each value must have its field's type (an
+        integer passes for a float, a list of sizes for ``hidden``). A field since removed is
+        accepted at the value that made it a no-op (``REMOVED_FIELDS``), so agents saved before
+        the removal still load; at any other value the agent needs code this version lacks, and
+        that is an error naming the field."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a configuration maps field names to values, got {type(data).__name__}")
+        data = dict(data)
         for name, inert in REMOVED_FIELDS.items():
             value = data.pop(name, inert)
             if value != inert:
                 raise ValueError(f"it was trained with {name} = {value!r}, an option this version no "
                                  f"longer has (only {name} = {inert!r} loads)")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
         if unknown:
             raise ValueError(f"unknown config fields {unknown}")
-        if data.get("hidden") is not None:
-            data["hidden"] = tuple(data["hidden"])
-        return cls(**data)
+        return cls(**{name: _typed(fields[name], value) for name, value in data.items()})
 
 
 def _choice(name: str, value: str, allowed) -> None:
@@ -488,8 +499,36 @@ def _choice(name: str, value: str, allowed) -> None:
         raise ValueError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
 
 
+def _field_kind(field: dataclasses.Field) -> str:
+    """``bool``, ``int``, ``float``, ``str`` or ``tuple``: a field's type less its ``| None``."""
+    return str(field.type).split(" |")[0].split("[")[0]
+
+
+_KIND_CHECKS = {
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "int": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    "float": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "tuple": (lambda v: isinstance(v, (list, tuple)) and all(isinstance(x, int) and not isinstance(x, bool) for x in v),
+              "a list of integers"),
+}
+
+
+def _typed(field: dataclasses.Field, value):
+    """``value`` for ``field``, checked against its type (``None`` only where that is the
+    default, i.e. derived); a ValueError naming the field otherwise."""
+    if value is None and field.default is None:
+        return None
+    kind = _field_kind(field)
+    check, expected = _KIND_CHECKS[kind]
+    if not check(value):
+        raise ValueError(f"{field.name} must be {expected}, got {value!r}")
+    return {"float": float, "tuple": tuple}.get(kind, lambda v: v)(value)
+
+
 def _field_help() -> dict[str, str]:
-    """Field descriptions, parsed from the class docstring (one source of truth)."""
+    """Field descriptions, parsed from the class docstring (one source of truth), as plain text
+    (reStructuredText's ``literal`` quotes dropped)."""
     helps, current = {}, None
     for line in (TrainConfig.__doc__ or "").splitlines():
         match = re.match(r"    (\w+(?:, \w+)*): (.*)", line)
@@ -500,7 +539,7 @@ def _field_help() -> dict[str, str]:
         elif current and line.startswith("        "):
             for name in current:
                 helps[name] += " " + line.strip()
-    return helps
+    return {name: text.replace("``", "") for name, text in helps.items()}
 
 
 def _parse_bool(text: str) -> bool:
@@ -519,40 +558,116 @@ def _parse_hidden(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected sizes like 64,64, got {text!r}") from None
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+CONFIG_FILE_TYPES = (".json", ".toml")
+
+
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add one flag per ``TrainConfig`` field (``--total-steps`` for ``total_steps``)."""
+    """Add ``--config FILE``, ``--config-json TEXT`` and one flag per ``TrainConfig`` field
+    (``--total-steps`` for ``total_steps``). A yes/no field takes a value (``--her true``) or
+    none (``--her``: true), and has its negation (``--no-her``: false)."""
     helps = _field_help()
-    group = parser.add_argument_group("run configuration (shared by every service)")
-    group.add_argument("--config-json", help="a whole TrainConfig as JSON (flags override it)")
+    group = parser.add_argument_group(
+        "run configuration (shared by every service)",
+        # line breaks of its own: the launcher's formatter keeps descriptions as written
+        "A whole configuration from --config FILE or --config-json TEXT, then the flags below over it.\n"
+        "Yes/no flags: --her or --her true for true, --no-her or --her false for false.")
+    whole = group.add_mutually_exclusive_group()
+    whole.add_argument("--config", metavar="FILE",
+                       help="a configuration file: JSON (a run's config.json, or a run directory for its config.json) "
+                            "or TOML (.toml), TrainConfig field names as keys; flags override it. A saved config.json "
+                            "holds every derived value too (replay_capacity, lr_final ...): they stay as saved when a "
+                            "flag changes what they were derived from")
+    whole.add_argument("--config-json", metavar="TEXT", help="a whole TrainConfig as JSON text (flags override it)")
     for field in dataclasses.fields(TrainConfig):
-        kind = {"bool": _parse_bool, "int": int, "float": float, "str": str}
-        type_name = str(field.type).split(" |")[0]
-        parse = _parse_hidden if field.name == "hidden" else kind.get(type_name, str)
-        default = field.default
-        group.add_argument(
-            "--" + field.name.replace("_", "-"),
-            type=parse,
-            default=None,
-            dest=field.name,
-            metavar=field.name.upper() if parse is not _parse_bool else "BOOL",
-            help=f"{helps.get(field.name, '')} (default: {default if default is not None else 'derived'})".replace("%", "%%"),
-        )
+        kind = _field_kind(field)
+        default = "derived" if field.default is None else field.default
+        help_text = f"{helps.get(field.name, '')} (default: {default})".replace("%", "%%")
+        if kind == "bool":
+            group.add_argument(_flag(field.name), nargs="?", const=True, type=_parse_bool, default=None,
+                               dest=field.name, metavar="BOOL", help=help_text)
+            # listed once, in the group's description: one line each would double the help
+            group.add_argument("--no-" + _flag(field.name)[2:], action="store_const", const=False,
+                               dest=field.name, help=argparse.SUPPRESS)
+            continue
+        if field.name in CHOICES:
+            metavar = "{" + ",".join(CHOICES[field.name]) + "}"
+        elif field.name == "task":
+            metavar = "{" + ",".join(TASK_FORMS) + "}"
+        else:
+            metavar = field.name.upper()
+        parse = _parse_hidden if field.name == "hidden" else {"int": int, "float": float}.get(kind, str)
+        group.add_argument(_flag(field.name), type=parse, default=None, dest=field.name, metavar=metavar,
+                           help=help_text)
 
 
 def config_given(args: argparse.Namespace) -> bool:
     """Whether the command line says anything about the run's configuration."""
-    return bool(args.config_json) or any(getattr(args, f.name, None) is not None for f in dataclasses.fields(TrainConfig))
+    return bool(getattr(args, "config", None) or args.config_json) or bool(_flags_given(args))
+
+
+def _flags_given(args: argparse.Namespace) -> dict[str, Any]:
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+            if getattr(args, f.name, None) is not None}
+
+
+def _read_config_file(path: str) -> dict:
+    """The mapping a ``--config`` file holds (a run directory stands for its config.json)."""
+    if os.path.isdir(path):
+        path = os.path.join(path, "config.json")
+    extension = os.path.splitext(path)[1].lower()
+    if extension not in CONFIG_FILE_TYPES:
+        # YAML would need PyYAML, which the pinned environment does not have
+        raise ValueError(f"a configuration file is {' or '.join(CONFIG_FILE_TYPES)}, got {path!r}")
+    with open(path, "rb") as f:
+        return tomllib.load(f) if extension == ".toml" else json.load(f)
+
+
+def _whole_config(args: argparse.Namespace) -> tuple[str, dict]:
+    """Where the command line's whole configuration comes from (for messages) and its fields."""
+    path, text = getattr(args, "config", None), args.config_json
+    if path:
+        source = f"--config {path}"
+        try:
+            return source, _read_config_file(path)
+        except OSError as error:
+            raise SystemExit(f"error: {source}: cannot read it: {error.strerror}") from None
+        except ValueError as error:  # json.JSONDecodeError and tomllib.TOMLDecodeError are ValueErrors
+            raise SystemExit(f"error: {source}: {error}") from None
+    if text:
+        if os.path.isfile(text):
+            raise SystemExit(f"error: --config-json takes the configuration itself, as JSON text; {text!r} is a "
+                             f"file: give it with --config {text}")
+        try:
+            return "--config-json", json.loads(text)
+        except ValueError as error:
+            raise SystemExit(f"error: --config-json: {error}") from None
+    return "", {}
+
+
+def _blame(message: str, flags: dict, source: str, from_source: dict) -> str:
+    """Who set the values ``message`` names: their flags, or the configuration they came from
+    (a field the message names that neither set was derived, and stays unnamed)."""
+    named = [f.name for f in dataclasses.fields(TrainConfig) if re.search(rf"\b{f.name}\b", message)]
+    who = [_flag(name) for name in named if name in flags]
+    who += [f"{name} in {source}" for name in named if name not in flags and name in from_source]
+    return ", ".join(who)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The resolved config from parsed flags; a bad value exits with a message naming it."""
+    """The resolved config: the ``--config`` file or ``--config-json`` text, the flags over it.
+    A bad value exits with a message naming its flag (or the file that set it)."""
+    source, data = _whole_config(args)
+    flags = _flags_given(args)
     try:
-        base = TrainConfig.from_json(args.config_json) if args.config_json else TrainConfig()
-        overrides = {
-            f.name: getattr(args, f.name)
-            for f in dataclasses.fields(TrainConfig)
-            if getattr(args, f.name, None) is not None
-        }
-        return dataclasses.replace(base, **overrides).resolve()
+        base = TrainConfig.from_dict(data)
     except ValueError as error:
-        raise SystemExit(f"error: {error}") from None
+        raise SystemExit(f"error: {source}: {error}") from None
+    try:
+        return dataclasses.replace(base, **flags).resolve()
+    except ValueError as error:
+        who = _blame(str(error), flags, source, data)
+        raise SystemExit(f"error: {who + ': ' if who else ''}{error}") from None

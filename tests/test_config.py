@@ -1,9 +1,10 @@
 import argparse
+import dataclasses
 import json
 
 import pytest
 
-from common.config import REMOVED_FIELDS, TrainConfig, add_config_arguments, config_from_args
+from common.config import REMOVED_FIELDS, TrainConfig, add_config_arguments, config_from_args, config_given
 
 
 def parse(*argv):
@@ -94,3 +95,102 @@ def test_a_saved_config_with_a_since_removed_option_loads_only_where_it_changed_
         assert TrainConfig.from_json(json.dumps({**saved, name: inert})) == config
         with pytest.raises(ValueError, match=f"trained with {name} = 'other', an option this version no longer has"):
             TrainConfig.from_json(json.dumps({**saved, name: "other"}))
+
+
+def test_a_config_file_in_json_or_toml_gives_the_whole_configuration_and_flags_override_it(tmp_path):
+    saved = TrainConfig(task="stacking-3", reward="distance", her=True, hidden=(32, 16)).resolve()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(json.loads(saved.to_json()), indent=1))  # as the launcher saves it
+    assert parse("--config", str(run / "config.json")) == saved
+    assert parse("--config", str(run)) == saved  # a run directory stands for its config.json
+    assert parse("--config", str(run / "config.json"), "--seed", "7") == dataclasses.replace(saved, seed=7)
+    toml = tmp_path / "run.toml"
+    toml.write_text('task = "stacking:random-3"\nreward = "overlap"\nhidden = [64, 64]\nlr = 1\nprioritized = true\n')
+    c = parse("--config", str(toml), "--no-prioritized")
+    assert c.task == "stacking:random-3" and c.hidden == (64, 64) and c.lr == 1.0 and not c.prioritized
+    assert c.lr_final == pytest.approx(0.1)  # fields the file leaves out are derived as usual
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('lr = 0\n', "error: lr in --config {path}: lr must be > 0, got 0.0"),
+        ('lr = "fast"\n', "error: --config {path}: lr must be a number, got 'fast'"),
+        ('her = "yes"\n', "her must be true or false"),
+        ('hidden = [64, "a"]\n', "hidden must be a list of integers"),
+        ('shiny = 1\n', "unknown config fields ['shiny']"),
+        ('task = \n', "--config {path}: Invalid value"),
+    ],
+)
+def test_a_bad_config_file_is_an_error_naming_the_file_and_the_field(tmp_path, text, message):
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as info:
+        parse("--config", str(path))
+    assert message.format(path=path) in str(info.value)
+
+
+def test_config_files_are_json_or_toml_and_config_json_takes_text_not_a_path(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("task: stacking-3\n")
+    with pytest.raises(SystemExit, match=r"is \.json or \.toml"):
+        parse("--config", str(path))
+    with pytest.raises(SystemExit, match="cannot read it"):
+        parse("--config", str(tmp_path / "absent.json"))
+    saved = tmp_path / "config.json"
+    saved.write_text(TrainConfig().to_json())
+    with pytest.raises(SystemExit, match=f"is a file: give it with --config {saved}"):
+        parse("--config-json", str(saved))
+    assert parse("--config-json", '{"task": "grid-5"}', "--seed", "3").task == "grid-5"
+    with pytest.raises(SystemExit):  # one whole configuration, not two
+        parse("--config", str(saved), "--config-json", "{}")
+
+
+@pytest.mark.parametrize(
+    "argv, her, double_dqn",
+    [
+        ([], False, True),
+        (["--her"], True, True),
+        (["--her", "true"], True, True),
+        (["--her", "false"], False, True),
+        (["--no-her"], False, True),
+        (["--her", "--no-double-dqn"], True, False),
+        (["--double-dqn", "no", "--her", "yes"], True, False),
+    ],
+)
+def test_yes_no_flags_work_bare_negated_or_with_a_value(argv, her, double_dqn):
+    c = parse("--task", "stacking-2", *argv)
+    assert (c.her, c.double_dqn) == (her, double_dqn)
+
+
+def test_a_bad_value_names_its_flag():
+    for argv, flags in [
+        (["--lr", "0"], "--lr: "),
+        (["--min-replay", "5000", "--replay-capacity", "100"], "--min-replay, --replay-capacity: "),
+        (["--task", "grid-5", "--reward", "overlap"], "--reward: "),
+        (["--task", "stacking:nope"], "--task: "),
+        (["--task", "grid-5", "--egocentric"], "--task, --egocentric: "),
+    ]:
+        with pytest.raises(SystemExit) as info:
+            parse(*argv)
+        assert str(info.value).startswith("error: " + flags), str(info.value)
+
+
+def test_help_lists_the_choices_and_reads_as_plain_text():
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    text = parser.format_help()
+    for choices in ("--reward {sparse,overlap,distance}", "--preset {fast,paper}", "--agent {gdqn,dqn}",
+                    "--device {auto,cpu,cuda}", "--task {stacking-2,stacking-3,stacking-4,stacking:SET,grid-N}",
+                    "--her [BOOL]", "--no-her", "--config FILE"):
+        assert choices in text, choices
+    assert "``" not in text
+
+
+def test_a_config_file_counts_as_configuration_given(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    assert not config_given(parser.parse_args([]))
+    assert config_given(parser.parse_args(["--config", str(tmp_path / "c.json")]))
+    assert config_given(parser.parse_args(["--no-her"]))
