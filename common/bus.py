@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 
 ENDPOINT_ENV = "TGS_CONNECT"  # comma-separated endpoints, used when --connect is not given
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# Zenoh's framing on top of the largest payload the wire accepts.
+RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
+UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
 
 
 class Keys:
@@ -67,7 +70,7 @@ def endpoints(text: str | None, default: bool = True) -> list[str]:
     items = [e.strip() for e in text.split(",") if e.strip()]
     for item in items:
         if "/" not in item:
-            raise ValueError(f"endpoint {item!r} must look like tcp/HOST:PORT or tls/HOST:PORT")
+            raise ValueError(f"endpoint {item!r} must look like tcp/HOST:PORT, tls/HOST:PORT or unixsock-stream/PATH")
     return items
 
 
@@ -135,6 +138,9 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     _insert(config, "transport/link/tx/lease", lease_ms, source)
     # Advanced publishers (a cache that a restarted subscriber can query) need timestamps.
     _insert(config, "timestamping/enabled", True, source)
+    # A message larger than the wire ever carries is dropped by Zenoh as it arrives, before it
+    # is reassembled and copied (the default limit is 1 GiB: a 100 MiB put cost the hub 120 MB).
+    _insert(config, "transport/link/rx/max_message_size", RX_MESSAGE_LIMIT, source)
     if mode == "peer" and not listen and "listen" not in tree:
         _insert(config, "listen/endpoints", [], source)  # Zenoh's default for a peer: tcp/[::]:0, every interface
     _insert_tree(config, tree, source)

@@ -1,12 +1,18 @@
 """python -m launcher (what `make run` runs): a whole training run on one machine.
 
-Starts the embedded Zenoh hub on loopback, then the replay server, the learner, the
+Starts the embedded Zenoh hub, then the replay server, the learner, the
 evaluator and N actors, each its own process (started fresh with subprocess, never forked
 from a process with a Zenoh session). Shows a progress bar (environment steps, learner
 updates, weight version, exploration, SR and OR of the last test epoch, restarts) and ends
 when the final test epoch is in, or on Ctrl-C: actors stop first, then the evaluator, the
 learner (which saves a checkpoint) and the replay server (which saves a snapshot), then the
 hub. Every child's output goes to <run-dir>/logs/.
+
+The hub listens, by default, on a Unix socket in a fresh directory only this user can enter
+(mode 0700; its endpoint is in <run-dir>/endpoint, which `make status` reads): other users
+of the machine cannot reach the run. --listen tcp/0.0.0.0:7447 opens it to other machines
+(with --secure: TLS, a password per role and access rules; without, anyone who reaches the
+port can read and steer the run).
 
 A service that dies or hangs is restarted (launcher/supervisor.py); the run gives up only
 when one role fails repeatedly within a short window. Restarts are in the progress line,
@@ -28,6 +34,7 @@ import dataclasses
 import datetime
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -37,11 +44,12 @@ import time
 
 from tqdm import tqdm
 
-from common.bus import Bus, ZenohConfigError, open_bus
+from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
 from common.config import TrainConfig, add_config_arguments, config_from_args
 from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, make_run_dir
 from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
 from launcher.curves import TrainingCurves
+from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
 from launcher.monitor import Monitor
 from launcher.supervisor import Supervisor
 
@@ -51,8 +59,9 @@ STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run-dir", default=None, help="run directory (default runs/<time>-<task>-<agent>)")
-    parser.add_argument("--listen", default="tcp/127.0.0.1:7447",
-                        help="endpoint of the embedded hub (use tcp/0.0.0.0:7447 to let other machines join)")
+    parser.add_argument("--listen", default=None,
+                        help="endpoint of the embedded hub (default: a Unix socket only this user can reach; "
+                             "tcp/0.0.0.0:7447 lets other machines join, with --secure best)")
     parser.add_argument("--connect", default=None, help="join the router at this endpoint instead of starting a hub")
     parser.add_argument("--secure", action="store_true",
                         help="TLS, a password per role and access control on the bus (secrets in <run-dir>/secrets)")
@@ -83,8 +92,12 @@ def parse(argv):
         parser.error("--secrets goes with --secure")
     if args.secure and args.zenoh_config:
         parser.error("--secure writes one Zenoh config per role; give your own with --secrets DIR, not --zenoh-config")
+    if args.secure and args.listen is None:
+        args.listen = "tls/127.0.0.1:7447"
     if args.secure and args.listen.startswith("tcp/"):
         args.listen = "tls/" + args.listen[4:]
+    if args.secure and args.listen.startswith(UNIX_SOCKET):
+        parser.error("--secure is TLS between machines; a Unix socket (the default without --listen) needs none")
     return args
 
 
@@ -104,17 +117,32 @@ def _reachable(host: str) -> str:
     return "127.0.0.1" if host in ANY_HOST else host
 
 
-def _wait_for_port(host: str, port: int, timeout: float, proc) -> None:
+def _reachable_endpoint(listen: str) -> str:
+    """Where this machine's services reach a hub listening on ``listen``."""
+    if listen.startswith(UNIX_SOCKET):
+        return listen
+    host, port = _host_port(listen)
+    return f"{listen.split('/')[0]}/{_reachable(host)}:{port}"
+
+
+def _wait_for_hub(endpoint: str, timeout: float, proc) -> None:
+    if endpoint.startswith(UNIX_SOCKET):
+        family, address, where = socket.AF_UNIX, endpoint[len(UNIX_SOCKET):], endpoint[len(UNIX_SOCKET):]
+    else:
+        host, port = _host_port(endpoint)
+        family, address, where = socket.AF_INET6 if ":" in host else socket.AF_INET, (host, port), f"{host}:{port}"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise SystemExit(f"error: the hub exited at start (is {host}:{port} already in use?); see its log")
+            raise SystemExit(f"error: the hub exited at start (is {where} already in use?); see its log")
         try:
-            with socket.create_connection((host, port), timeout=0.5):
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                probe.settimeout(0.5)
+                probe.connect(address)
                 return
         except OSError:
             time.sleep(0.1)
-    raise SystemExit(f"error: the hub did not start listening on {host}:{port} within {timeout:.0f} s")
+    raise SystemExit(f"error: the hub did not start listening on {where} within {timeout:.0f} s")
 
 
 class Launcher:
@@ -130,6 +158,7 @@ class Launcher:
         if c.init_weights and not self.continued:
             _check_initial_weights(c)
         make_run_dir(os.path.join(self.run_dir, "logs"))
+        os.chmod(self.run_dir, 0o700)  # checkpoints, logs and secrets are the owner's alone
         if self.continued:
             self.config = c = _keep_replay_capacity(config_path, c, given=args.replay_capacity is not None)
             self.changed = _changed_fields(config_path, json.loads(c.to_json()))
@@ -141,6 +170,7 @@ class Launcher:
         self.stopping = threading.Event()  # Ctrl-C / SIGTERM
         self.failed: str | None = None
         self.connect = ""
+        self.socket_dir: str | None = None  # the private endpoint's directory, removed at the end
         self.secrets = os.path.abspath(args.secrets or os.path.join(self.run_dir, "secrets")) if args.secure else None
 
     @property
@@ -169,6 +199,13 @@ class Launcher:
                                 env=env, start_new_session=True, cwd=os.getcwd())
         log.close()
         return proc
+
+    def remove_endpoint(self) -> None:
+        """The run's endpoint file and the private socket's directory go with the hub."""
+        if self.connect:
+            remove_endpoint(self.run_dir)
+        if self.socket_dir:
+            shutil.rmtree(self.socket_dir, ignore_errors=True)
 
     def service_argv(self, module: str, extra=()) -> list[str]:
         argv = [module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
@@ -200,13 +237,16 @@ class Launcher:
         if self.args.connect:
             self.connect = self.args.connect
         else:
-            host, port = _host_port(self.args.listen)
-            hub_argv = ["launcher.hub", "--listen", self.args.listen]
+            listen = self.args.listen
+            if listen is None:
+                listen, self.socket_dir = private_endpoint()
+            hub_argv = ["launcher.hub", "--listen", listen]
             if self.zenoh_config("router"):
                 hub_argv += ["--zenoh-config", self.zenoh_config("router")]
             hub = self.supervisor.add("hub", "hub", hub_argv, None)
-            _wait_for_port(_reachable(host), port, 15, hub.proc)
-            self.connect = f"{self.args.listen.split('/')[0]}/{_reachable(host)}:{port}"
+            self.connect = _reachable_endpoint(listen)
+            _wait_for_hub(self.connect, 15, hub.proc)
+        write_endpoint(self.run_dir, self.connect)
         try:
             bus = self.bus = open_bus(self.run, self.stopping, connect=[self.connect],
                                       zenoh_config=self.zenoh_config("launcher"),
@@ -369,6 +409,7 @@ def main(argv=None) -> int:
             curves.close()
         if launcher.bus is not None:
             launcher.bus.close()
+        launcher.remove_endpoint()
     evaluations = read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl"))
     restarts = launcher.supervisor.summary()
     summary = {

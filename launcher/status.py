@@ -2,6 +2,10 @@
 
     python -m launcher.status --run RUN [--connect tcp/HOST:7447] [--seconds 2]
 
+RUN is a run's name (its directory under runs/) or its directory. A run of this machine
+started by the launcher is found through <run-dir>/endpoint (its private Unix socket);
+--connect (or $TGS_CONNECT) names another hub.
+
 Lists the liveliness tokens (every service declares one), then listens to the services'
 stats for a couple of seconds: replay size and rates, learner updates and weight version,
 the weight version each actor holds, dropped-message counters, and the last test epoch.
@@ -18,6 +22,7 @@ import time
 from common.bus import Bus, ZenohConfigError, open_bus
 from common.results import paper_sr
 from common.service import add_zenoh_config_argument, bus_arguments, container_id
+from launcher.endpoint import read_endpoint
 
 
 def collect(bus: Bus, seconds: float) -> dict[str, dict]:
@@ -100,8 +105,10 @@ def _evaluator(stats: dict) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", required=True, help="run name (the run directory's name)")
-    parser.add_argument("--connect", default=None, help="hub endpoint(s) (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
+    parser.add_argument("--run", required=True, help="run name (its directory under runs/) or run directory")
+    parser.add_argument("--connect", default=None,
+                        help="hub endpoint(s) (default: the run directory's endpoint file, else $TGS_CONNECT, "
+                             "else tcp/127.0.0.1:7447)")
     parser.add_argument("--seconds", type=float, default=2.0, help="how long to listen for stats")
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")
     parser.add_argument("--alive", metavar="ROLE/ID", default=None,
@@ -109,9 +116,13 @@ def main(argv=None) -> int:
                              "a container healthcheck ('actor/container': the actor of this container)")
     add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
-    secure = os.path.join("runs", args.run, "secrets", "launcher.json5")
+    run_dir = args.run if os.sep in args.run.rstrip(os.sep) or args.run.startswith(".") else os.path.join("runs", args.run)
+    args.run = os.path.basename(os.path.normpath(args.run))
+    secure = os.path.join(run_dir, "secrets", "launcher.json5")
     if not args.zenoh_config and not args.connect and os.path.exists(secure):
         args.zenoh_config = secure  # a secure run of this machine: ask as its operator
+    if not args.connect and not args.zenoh_config:
+        args.connect = read_endpoint(run_dir)
     try:
         bus = open_bus(args.run, threading.Event(), **bus_arguments(args), timeout=args.seconds + 3)
     except (SystemExit, ZenohConfigError) as error:

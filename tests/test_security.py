@@ -1,9 +1,11 @@
 """The secure profile against a real hub on loopback: TLS, passwords per role, access rules.
 
-Also: a default (non-secure) local run listens on loopback only, its services included.
+Also: a default (non-secure) local run listens on no network port, only on a Unix socket that
+no other user can reach.
 """
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -14,8 +16,9 @@ import psutil
 import pytest
 import zenoh
 
-from common.bus import Bus, Unreachable, ZenohConfigError, make_config, open_bus
+from common.bus import RX_MESSAGE_LIMIT, Bus, Unreachable, ZenohConfigError, make_config, open_bus
 from conftest import ROOT, free_port
+from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
 
 RUN = "sec"
@@ -206,8 +209,9 @@ def listeners(pids: set[int]) -> list[tuple[int, str, int]]:
     return found
 
 
-def run_and_watch_listeners(tmp_path, *flags) -> tuple[int, list, str]:
-    """A short launcher run; every listening socket of its process tree while it trains."""
+def run_and_watch_listeners(tmp_path, *flags, while_running=None) -> tuple[int, list, str, int]:
+    """A short launcher run; every listening socket of its process tree while it trains.
+    ``while_running(run_dir)`` is called once, when the run's bus endpoint is written."""
     run_dir = tmp_path / "run"
     log = open(tmp_path / "launcher.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "launcher", "--run-dir", str(run_dir), "--task", "stacking-2",
@@ -226,6 +230,9 @@ def run_and_watch_listeners(tmp_path, *flags) -> tuple[int, list, str]:
                 break
             services |= tree
             seen |= set(listeners(tree))
+            if while_running is not None and (run_dir / ENDPOINT_FILE).exists():
+                while_running(run_dir)
+                while_running = None
             time.sleep(0.5)
         code = proc.wait(timeout=60)
     finally:
@@ -236,14 +243,45 @@ def run_and_watch_listeners(tmp_path, *flags) -> tuple[int, list, str]:
     return code, sorted(seen), (tmp_path / "launcher.log").read_text()[-3000:], len(services)
 
 
-def test_a_default_local_run_listens_on_loopback_only(tmp_path):
-    port = free_port()
-    code, seen, log, processes = run_and_watch_listeners(tmp_path, "--listen", f"tcp/127.0.0.1:{port}")
+# Connects to a Unix socket and says whether it could; with the system's Python (the test's
+# venv may lie where another user cannot go).
+PROBE = ("import socket, sys\ns = socket.socket(socket.AF_UNIX)\ntry:\n    s.connect(sys.argv[1])\n    print('connected')\n"
+         "except OSError as e:\n    print(type(e).__name__)\n")
+
+
+def test_a_default_run_is_reachable_by_its_own_user_only(tmp_path):
+    """No network listener at all; the hub's Unix socket lies in an owner-only directory: this
+    user's processes connect (the positive control), another user's cannot."""
+    system_python, other_user = shutil.which("python3", path="/usr/bin:/bin"), shutil.which("runuser")
+    probes = {}
+
+    def probe(run_dir):
+        endpoint = (run_dir / ENDPOINT_FILE).read_text().strip()
+        assert endpoint.startswith("unixsock-stream/"), endpoint
+        path = endpoint[len("unixsock-stream/"):]
+        probes["endpoint"], probes["modes"] = endpoint, (stat.S_IMODE(os.stat(os.path.dirname(path)).st_mode),
+                                                         stat.S_IMODE(os.stat(run_dir).st_mode),
+                                                         stat.S_IMODE(os.stat(run_dir / ENDPOINT_FILE).st_mode))
+        probes["owner"] = subprocess.run([sys.executable, "-c", PROBE, path], capture_output=True, text=True).stdout.strip()
+        status = subprocess.run([sys.executable, "-m", "launcher.status", "--run", str(run_dir), "--seconds", "1"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        probes["status"] = status.stdout + status.stderr
+        if os.getuid() == 0 and system_python and other_user:
+            probes["nobody"] = subprocess.run([other_user, "-u", "nobody", "--", system_python, "-c", PROBE, path],
+                                              capture_output=True, text=True, timeout=30).stdout.strip()
+
+    code, seen, log, processes = run_and_watch_listeners(tmp_path, while_running=probe)
     assert code == 0, log
     assert processes >= 6  # launcher, hub, replay, learner, evaluator, recorder, actors were all watched
-    # The hub's is the only listener (services are its clients: Zenoh's default peer listener,
-    # tcp/[::]:0 on every interface, is never opened), and it is on loopback.
-    assert {(ip, p) for _, ip, p in seen} == {("127.0.0.1", port)}, seen
+    assert seen == [], seen  # not even loopback: services are clients of the hub, which listens on the socket
+    assert probes["modes"] == (0o700, 0o700, 0o600), probes
+    assert probes["owner"] == "connected" and "replay/0" in probes["status"], probes
+    if "nobody" not in probes:
+        pytest.skip("no second user to try (needs root, runuser and /usr/bin/python3)")
+    assert probes["nobody"] == "PermissionError", probes
+    # The socket's directory and the endpoint file go with the run.
+    assert not os.path.exists(os.path.dirname(probes["endpoint"][len("unixsock-stream/"):]))
+    assert not (tmp_path / "run" / ENDPOINT_FILE).exists()
 
 
 def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
@@ -260,3 +298,39 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     assert {"actor-0", "actor-1", "evaluator"} <= set(episodes), episodes  # the recorder got them all
     assert stat.S_IMODE(os.stat(tmp_path / "run" / "secrets").st_mode) == 0o700
     assert not any(secret in log for secret in open(tmp_path / "run" / "secrets" / "passwords.txt").read().split())
+
+
+def test_the_hub_drops_a_message_larger_than_the_wire_carries_as_it_arrives(tmp_path):
+    """Zenoh's receive limit (common/bus.py) drops an oversized put at the hub once its
+    fragments pass the limit; the same sender's next message still arrives (the positive
+    control). The hub holds at most about one limit's worth (under Zenoh's default of 1 GiB, a
+    300 MiB put would be reassembled whole)."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    sender = receiver = None
+    try:
+        sender = open_bus("limits", connect=[endpoint], timeout=30)
+        receiver = open_bus("limits", connect=[endpoint], timeout=30)
+        got = []
+        subscriber = receiver.session.declare_subscriber("tgs/limits/big", lambda s: got.append(len(s.payload.to_bytes())))
+        time.sleep(0.5)
+        rss_before = psutil.Process(hub.pid).memory_info().rss
+        sender.put("tgs/limits/big", b"x" * 1000)
+        sender.put("tgs/limits/big", b"x" * (300 << 20))
+        sender.put("tgs/limits/big", b"y" * 1000)
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)  # room for the big one to arrive, were it let through
+        grown = psutil.Process(hub.pid).memory_info().rss - rss_before
+        subscriber.undeclare()
+        assert got == [1000, 1000], got
+        assert grown < RX_MESSAGE_LIMIT + (30 << 20), f"the hub grew by {grown >> 20} MiB"
+    finally:
+        for bus in (sender, receiver):
+            if bus is not None:
+                bus.close()
+        hub.terminate()
+        hub.wait(timeout=30)
