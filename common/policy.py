@@ -5,7 +5,11 @@ only the newest message: a slow actor skips versions rather than queueing them),
 epsilon-greedily. Weights that do not fit (another architecture, tensors of other names or
 shapes, NaN or inf, a bad checksum) are dropped and counted, and the policy keeps the weights
 it had. Weights are ordered by (incarnation, version): a restarted learner's count starts
-again from its checkpoint, under a newer incarnation (see learner/service.py).
+again from its checkpoint, under a newer incarnation (see learner/service.py). An
+incarnation is the learner's start time, so one from further ahead than clocks drift apart
+(``MAX_CLOCK_AHEAD_NS``) is dropped and counted: followed, a forged 2^62 would win over every
+real broadcast forever. (Where anyone may publish weights, a forger with a plausible
+incarnation still wins until the learner restarts: docs/SECURITY.md.)
 
 Without a bus (``bus=None``) a policy acts with the weights of a saved agent (``load_state``:
 ``best.pt``, ``final.pt`` or a learner checkpoint), as ``python -m evaluator.evaluate`` does.
@@ -22,6 +26,8 @@ from common.contract import DataContract
 from common.networks import build_network, load_weights, q_function
 
 log = logging.getLogger(__name__)
+
+MAX_CLOCK_AHEAD_NS = 10 * 60 * 10**9  # ten minutes: more than hosts' clocks drift apart
 
 
 class Policy:
@@ -47,6 +53,10 @@ class Policy:
 
     def _load(self, message: dict) -> bool:
         if (message["incarnation"], message["version"]) <= (self.incarnation, self.version):
+            return False
+        ahead = message["incarnation"] - time.time_ns()
+        if ahead > MAX_CLOCK_AHEAD_NS:
+            self.bus.drop("future_incarnation", f"weights of a learner started {ahead / 1e9:,.0f} s from now")
             return False
         try:
             load_weights(self.net, message)

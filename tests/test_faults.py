@@ -1,5 +1,7 @@
 """Fault tolerance, piece by piece: the data contract at ingest, replay snapshots, weight
 versions across learner restarts, the supervisor's rules, bounded per-sender state."""
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -160,6 +162,11 @@ def test_policy_orders_weights_by_incarnation_and_refuses_what_does_not_fit(offl
     assert not policy._load(_weights(net, 300, 1, wrong_shape))
     assert not policy._load(_weights(net, 300, 1, nan))
     assert offline_bus.dropped["bad_weights"] == 2 and policy.incarnation == 200
+    # A learner "started" far in the future is forged (or its clock is broken): followed, it
+    # would hide every real broadcast; a few minutes of clock drift between hosts is fine.
+    assert not policy._load(_weights(net, 2**62, 1))
+    assert offline_bus.dropped["future_incarnation"] == 1 and policy.incarnation == 200
+    assert policy._load(_weights(net, time.time_ns() + 60 * 10**9, 1))
 
 
 def test_a_restarted_learner_broadcasts_weights_the_actors_take(offline_bus, tmp_path):
