@@ -8,9 +8,9 @@ ARGS   ?=
 
 .PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool compose-test compose-secrets wheelhouse clean
 
-$(STAMP): requirements.txt requirements.lock
+$(STAMP): requirements.txt requirements-test.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -c requirements.lock
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -r requirements-test.txt -c requirements.lock
 	@touch $(STAMP)
 
 venv: $(STAMP)
