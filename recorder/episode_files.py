@@ -7,7 +7,8 @@ Layout under ``<run-dir>/episodes/``:
   index entry per episode in memory until its file is finished). Written with the Foxglove
   SDK, read back with the ``mcap`` library. Topics: ``/scene`` (``foxglove.RawImage``, mono8, one
   per step, step 0 being the first observation), ``/goal`` (``foxglove.RawImage``, once per
-  episode), ``/step`` (JSON: episode, step, action, action name, reward, Q-values), and
+  episode), ``/steps`` (JSON, once per episode, in columns: actions, action names, rewards,
+  Q-values per step; Foxglove's Plot panel draws ``/steps.rewards[:]`` against the index), and
   ``/episode`` (JSON: run, source, task, target, weight version, epsilon, how it ended, OR,
   success, return, length, frame_scale). Foxglove shows the images; ``rerun mcap convert`` turns them into
   Rerun images.
@@ -50,12 +51,16 @@ from mcap.reader import NonSeekingReader
 
 from common.episode_buffer import expand_frames
 
-STEP_SCHEMA = {
-    "title": "Step", "type": "object",
+# One record per episode: a message per step was half of the writer's calls into the SDK.
+STEPS_SCHEMA = {
+    "title": "Steps", "type": "object",
     "properties": {
-        "episode": {"type": "integer"}, "step": {"type": "integer"}, "action": {"type": "integer"},
-        "action_name": {"type": "string"}, "reward": {"type": "number"},
-        "q": {"type": "array", "items": {"type": "number"}},
+        "episode": {"type": "integer"},
+        "action_names": {"type": "array", "items": {"type": "string"}, "description": "the name of each action number"},
+        "actions": {"type": "array", "items": {"type": "integer"}, "description": "step t's action (t = 1..length)"},
+        "rewards": {"type": "array", "items": {"type": "number"}},
+        "q": {"type": "array", "items": {"type": "array", "items": {"type": "number"}},
+              "description": "step t's Q-values, one per action, rounded to 5 decimals"},
     },
 }
 EPISODE_SCHEMA = {
@@ -89,7 +94,7 @@ class McapEpisodeWriter:
             compression=foxglove.mcap.MCAPCompression.Zstd, compression_threads=0, profile=""))
         self.scene = RawImageChannel("/scene", context=context)
         self.goal = RawImageChannel("/goal", context=context)
-        self.step = foxglove.Channel("/step", schema=STEP_SCHEMA, context=context)
+        self.steps = foxglove.Channel("/steps", schema=STEPS_SCHEMA, context=context)
         self.episode = foxglove.Channel("/episode", schema=EPISODE_SCHEMA, context=context)
 
     def _image(self, image: np.ndarray, t_ns: int) -> FoxgloveRawImage:
@@ -102,8 +107,7 @@ class McapEpisodeWriter:
         self.goal.log(self._image(np.asarray(log["goal"]), times[0]), log_time=times[0])
         for t, frame in zip(times, log["frames"]):
             self.scene.log(self._image(frame, t), log_time=t)
-        for t, record in enumerate(step_records(meta["episode"], log["actions"], log["rewards"], log["q"], action_names)):
-            self.step.log(record, log_time=times[t + 1])
+        self.steps.log(steps_record(meta["episode"], log["actions"], log["rewards"], log["q"], action_names), log_time=times[-1])
         self.episode.log(json.dumps(meta).encode(), log_time=times[-1])
         self.writer.flush()  # the chunk is on disk: a finished episode survives a SIGKILL from here on
         self.episodes += 1
@@ -114,20 +118,19 @@ class McapEpisodeWriter:
             self.writer = None
 
 
-def step_records(episode: int, actions, rewards, q, action_names) -> list[bytes]:
-    """The ``/step`` JSON records of an episode: the text ``json.dumps`` gives, Q-values rounded
-    to 5 decimals. Built with one format string: ``json.dumps`` per step was a fifth of the
-    recorder's time. Non-finite Q-values (a diverged network) take ``json.dumps`` (NaN)."""
-    actions = np.asarray(actions).tolist()
-    rewards = np.asarray(rewards, np.float64).tolist()
-    q = np.round(np.asarray(q, np.float64), 5)
-    if not np.isfinite(q).all():
-        return [json.dumps({"episode": episode, "step": t + 1, "action": a, "action_name": action_names[a], "reward": r,
-                            "q": values}).encode() for t, (a, r, values) in enumerate(zip(actions, rewards, q.tolist()))]
-    names = [json.dumps(name) for name in action_names]
-    return [(f'{{"episode": {episode}, "step": {t + 1}, "action": {a}, "action_name": {names[a]}, "reward": {r!r}, '
-             f'"q": [{", ".join(map(repr, values))}]}}').encode()
-            for t, (a, r, values) in enumerate(zip(actions, rewards, q.tolist()))]
+def steps_record(episode: int, actions, rewards, q, action_names) -> bytes:
+    """The ``/steps`` JSON record of an episode (non-finite Q-values of a diverged network are
+    written as JSON's NaN and Infinity, which Python's json reads back)."""
+    return json.dumps({"episode": episode, "action_names": list(action_names), "actions": np.asarray(actions).tolist(),
+                       "rewards": np.asarray(rewards, np.float64).tolist(),
+                       "q": np.round(np.asarray(q, np.float64), 5).tolist()}).encode()
+
+
+def _steps_of(record: dict) -> list[dict]:
+    """A ``/steps`` record as one dict per step, as the readers take them."""
+    names = record["action_names"]
+    return [{"episode": record["episode"], "step": t + 1, "action": a, "action_name": names[a], "reward": r, "q": q}
+            for t, (a, r, q) in enumerate(zip(record["actions"], record["rewards"], record["q"]))]
 
 
 def _image_from(raw: RawImage) -> np.ndarray:
@@ -138,7 +141,7 @@ def read_episodes(path: str, complete_only: bool = True) -> list[dict]:
     """Every episode in an MCAP episode file, also one whose writer was killed.
 
     Each episode: ``meta`` (the /episode record), ``goal``, ``frames`` (T+1 images),
-    ``steps`` (the /step records). Episodes without their /episode record (cut off by a
+    ``steps`` (one dict per step, from the /steps record). Episodes without their /episode record (cut off by a
     crash) are left out unless ``complete_only`` is False.
     """
     episodes: dict[int, dict] = {}
@@ -158,7 +161,9 @@ def read_episodes(path: str, complete_only: bool = True) -> list[dict]:
                     raw = RawImage()
                     raw.ParseFromString(message.data)
                     current["frames"].append(_image_from(raw))
-                elif channel.topic == "/step":
+                elif channel.topic == "/steps":
+                    current["steps"] = _steps_of(json.loads(message.data))
+                elif channel.topic == "/step":  # files written before /steps: a record per step
                     current["steps"].append(json.loads(message.data))
                 elif channel.topic == "/episode":
                     current["meta"] = meta = json.loads(message.data)

@@ -319,19 +319,18 @@ def test_stacking_frames_travel_at_cell_resolution_and_come_back_exactly():
     assert pixels_per_cell(TrainConfig(task="grid-5").resolve().make_env()) == 1
 
 
-def test_step_records_are_the_text_json_dumps_gives():
+def test_an_episodes_steps_are_one_record_that_reads_back_per_step():
     import json
-    from recorder.episode_files import step_records
+    from recorder.episode_files import _steps_of, steps_record
 
     rng = np.random.default_rng(1)
     names = ("left", "right", "down")
     actions, rewards = rng.integers(0, 3, 50).astype(np.uint8), rng.normal(size=50).astype(np.float32)
     q = (rng.normal(size=(50, 3)) * 10.0 ** rng.integers(-8, 4, (50, 1))).astype(np.float32)
-    q[3] = [0.0, -0.0, 1e-7]
-    rounded = np.round(q.astype(np.float64), 5).tolist()
-    want = [json.dumps({"episode": 7, "step": t + 1, "action": int(a), "action_name": names[a], "reward": float(r),
-                        "q": values}).encode() for t, (a, r, values) in enumerate(zip(actions, rewards, rounded))]
-    assert step_records(7, actions, rewards, q, names) == want
-    q[5, 1] = np.nan  # a diverged network's Q-values still give records json can read
-    records = [json.loads(r) for r in step_records(7, actions, rewards, q, names)]
-    assert np.isnan(records[5]["q"][1]) and records[5]["q"][0] == rounded[5][0] and records[6] == json.loads(want[6])
+    q[5, 1] = np.nan  # a diverged network's Q-values still give a record json can read
+    steps = _steps_of(json.loads(steps_record(7, actions, rewards, q, names)))
+    rounded = np.round(q.astype(np.float64), 5)
+    assert [s["step"] for s in steps] == list(range(1, 51)) and {s["episode"] for s in steps} == {7}
+    assert [s["action"] for s in steps] == actions.tolist() and [s["action_name"] for s in steps] == [names[a] for a in actions]
+    assert [s["reward"] for s in steps] == rewards.astype(np.float64).tolist()
+    assert np.isnan(steps[5]["q"][1]) and steps[5]["q"][0] == rounded[5, 0] and steps[6]["q"] == rounded[6].tolist()
