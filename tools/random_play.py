@@ -50,16 +50,20 @@ def play(task: str, episodes: int, steps_per_block: int, seed: int) -> dict:
             "reasons": dict(reasons.most_common())}
 
 
+def _per_10k(rate: float, low: float, high: float) -> str:
+    return f"{rate * 1e4:.1f} [{low * 1e4:.1f}, {high * 1e4:.1f}]"
+
+
 def table(results: list[dict]) -> list[str]:
-    lines = ["| task | target | random episodes | successes | success rate [95% Wilson] |", "|---|---|---|---|---|"]
+    lines = ["| task | target | random episodes | successes | per 10,000 episodes [95% Wilson] |", "|---|---|---|---|---|"]
     for r in results:
         total = sum(t["successes"] for t in r["targets"].values())
         for name, t in r["targets"].items():
             low, high = wilson_interval(t["successes"], t["episodes"])
             lines.append(f"| {r['task']} | {name} | {t['episodes']:,} | {t['successes']} | "
-                         f"{t['successes'] / t['episodes']:.4%} [{low:.4%}, {high:.4%}] |")
+                         f"{_per_10k(t['successes'] / t['episodes'], low, high)} |")
         low, high = wilson_interval(total, r["episodes"])
-        lines.append(f"| {r['task']} | **all** | {r['episodes']:,} | {total} | {total / r['episodes']:.4%} [{low:.4%}, {high:.4%}] |")
+        lines.append(f"| {r['task']} | **all** | {r['episodes']:,} | {total} | {_per_10k(total / r['episodes'], low, high)} |")
     lines += ["", "How the random episodes ended:", ""]
     for r in results:
         ends = ", ".join(f"{reason} {n / r['episodes']:.1%}" for reason, n in r["reasons"].items())
