@@ -345,3 +345,13 @@ def test_a_translation_is_the_same_blocks_in_the_same_order_moved_sideways():
     other_order = Target("order", (Block(STANDING, 8, 1), Block(LYING, 7, 0)))
     raised = Target("raised", (Block(LYING, 2, 1), Block(STANDING, 3, 2)))
     assert translations_of([moved, other_order, raised, base], of=[base]) == [moved, base]
+
+
+def test_random_play_counts_every_episode_once_by_target_and_by_end():
+    from tools.random_play import play, table
+
+    result = play("stacking-2", episodes=30, steps_per_block=8, seed=3)
+    assert sum(t["episodes"] for t in result["targets"].values()) == 30 == sum(result["reasons"].values())
+    assert sum(t["successes"] for t in result["targets"].values()) == result["reasons"].get("success", 0)
+    assert set(result["reasons"]) <= {"success", "mismatch", "collision", "collapse", "truncated"}
+    assert any(line.startswith("| stacking-2 | **all** | 30 |") for line in table([result]))
