@@ -67,7 +67,8 @@ class ActorService:
                                 pool=frame_pool(config), her_goals=config.her_goals,
                                 rng=np.random.default_rng(config.actor_seed(index) + 1))
         contract = DataContract.from_config(config).tag
-        chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(bus.keys.transitions, "transitions", contract=contract,
+        key = bus.keys.transitions_of(self.source)  # the key names the sender: replay takes the source from it
+        chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(key, "transitions", contract=contract,
                                                                    **chunk(self.source)), config.send_every)
         self.episode_log = EpisodeBuffer(pixels_per_cell(self.env)) if log_episodes else None
         self.loop = EnvironmentLoop(self.env, self.policy, np.random.default_rng(config.actor_seed(index)),

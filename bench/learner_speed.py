@@ -123,7 +123,7 @@ def main(argv=None) -> None:
         while "replay/0" not in bus.alive(timeout=0.5):
             time.sleep(0.2)
         for payload in realistic_chunks(800):
-            bus.put(bus.keys.transitions, payload)
+            bus.put(bus.keys.transitions_of("bench"), payload)  # the chunks' source (bench.common)
         print(machine())
         print(f"batch {config.batch_size}")
         bare, latencies = [], []

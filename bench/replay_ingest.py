@@ -50,12 +50,12 @@ def publish(bus: Bus, key: str, chunks: list[bytes]) -> None:
 
 def raw_round(chunks: list[bytes], transitions: int) -> float:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    code = RAW_SUBSCRIBER.format(root=os.getcwd(), endpoint=endpoint, key="tgs/bench/transitions", n=len(chunks))
+    code = RAW_SUBSCRIBER.format(root=os.getcwd(), endpoint=endpoint, key="tgs/bench/transitions/bench", n=len(chunks))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
     bus = open_bus("bench", connect=[endpoint], timeout=60)
     time.sleep(1.0)
-    publish(bus, bus.keys.transitions, chunks)
+    publish(bus, bus.keys.transitions_of("bench"), chunks)  # the chunks' source (bench.common)
     elapsed = float(proc.stdout.readline().split()[1])
     proc.wait(timeout=30)
     bus.close()
@@ -77,7 +77,7 @@ def replay_round(chunks: list[bytes], transitions: int) -> float:
         assert time.monotonic() < deadline, "replay server did not start"
     time.sleep(1.0)
     start = time.perf_counter()
-    publish(bus, bus.keys.transitions, chunks)
+    publish(bus, bus.keys.transitions_of("bench"), chunks)  # the chunks' source (bench.common)
     inserts = 0
     while inserts < transitions:
         for _, m in flow.poll():

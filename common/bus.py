@@ -36,14 +36,28 @@ RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
 UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
 
 
+# Messages whose key names their sender: kind -> (the Keys attribute they live under, the
+# key chunks after it). Receivers take the sender from the key, never from the payload: the
+# key is what the hub's access control checked (docs/SECURITY.md). ``transitions`` come from
+# actors only, so their key names the actor alone.
+SENDER_KEYS = {
+    "transitions": ("transitions", ("source",)),
+    "episode": ("episodes", ("role", "source")),
+    "episode_log": ("episode_logs", ("role", "source")),
+    "stats": ("stats", ("role", "source")),
+}
+
+
 class Keys:
-    """Key expressions of one run."""
+    """Key expressions of one run. Everything a receiver needs to know the sender of is put
+    under the sender's own key: ``transitions/<source>``, ``episodes/<role>/<source>``,
+    ``episode_logs/<role>/<source>``, ``stats/<role>/<source>``, ``alive/<role>/<source>``."""
 
     def __init__(self, run: str):
         if not run or any(c in run for c in "/*$?#"):
             raise ValueError(f"run name {run!r} must be non-empty and free of / * $ ? #")
         p = self.prefix = f"tgs/{run}"
-        self.transitions = f"{p}/transitions"
+        self.transitions = f"{p}/transitions"  # + /<source>
         self.sample = f"{p}/replay/sample"
         self.flow = f"{p}/replay/flow"
         self.priorities = f"{p}/replay/priorities"
@@ -57,11 +71,61 @@ class Keys:
         self.alive = f"{p}/alive"
         self.config = f"{p}/config"
 
+    def transitions_of(self, source: str) -> str:
+        return f"{self.transitions}/{source}"
+
+    def episodes_of(self, role: str, source: str) -> str:
+        return f"{self.episodes}/{role}/{source}"
+
+    def episode_logs_of(self, role: str, source: str) -> str:
+        return f"{self.episode_logs}/{role}/{source}"
+
     def stats_of(self, role: str, source: str) -> str:
         return f"{self.stats}/{role}/{source}"
 
     def alive_of(self, role: str, source: str) -> str:
         return f"{self.alive}/{role}/{source}"
+
+    def sender(self, kind: str, key: str) -> dict[str, str] | None:
+        """Who sent a message of ``kind`` on ``key``, from the key alone: ``{"role": ...,
+        "source": ...}`` (``transitions``: role ``actor``), or None for kinds whose key names
+        no sender. Raises ``WireError``: ``bad_name`` for a chunk that is no sender id (a
+        wildcard, too long), ``sender_mismatch`` for a key that names no single sender or a
+        source id that claims another role (``evaluator-x`` under ``actor``: the recorder's
+        directories, status and summaries are by source id)."""
+        spec = SENDER_KEYS.get(kind)
+        if spec is None:
+            return None
+        attribute, names = spec
+        base = getattr(self, attribute) + "/"
+        parts = key[len(base):].split("/") if key.startswith(base) else []
+        if len(parts) != len(names):
+            raise wire.WireError("sender_mismatch", f"{key[:120]!r} names no single sender of {kind}")
+        sender = dict(zip(names, parts))
+        sender.setdefault("role", "actor")
+        check_sender(sender["role"], sender["source"])
+        return sender
+
+
+def check_sender(role: str, source: str) -> None:
+    """A sender's role and id as keys may name them (``Keys.sender``): both valid key chunks
+    (``wire.check_name``: ``bad_name``), and an id that does not take another role's name
+    (``evaluator`` or ``learner-2`` for an actor: ``sender_mismatch``), since the recorder's
+    directories, ``make status`` and summaries go by id."""
+    wire.check_name(role, "role")
+    wire.check_name(source)
+    claimed = source.split("-", 1)[0]
+    if claimed in wire.ROLES and claimed != role:
+        raise wire.WireError("sender_mismatch", f"{role} {source[:40]!r} takes the name of the {claimed} role")
+
+
+def config_user(zenoh_config: str | None) -> str | None:
+    """The user a Zenoh config file authenticates as (``transport/auth/usrpwd/user``), if any."""
+    if not zenoh_config:
+        return None
+    tree = load_zenoh_config(zenoh_config)
+    user = (((tree.get("transport") or {}).get("auth") or {}).get("usrpwd") or {}).get("user")
+    return user if isinstance(user, str) and user else None
 
 
 def endpoints(text: str | None, default: bool = True) -> list[str]:
@@ -286,7 +350,7 @@ class Bus:
         else:
             subscriber = self.session.declare_subscriber(key, handler)
         self._declared.append(subscriber)
-        return Inbox(subscriber, kind, self.dropped)
+        return Inbox(subscriber, kind, self)
 
     def queryable(self, key: str, capacity: int = 64):
         queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
@@ -348,19 +412,28 @@ class Bus:
 
 
 class Inbox:
-    """Decoded messages from a pull subscriber; malformed ones are dropped and counted."""
+    """Decoded messages from a pull subscriber; malformed ones are dropped and counted.
 
-    def __init__(self, subscriber, kind, dropped: collections.Counter):
-        self.subscriber, self.kind, self.dropped = subscriber, kind, dropped
+    A message of a kind whose key names its sender (``SENDER_KEYS``) carries the sender the
+    key names: a payload whose own ``role`` or ``source`` disagrees is dropped and counted
+    (``sender_mismatch``), so what a receiver reads in those fields is always the key's."""
+
+    def __init__(self, subscriber, kind, bus: "Bus"):
+        self.subscriber, self.kind, self.bus = subscriber, kind, bus
+        self.dropped = bus.dropped
 
     def _decode(self, sample) -> dict | None:
+        key = str(sample.key_expr)
         try:
-            return wire.decode(sample.payload.to_bytes(), self.kind)
+            message = wire.decode(sample.payload.to_bytes(), self.kind)
+            sender = self.bus.keys.sender(message["kind"], key)
+            for name, value in (sender or {}).items():  # (every such kind has source, all but transitions role)
+                if name in message and message[name] != value:
+                    raise wire.WireError("sender_mismatch", f"its {name} says {str(message[name])[:40]!r}")
         except wire.WireError as error:
-            self.dropped[error.reason] += 1
-            if self.dropped[error.reason] == 1:
-                log.warning("dropped a message on %s (%s); further ones are counted in stats", sample.key_expr, error)
+            self.bus.drop(error.reason, f"on {key[:120]}: {error}")
             return None
+        return message
 
     def poll(self, limit: int = 1 << 30) -> Iterator[tuple[str, dict]]:
         """Yield up to ``limit`` (key, message) pairs that are waiting; never blocks."""

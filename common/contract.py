@@ -20,13 +20,12 @@ import functools
 
 import numpy as np
 
-from common.wire import WireError
+from common.wire import WireError, check_name
 from envs import STEP_REWARD_BOUNDS
 
 STACKING_ACTIONS = ("left", "right", "down")
 GRID_ACTIONS = ("left", "right", "up", "down")
 MAX_CHUNK_TRANSITIONS = 65_536  # far above send_every; bounds the work one message can cause
-MAX_NAME = 128  # actor / source ids
 
 
 def frame_pool(config) -> int:
@@ -123,8 +122,7 @@ class DataContract:
 
     @staticmethod
     def _name(name: str) -> None:
-        if not name or len(name) > MAX_NAME or any(c in name for c in "/\\*$?#\0") or name.startswith("."):
-            raise WireError("bad_name", f"sender id {name[:40]!r}")
+        check_name(name)
 
     def check_transitions(self, chunk: dict) -> None:
         """A decoded ``transitions`` message, before it may touch the buffer."""

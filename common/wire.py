@@ -270,6 +270,18 @@ def _check_scalar(value: Any, expected, name: str) -> None:
         raise WireError("bad_field", f"{name} is not {'a finite number' if expected is float else expected.__name__}")
 
 
+ROLES = ("launcher", "replay", "learner", "evaluator", "recorder", "actor")
+MAX_NAME = 128  # a sender's id (an actor's, a test set's) in a key and in the files named after it
+
+
+def check_name(name: str, what: str = "sender id") -> None:
+    """A sender id that can be one key chunk and one file name: non-empty, at most
+    ``MAX_NAME`` characters, no ``/ \\ * $ ? #`` or NUL, not starting with a dot."""
+    if not isinstance(name, str) or not name or len(name) > MAX_NAME or any(c in name for c in "/\\*$?#\0") \
+            or name.startswith("."):
+        raise WireError("bad_name", f"{what} {str(name)[:40]!r}")
+
+
 def checksum(tensors: dict[str, np.ndarray]) -> str:
     digest = hashlib.sha256()
     for name in sorted(tensors):

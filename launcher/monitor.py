@@ -5,7 +5,10 @@
 training curves (``launcher.curves``). ``python -m launcher.monitor`` runs it on its own, which
 is how a Docker deployment gets the same progress view and curves.
 
-It also keeps when each service's stats last arrived (``seen_at``): stats are the services'
+Stats are keyed by the key they came on, ``stats/<role>/<id>``, never by the payload's own
+``role``/``source`` (``common.bus.Inbox`` drops a payload that disagrees with its key): in a
+secure run the hub lets each role publish under its own role only, so an actor cannot pass
+for ``learner/0`` and hide a hung learner. It also keeps when each service's stats last arrived (``seen_at``): stats are the services'
 heartbeat, and the launcher's supervisor restarts a service whose heartbeat stops. Stats of
 the project's roles are typed at decode (``wire.STATS_FIELDS``); anything else that still
 fails here is dropped and counted, like any malformed message, and the monitor goes on.
@@ -39,28 +42,31 @@ class Monitor:
         self.training_episodes = 0
 
     def poll(self) -> None:
-        for _, m in self.stats_inbox.poll():
-            self._guarded("bad_stats", self._stats, m)
+        for key, m in self.stats_inbox.poll():
+            self._guarded("bad_stats", self._stats, key, m)
         for _, m in self.eval_inbox.poll():
             self._guarded("bad_evaluation", self._evaluation, m["fields"])
         for _, m in self.episode_inbox.poll():
             self._guarded("bad_episode", self._episode, m["fields"])
 
-    def _guarded(self, reason: str, handle, value) -> None:
+    def _guarded(self, reason: str, handle, *values) -> None:
         try:
-            handle(value)
+            handle(*values)
         except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as error:
             self.bus.drop(reason, f"{type(error).__name__}: {error}")
 
-    def _stats(self, m: dict) -> None:
-        key = f"{m['role']}/{m['source']}"
+    def _stats(self, bus_key: str, m: dict) -> None:
+        # By the key the message came on (stats/<role>/<id>: the hub's access control checked
+        # it), never by what the payload says (Inbox drops a payload that disagrees).
+        role, source = bus_key[len(self.bus.keys.stats) + 1:].split("/")
+        key = f"{role}/{source}"
         if key not in self.stats and len(self.stats) >= MAX_SOURCES:
             raise ValueError(f"more than {MAX_SOURCES} stats sources")
-        fields = m["fields"]  # typed by role at decode (wire.STATS_FIELDS)
+        fields = m["fields"]  # typed by role at decode (wire.STATS_FIELDS; the payload's role is the key's)
         self.stats[key] = fields
         self.seen_at[key] = time.monotonic()
         if self.curves is not None:
-            self.curves.stats(m["role"], m["source"], fields, self.env_steps)
+            self.curves.stats(role, source, fields, self.env_steps)
 
     def _evaluation(self, fields: dict) -> None:
         self.evaluations.append(fields)

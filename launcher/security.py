@@ -48,7 +48,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
     },
     "replay": {
         "publish": ["flow", "stats/replay/*"],
-        "subscribe": ["transitions", "priorities", "control"],
+        "subscribe": ["transitions/*", "priorities", "control"],
         "answer": ["sample", "config"],
         "token": ["alive/replay/*"],
         "watch": ["alive/replay/*"],  # its container's healthcheck
@@ -78,7 +78,7 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "advanced_subscribe": ["episode_logs/**"],
     },
     "actor": {
-        "publish": ["transitions", "episodes/actor/*", "episode_logs/actor/*", "stats/actor/*"],
+        "publish": ["transitions/*", "episodes/actor/*", "episode_logs/actor/*", "stats/actor/*"],
         "subscribe": ["weights", "flow", "control"],
         "ask": ["weights_latest", "config"],
         "token": ["alive/actor/*"],

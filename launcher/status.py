@@ -30,8 +30,8 @@ def collect(bus: Bus, seconds: float) -> dict[str, dict]:
     seen: dict[str, dict] = {}
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        for _, m in inbox.poll():
-            seen[f"{m['role']}/{m['source']}"] = m["fields"]
+        for key, m in inbox.poll():
+            seen[key[len(bus.keys.stats) + 1:]] = m["fields"]  # role/id from the key, never the payload
         time.sleep(0.05)
     return seen
 

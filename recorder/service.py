@@ -19,7 +19,10 @@ written before the restart; ``(source, source_start, episode)`` identifies an ep
 and those already in ``index.jsonl`` are skipped. An episode older than the cache's last
 ``episode_log_cache`` of its source is lost.
 
-Each episode is checked against the run's data contract first (lengths, image shapes, action
+Who sent an episode is the key it came on, ``episode_logs/<role>/<source>`` (in a secure run,
+what the hub let that sender publish under): an episode whose payload names another role or
+source is dropped and counted (``sender_mismatch``, in ``common.bus.Inbox``), so its files go
+under the key's source. Each episode is checked against the run's data contract first (lengths, image shapes, action
 ids, finite rewards): a bad one is dropped and counted, never written. At most
 ``MAX_OPEN_FILES`` MCAP files are open at a time; the least recently written one is closed
 (finished, readable) when another source appears, and that source gets a new file if it

@@ -1,6 +1,6 @@
 """The replay server: transitions in from the actors, batches out to the learner.
 
-* subscribes to ``transitions``; each chunk is checked against the run's data contract
+* subscribes to ``transitions/<source>`` (the sender is the key's); each chunk is checked against the run's data contract
   (``common.contract``) and inserted into a ``ReplayBuffer``;
 * with prioritized replay, takes the learner's new priorities from ``replay/priorities``;
 * answers ``replay/sample`` queries with a ``batch`` when the ``SampleToInsertRatio``
@@ -50,7 +50,9 @@ class ReplayServer:
         self.snapshot_path = os.path.join(run_dir, snapshot.FILE) if run_dir else None
         self.snapshot_info: dict = {}
         self._restore()
-        self.inbox = bus.subscribe(bus.keys.transitions, "transitions", capacity=512)
+        # transitions/<source>: the source is the key's (a chunk whose payload names another is
+        # dropped by the inbox, sender_mismatch), and so is the per-source episode tracking.
+        self.inbox = bus.subscribe(bus.keys.transitions + "/*", "transitions", capacity=512)
         self.priority_inbox = bus.subscribe(bus.keys.priorities, "priorities", capacity=256)
         self.queries = bus.queryable(bus.keys.sample)
         self.config_queries = bus.queryable(bus.keys.config, capacity=16)

@@ -1,7 +1,8 @@
 """The secure profile against a real hub on loopback: TLS, passwords per role, access rules.
 
 Also: a default (non-secure) local run listens on no network port, only on a Unix socket that
-no other user can reach.
+no other user can reach; and every receiver takes a message's sender from its key, never from
+its payload (a payload that names another sender is dropped and counted).
 """
 import json
 import os
@@ -12,11 +13,14 @@ import sys
 import threading
 import time
 
+import numpy as np
 import psutil
 import pytest
 import zenoh
 
 from common.bus import RX_MESSAGE_LIMIT, Bus, Unreachable, ZenohConfigError, make_config, open_bus
+from common.config import TrainConfig
+from common.contract import DataContract
 from conftest import ROOT, free_port
 from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
@@ -152,10 +156,10 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
         time.sleep(0.5)
         assert [r for r in buses["evaluator"].session.get(keys.weights_latest, timeout=1.0) if r.ok] == []
         # Transitions: only actors insert them.
-        replay_inbox = buses["replay"].session.declare_subscriber(keys.transitions, zenoh.handlers.FifoChannel(16))
+        replay_inbox = buses["replay"].session.declare_subscriber(keys.transitions + "/*", zenoh.handlers.FifoChannel(16))
         time.sleep(0.5)
-        buses["learner"].put(keys.transitions, b"from the learner")
-        buses["actor"].put(keys.transitions, b"from an actor")
+        buses["learner"].put(keys.transitions_of("actor-0"), b"from the learner")
+        buses["actor"].put(keys.transitions_of("actor-0"), b"from an actor")
         assert received(replay_inbox) == [b"from an actor"]
         # Reading: an actor cannot take the model's stats or other actors' episodes.
         spy = buses["actor"].session.declare_subscriber(keys.prefix + "/**", zenoh.handlers.FifoChannel(64))
@@ -334,3 +338,147 @@ def test_the_hub_drops_a_message_larger_than_the_wire_carries_as_it_arrives(tmp_
                 bus.close()
         hub.terminate()
         hub.wait(timeout=30)
+
+
+# -- identity from the key, never from the payload (every run, secure or not) ------------------------
+
+
+@pytest.fixture
+def local_bus():
+    bus = Bus("identity")  # no endpoints: every put is delivered to this process's own subscribers
+    yield bus
+    bus.close()
+
+
+ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, dropped={})
+LEARNER_STATS = dict(updates=7, version=3, incarnation=1, loss=0.1, q_mean=0.2, updates_per_s=10.0, device="cpu", wait_s=0.0,
+                     dropped={})
+
+
+def test_stats_are_keyed_by_the_key_and_a_forged_role_is_dropped_and_counted(local_bus):
+    """An actor's stats claiming role learner (the measured attack: 'learner/forged' in
+    summary.json; a forged 'learner/0' could hide a hung learner) never reach the monitor
+    or `make status`; the same payload from the learner's key does."""
+    from launcher.monitor import Monitor
+    from launcher.status import collect
+
+    bus, keys = local_bus, local_bus.keys
+    monitor = Monitor(bus, total_steps=1000)
+    forged = dict(role="learner", source="0", fields=LEARNER_STATS)
+    bus.send(keys.stats_of("learner", "0"), "stats", **forged)  # positive control: the right key
+    bus.send(keys.stats_of("actor", "actor-0"), "stats", role="actor", source="actor-0", fields=ACTOR_STATS)
+    monitor.poll()
+    assert set(monitor.stats) == {"learner/0", "actor/actor-0"} and bus.dropped["sender_mismatch"] == 0
+    monitor.stats.clear(), monitor.seen_at.clear()
+    bus.send(keys.stats_of("actor", "actor-0"), "stats", **forged)
+    bus.send(keys.stats_of("actor", "actor-0"), "stats", **dict(forged, source="forged"))
+    bus.send(keys.stats_of("actor", "actor-0"), "stats", role="actor", source="actor-1", fields=ACTOR_STATS)
+    monitor.poll()
+    assert monitor.stats == {} and monitor.seen_at == {} and bus.dropped["sender_mismatch"] == 3
+    # launcher.status listens the same way (its own inbox: a second subscriber of stats/**)
+    def send_both():
+        time.sleep(0.3)
+        bus.send(keys.stats_of("actor", "actor-0"), "stats", **forged)
+        bus.send(keys.stats_of("learner", "0"), "stats", **forged)
+
+    sender = threading.Thread(target=send_both)
+    sender.start()
+    seen = collect(bus, 1.0)
+    sender.join()
+    assert set(seen) == {"learner/0"}, seen
+
+
+def episode_log_message(source: str, role: str = "actor", target: str = "t") -> dict:
+    from common.environment_loop import Step
+    from common.episode_buffer import EpisodeBuffer
+
+    log = EpisodeBuffer()
+    log.begin({"observation": np.zeros((64, 64), np.uint8), "desired_goal": np.zeros((64, 64), np.uint8)})
+    log.step(Step(2, 0.0, {"observation": np.ones((64, 64), np.uint8)}, True, False, {}, np.zeros(3, np.float32)))
+    fields = {"return": 0.0, "length": 1, "success": False, "OR": None, "reason": "r", "target": target, "epsilon": 0.1,
+              "weight_version": 0}
+    return dict(role=role, source=source, episode=0, fields=fields, **log.message_fields())
+
+
+def test_an_episode_log_is_written_under_its_keys_source_and_a_forged_source_is_dropped(local_bus, tmp_path):
+    """An actor's episode claiming source evaluator (the measured attack: written under
+    episodes/evaluator/) is dropped and counted; the same episode on its own key is written."""
+    from recorder.episode_files import read_index
+    from recorder.service import Recorder
+
+    bus, keys = local_bus, local_bus.keys
+    recorder = Recorder(TrainConfig(task="stacking-2").resolve(), bus, "identity", str(tmp_path))
+
+    def deliver():
+        for _, message in recorder.inbox.poll():
+            recorder.write_or_drop(message)
+
+    bus.send(keys.episode_logs_of("actor", "actor-0"), "episode_log", **episode_log_message("actor-0", target="own"))
+    bus.send(keys.episode_logs_of("evaluator", "evaluator"), "episode_log",
+             **episode_log_message("evaluator", role="evaluator", target="evaluator's"))
+    deliver()
+    index = tmp_path / "episodes" / "index.jsonl"
+    assert [(e["role"], e["source"], e["target"]) for e in read_index(str(index))] == [
+        ("actor", "actor-0", "own"), ("evaluator", "evaluator", "evaluator's")]  # positive controls
+    for key, message in [
+        (keys.episode_logs_of("actor", "actor-0"), episode_log_message("evaluator", target="forged")),
+        (keys.episode_logs_of("actor", "actor-0"), episode_log_message("evaluator", role="evaluator", target="forged")),
+        (keys.episode_logs_of("actor", "actor-0"), episode_log_message("actor-1", target="forged")),
+        # a key of its own that takes another role's name: the recorder's directories are by source
+        (keys.episode_logs_of("actor", "evaluator"), episode_log_message("evaluator", target="forged")),
+        (keys.episode_logs_of("actor", "evaluator-heldout"), episode_log_message("evaluator-heldout", target="forged")),
+    ]:
+        bus.send(key, "episode_log", **message)
+    deliver()
+    recorder.close()
+    assert bus.dropped["sender_mismatch"] == 5 and recorder.episodes == 2
+    assert [e["target"] for e in read_index(str(index))] == ["own", "evaluator's"]
+    assert sorted(os.listdir(tmp_path / "episodes")) == ["actor-0", "episode.rbl", "evaluator", "index.jsonl"]
+
+
+def test_transitions_forged_for_another_actor_are_dropped_and_its_own_chunks_still_go_in(local_bus):
+    """Replay tracks each source's open episode: chunks claiming source actor-0 on another
+    actor's key (the measured attack) made replay drop actor-0's own next chunks as orphans.
+    Now they are dropped and counted, actor-0's episode goes on; the same forged chunk under
+    its true sender's key is taken (the positive control)."""
+    from replay.server import ReplayServer
+
+    bus, keys = local_bus, local_bus.keys
+    config = TrainConfig(task="stacking-2").resolve()
+    server = ReplayServer(config, bus)
+    tag = DataContract.from_config(config).tag
+    side = DataContract.from_config(config).frame_shape[0]
+
+    def chunk(source, episode, index):
+        frames = np.zeros((3 if index == 0 else 2, side, side), np.uint8)
+        start = 0 if index == 0 else 3 + 2 * (index - 1)
+        first = max(start - 1, 0)
+        return dict(source=source, contract=tag, episode=episode, chunk=index, frame_start=start, frames=frames,
+                    goal=frames[0] if index == 0 else None, obs_index=np.array([first, first + 1], np.int32),
+                    next_index=np.array([first + 1, first + 2], np.int32), actions=np.array([1, 2], np.uint8),
+                    rewards=np.zeros(2, np.float32), discounts=np.full(2, 0.9, np.float32), last=False,
+                    hindsight_goals=np.zeros((0, side, side), np.uint8), goal_ref=np.array([-1, -1], np.int32),
+                    priorities=np.array([-1, -1], np.float32))
+
+    def deliver():
+        for _, message in server.inbox.poll():
+            server.insert(message)
+
+    bus.send(keys.transitions_of("actor-0"), "transitions", **chunk("actor-0", 5, 0))
+    bus.send(keys.transitions_of("actor-1"), "transitions", **chunk("actor-1", 9, 0))  # the positive control
+    deliver()
+    assert server.limiter.inserts == 4 and not bus.dropped
+    bus.send(keys.transitions_of("actor-1"), "transitions", **chunk("actor-0", 9, 0))  # forged: a new episode of actor-0
+    deliver()
+    assert bus.dropped["sender_mismatch"] == 1 and server.limiter.inserts == 4
+    for index in (1, 2):  # actor-0's episode 5 goes on: no orphan
+        bus.send(keys.transitions_of("actor-0"), "transitions", **chunk("actor-0", 5, index))
+    deliver()
+    assert server.limiter.inserts == 8 and bus.dropped["orphan_chunk"] == 0, dict(bus.dropped)
+    # A put on a wildcard reaches every subscriber of its keys (Zenoh delivers it with the
+    # wildcard as its key), and names no sender.
+    for wildcard in ("*", "**"):
+        bus.send(keys.transitions_of(wildcard), "transitions", **chunk(wildcard, 5, 3))
+    deliver()
+    assert bus.dropped["bad_name"] == 2 and server.limiter.inserts == 8
+

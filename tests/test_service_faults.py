@@ -83,6 +83,11 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
         assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
 
 
+ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, dropped={})
+LEARNER_STATS = dict(updates=10**6, version=10**6, incarnation=1, loss=0.0, q_mean=0.0, updates_per_s=100.0, device="cpu",
+                     wait_s=0.0, dropped={})
+
+
 def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     """Malformed and hostile payloads for every key of a run (none is a valid stop)."""
     k = run_bus.keys
@@ -98,15 +103,17 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     log = dict(role="actor", source="actor-0", episode=5, fields=episode_fields, frames=np.zeros((3, 64, 64), np.uint8),
                goal=np.zeros((64, 64), np.uint8), frame_scale=1, actions=np.array([1, 2], np.uint8), rewards=np.zeros(2, np.float32),
                q=np.zeros((2, 3), np.float32), step_times=np.arange(3, dtype=np.int64))
+    ghost = f"ghost-{rng.integers(1e9)}"
+    forged_log = dict(log, source="evaluator", fields=dict(episode_fields, target="forged"))
     evaluation = dict(epoch=1, env_steps=10, SR=0.5, SR_paper=0.5, OR=0.1, episodes=3, weight_version=2, best_epoch=1, best_SR=0.5, best_OR=0.1)
     well_formed = [
-        (k.transitions, wire.encode("transitions", **dict(chunk, rewards=np.array([np.nan, np.inf], np.float32)))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, actions=np.array([9, 200], np.uint8)))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, discounts=np.array([5.0, -1.0], np.float32)))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, contract="frames16x16-a3-gamma0.5-n1"))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, frames=np.zeros((3, 32, 32), np.uint8), goal=np.zeros((32, 32), np.uint8)))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, source="x" * 5000))),
-        (k.transitions, wire.encode("transitions", **dict(chunk, source=f"ghost-{rng.integers(1e9)}", last=False))),
+        (k.transitions_of("actor-0"), wire.encode("transitions", **dict(chunk, rewards=np.array([np.nan, np.inf], np.float32)))),
+        (k.transitions_of("actor-0"), wire.encode("transitions", **dict(chunk, actions=np.array([9, 200], np.uint8)))),
+        (k.transitions_of("actor-0"), wire.encode("transitions", **dict(chunk, discounts=np.array([5.0, -1.0], np.float32)))),
+        (k.transitions_of("actor-0"), wire.encode("transitions", **dict(chunk, contract="frames16x16-a3-gamma0.5-n1"))),
+        (k.transitions_of("actor-0"), wire.encode("transitions", **dict(chunk, frames=np.zeros((3, 32, 32), np.uint8), goal=np.zeros((32, 32), np.uint8)))),
+        (k.transitions_of("x" * 5000), wire.encode("transitions", **dict(chunk, source="x" * 5000))),
+        (k.transitions_of(ghost), wire.encode("transitions", **dict(chunk, source=ghost, last=False))),
         (k.weights, wire.encode("weights", incarnation=1, version=10**9, updates=0, arch="mlp-evil", checksum="0", sent_at=0.0,
                                 tensors=good_tensors)),
         (k.flow, wire.encode("flow", inserts=-5, env_steps=-1, credit=-10, actors=0)),
@@ -124,11 +131,20 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
         (k.evaluation, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "evaluation", "fields": dict(evaluation, SR="high")})),
         (k.stats_of("replay", "0"), wire.encode("stats", role="replay", source="0", fields={"env_steps": "many", "size": [1]})),
         (k.stats_of("evil", "x"), wire.encode("stats", role="actor", source="evil", fields={"epsilon": {"a": 1}})),
+        # Forged senders: a payload that names another sender than its key is dropped and counted
+        # (sender_mismatch); the same payload under its own sender's key is the positive control,
+        # and arrives (checked in the summary and the episode index).
+        (k.stats_of("actor", "intruder-2"), wire.encode("stats", role="learner", source="forged", fields=LEARNER_STATS)),
+        (k.stats_of("actor", "intruder-2"), wire.encode("stats", role="actor", source="intruder-2", fields=ACTOR_STATS)),
+        (k.episode_logs_of("actor", "actor-0"), wire.encode("episode_log", **forged_log)),
+        (k.episode_logs_of("actor", "actor-0"), wire.encode("episode_log", **dict(forged_log, role="evaluator"))),
+        (k.episode_logs_of("actor", "intruder-1"), wire.encode("episode_log", **dict(forged_log, source="intruder-1"))),
+        (k.transitions_of("intruder-3"), wire.encode("transitions", **dict(chunk, source="actor-0", episode=10**6, last=False))),
         (k.control, wire.encode("stats", role="x", source="y", fields={})),
         (k.control, msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "control", "command": "explode"})),
     ]
     out = []
-    keys = [k.transitions, k.priorities, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
+    keys = [k.transitions_of("actor-0"), k.priorities, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
             k.stats_of("learner", "0"), k.control]
     for key, payload in well_formed:
         out.append((key, payload))
@@ -192,6 +208,16 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     for reason in ("not_finite", "bad_action", "bad_discount", "wrong_contract", "wrong_shape", "bad_name"):
         assert dropped["replay/0"].get(reason), (reason, dropped["replay/0"])
     assert dropped["actor/actor-0"].get("bad_weights") or dropped["actor/actor-0"].get("bad_value")
+    # Forged senders were dropped where they were aimed, and the same payloads under their own
+    # sender's keys arrived: stats by the key (no learner/forged), episodes under the key's source.
+    for role in ("replay/0", "recorder/0", "launcher/0"):
+        assert dropped[role].get("sender_mismatch"), (role, dropped[role])
+    assert "actor/intruder-2" in summary["final_stats"] and "learner/forged" not in summary["final_stats"]
+    assert summary["final_stats"]["learner/0"]["updates"] < 10**6
+    entries = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
+    assert any(e["source"] == "intruder-1" and e["target"] == "forged" for e in entries)
+    assert not any(e["target"] == "forged" and e["source"] != "intruder-1" for e in entries)
+    assert {e["role"] for e in entries if e["source"].startswith("evaluator")} == {"evaluator"}
     # the learner's priority updates arrived and applied; the made-up ones were skipped
     replay = summary["final_stats"]["replay/0"]
     assert replay["priority_updates"] > 1000 and replay["stale_priority_updates"] > 0, replay

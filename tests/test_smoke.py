@@ -49,7 +49,7 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         # Malformed messages on the replay's key: dropped and counted, and ingest goes on.
         good = wire.encode("control", command="stop")  # valid, but not a transitions message
         for payload in (b"\x00garbage\xff", msgpack.packb({"v": 99, "kind": "transitions"}), good, good[:-3]):
-            bus.put(bus.keys.transitions, payload)
+            bus.put(bus.keys.transitions_of("actor-9"), payload)
         inserted = seen["replay/0"]["inserts"]
         wait_for(observed("replay/0", lambda f: sum(f["dropped"].values()) >= 4 and f["inserts"] > inserted + 100), 60,
                  what="the replay to count the bad messages and keep ingesting")
