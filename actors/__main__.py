@@ -6,6 +6,10 @@ With no run flags the actor takes the run's whole configuration from the bus (it
 server serves it), so it cannot drift from the run's task, gamma, n-step or schedule. Run
 flags (or --config FILE, --config-json TEXT) are used as given instead; transitions that
 break the run's data contract are then refused by replay, counted and logged there.
+
+With an identity of its own in a secure run (--zenoh-config <ID>.json5 made by
+`python -m launcher.security --actor ID`) the actor's id is that identity's: the hub lets it
+publish under its own id only, so a different --id is refused at start.
 """
 import argparse
 import zlib
@@ -13,8 +17,10 @@ import zlib
 import torch
 
 from actors.service import ActorService
+from common.bus import ZenohConfigError, check_sender, config_user
 from common.config import config_given
-from common.service import base_parser, container_id, serve, setup
+from common.service import base_parser, container_id, refuse_configuration, serve, setup
+from common.wire import WireError
 
 
 def main(argv=None) -> None:
@@ -32,6 +38,18 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.id == "container":
         args.id = f"actor-{container_id()}"
+    try:
+        user = config_user(args.zenoh_config)
+    except ZenohConfigError as error:
+        raise SystemExit(f"error: {error}") from None
+    own = user if user not in (None, "actor") else None  # an identity of its own, not the shared actor's
+    if own is not None and args.id is None and args.index is None:
+        args.id = own
+    if args.id is not None:
+        try:
+            check_sender("actor", args.id)  # what receivers would refuse, refused here
+        except WireError as error:
+            raise SystemExit(f"error: --id {args.id!r}: {error}") from None
     config, run, _ = setup(args, "actor")
     if not config_given(args):
         config = None  # take the run's own from the bus
@@ -42,6 +60,10 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: --index must be >= 0, got {args.index}")
     torch.set_num_threads(1)
     source = args.id or f"actor-{args.index}"
+    if own is not None and source != own:
+        # The hub would drop everything it publishes: say so, and exit as a configuration error (no restart).
+        refuse_configuration(f"this actor's id is {source!r} but its credentials ({args.zenoh_config}) are {own!r}'s, "
+                             f"which may publish under {own!r} only: start it with --id {own} (or neither --id nor --index)")
     serve(args, run, "actor", source, lambda bus, c: ActorService(c, bus, args.index, source, not args.no_episode_logs,
                                                                   stay=args.stay), config)
 

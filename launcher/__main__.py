@@ -22,8 +22,9 @@ With --connect ENDPOINT the services join a router elsewhere instead of the embe
 if that router cannot be reached within --connect-timeout seconds the launcher says so and
 ends.
 
---secure: the bus takes TLS only, a password per role, and access rules that let each role
-do only its own part (docs/SECURITY.md). Its certificates, passwords and Zenoh configs are
+--secure: the bus takes TLS only, a password per role and per actor, and access rules that
+let each role do only its own part, and each actor publish under its own id only
+(docs/SECURITY.md). Its certificates, passwords and Zenoh configs are
 generated into <run-dir>/secrets (owner-only) unless --secrets names a directory made by
 `python -m launcher.security`.
 """
@@ -177,11 +178,13 @@ class Launcher:
     def interrupted(self) -> bool:
         return self.stopping.is_set()
 
-    def zenoh_config(self, role: str) -> str | None:
-        """The Zenoh config file a role's session gets: its secure-profile file, or the
-        operator's --zenoh-config, or none."""
+    def zenoh_config(self, role: str, ident: str | None = None) -> str | None:
+        """The Zenoh config file a role's session gets: its secure-profile file (an actor's
+        own, ``<id>.json5``, where the profile has one, else the shared ``actor.json5``), or
+        the operator's --zenoh-config, or none."""
         if self.secrets:
-            return os.path.join(self.secrets, f"{role}.json5")
+            own = os.path.join(self.secrets, f"{ident}.json5") if ident else None
+            return own if own and os.path.exists(own) else os.path.join(self.secrets, f"{role}.json5")
         return self.args.zenoh_config
 
     def say(self, line: str) -> None:
@@ -207,18 +210,29 @@ class Launcher:
         if self.socket_dir:
             shutil.rmtree(self.socket_dir, ignore_errors=True)
 
-    def service_argv(self, module: str, extra=()) -> list[str]:
+    def service_argv(self, module: str, extra=(), ident: str | None = None) -> list[str]:
         argv = [module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
                 "--config-json", self.config.to_json(), *extra]
-        zenoh_config = self.zenoh_config({"actors": "actor"}.get(module, module))
+        zenoh_config = self.zenoh_config({"actors": "actor"}.get(module, module), ident)
         if zenoh_config:
             argv += ["--zenoh-config", zenoh_config]
         if self.args.no_episode_logs and module in ("actors", "evaluator"):
             argv.append("--no-episode-logs")
         return argv
 
+    def actor_ids(self) -> list[str]:
+        return [f"actor-{i}" for i in range(self.config.actors)]
+
     def prepare_secrets(self) -> None:
+        """A profile with an identity of its own for every actor (the hub lets actor-K publish
+        under actor-K's keys only); one made before (a continued run, --secrets) must have one
+        for each actor, or the shared actor identity."""
         if os.path.exists(os.path.join(self.secrets, "router.json5")):
+            missing = [a for a in self.actor_ids() if not os.path.exists(os.path.join(self.secrets, f"{a}.json5"))]
+            if missing and not os.path.exists(os.path.join(self.secrets, "actor.json5")):
+                raise SystemExit(f"error: the secure profile in {self.secrets} has no identity for {', '.join(missing)} "
+                                 f"(nor the shared actor.json5): make a new one with `python -m launcher.security "
+                                 f"--actors {self.config.actors}` (docs/SECURITY.md: rotating secrets), or run fewer actors")
             return
         if self.args.secrets:
             raise SystemExit(f"error: --secrets {self.secrets} holds no secure profile (router.json5); "
@@ -227,8 +241,9 @@ class Launcher:
 
         host, port = _host_port(self.args.connect or self.args.listen)
         generate(self.secrets, self.run, hosts=[] if host in ANY_HOST else [host],
-                 connect=f"tls/{_reachable(host)}:{port}", listen=self.args.listen)
-        self.say(f"secure profile: TLS, a password per role and access control; secrets in {self.secrets} (owner-only)")
+                 connect=f"tls/{_reachable(host)}:{port}", listen=self.args.listen, actors=self.actor_ids())
+        self.say(f"secure profile: TLS, a password per role and per actor, and access control; secrets in {self.secrets} "
+                 "(owner-only)")
 
     def start(self) -> Bus | None:
         """Hub, bus, then the services; actors once the others are up. None if interrupted."""
@@ -273,7 +288,8 @@ class Launcher:
                 raise SystemExit(f"error: {sorted(needed - self.alive.poll())} did not come up within 120 s; see {self.run_dir}/logs")
             time.sleep(0.2)
         for i in range(self.config.actors):
-            self.supervisor.add("actor", f"actor-{i}", self.service_argv("actors", ["--index", str(i)]), f"actor/actor-{i}")
+            self.supervisor.add("actor", f"actor-{i}", self.service_argv("actors", ["--index", str(i)], f"actor-{i}"),
+                                f"actor/actor-{i}")
         return bus
 
     def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:

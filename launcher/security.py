@@ -8,18 +8,23 @@ Writes, into a directory only its owner can read (files 0600):
 - ``ca.pem``: a certificate authority made for this run (its key is not kept: rotating
   means generating a new directory), and ``router.pem`` / ``router.key`` signed by it for
   the names in ``--host`` (localhost and 127.0.0.1 always);
-- ``passwords.txt``: one random password per role, the router's ``user:password``
-  dictionary;
+- ``passwords.txt``: one random password per user, the router's ``user:password``
+  dictionary: one user per role, and one per actor id given (``--actors N``, ``--actor ID``);
 - ``router.json5``: the router's Zenoh config (the embedded hub's, or ``zenohd -c``'s):
   TLS only, user/password authentication, and access control that denies by default and
   allows each role exactly what it does on the bus (``PERMISSIONS`` below);
 - ``<role>.json5`` for each role: a client config with the router's endpoint, the CA to
   check it against (inline), and that role's user and password: the one file a service
-  needs, here or on another machine (``--zenoh-config``).
+  needs, here or on another machine (``--zenoh-config``);
+- ``<id>.json5`` for each actor id given: that one actor's own identity, which the router
+  lets publish under its own id only (``transitions/<id>``, ``stats/actor/<id>``, ...). The
+  shared ``actor.json5`` (any actor id: for compose replicas, whose ids are their container
+  ids) is written when no actor id is given, or with ``--shared-actor``.
 
 Nothing secret is printed. Sessions in client mode send everything through the router,
 so the router's access control sees every message: a role can only publish, subscribe,
-query and answer on the keys listed for it.
+query and answer on the keys listed for it, and an actor with an identity of its own only
+under its own id.
 """
 from __future__ import annotations
 
@@ -32,13 +37,16 @@ import os
 import secrets
 import sys
 
-ROLES = ("launcher", "replay", "learner", "evaluator", "recorder", "actor")
+from common.wire import ROLES  # launcher, replay, learner, evaluator, recorder, actor
 
 # What each role does on the bus: "NAME[/REST]" is the key ``Keys(run).NAME`` (common/bus.py)
 # followed by REST, e.g. "stats/replay/*" is ``Keys(run).stats + "/replay/*"``.
 # publish: put; subscribe: receive puts; answer: a queryable; ask: query one; token: hold
 # a liveliness token; watch: see tokens. "episode_logs/..." go through Zenoh advanced
 # publishers, whose caches and presence live under "<key>/@adv/..." (ADVANCED below).
+# "{id}" is the actor's own id for an actor with an identity of its own (its username), "*"
+# for the shared actor identity. Every key a receiver takes a sender from names it
+# (common/bus.py SENDER_KEYS), so these rules are what makes the key the truth.
 PERMISSIONS: dict[str, dict[str, list[str]]] = {
     "launcher": {  # the operator: starts and stops the run, watches it
         "publish": ["control", "stats/launcher/*"],
@@ -78,12 +86,12 @@ PERMISSIONS: dict[str, dict[str, list[str]]] = {
         "advanced_subscribe": ["episode_logs/**"],
     },
     "actor": {
-        "publish": ["transitions/*", "episodes/actor/*", "episode_logs/actor/*", "stats/actor/*"],
+        "publish": ["transitions/{id}", "episodes/actor/{id}", "episode_logs/actor/{id}", "stats/actor/{id}"],
         "subscribe": ["weights", "flow", "control"],
         "ask": ["weights_latest", "config"],
-        "token": ["alive/actor/*"],
-        "watch": ["alive/actor/*"],  # its container's healthcheck
-        "advanced_publish": ["episode_logs/actor/*"],
+        "token": ["alive/actor/{id}"],
+        "watch": ["alive/actor/{id}"],  # its container's healthcheck
+        "advanced_publish": ["episode_logs/actor/{id}"],
     },
 }
 
@@ -117,16 +125,46 @@ def _key(keys, name: str) -> str:
     return getattr(keys, attribute) + slash + rest
 
 
-def access_control(run: str) -> dict:
-    """Zenoh's ``access_control`` section: deny by default, then one rule per role and
-    permission kind, for that role's user only."""
+def users(actors=(), shared_actor: bool = True) -> dict[str, tuple[str, str]]:
+    """Every user of a profile: username -> (role, id its "{id}" rules stand for). One per
+    role (the shared actor's only with ``shared_actor``), then one per actor id."""
+    out = {role: (role, "*") for role in ROLES if role != "actor" or shared_actor}
+    for ident in actors:
+        check_actor_id(ident)
+        if ident in out:
+            raise ValueError(f"actor id {ident!r} is given twice")
+        out[ident] = ("actor", ident)
+    return out
+
+
+def check_actor_id(ident: str) -> None:
+    """An id an actor can have an identity of its own under: a valid sender id
+    (``common.bus.check_sender``), and not the name of a role or of the router's file."""
+    from common.bus import check_sender
+    from common.wire import WireError
+
+    try:
+        check_sender("actor", ident)
+    except WireError as error:
+        raise ValueError(f"actor id {ident!r} cannot be a user: {error}") from None
+    if ident in (*ROLES, "router", "ca"):
+        raise ValueError(f"actor id {ident!r} is the name of a role or of a profile file")
+    if ":" in ident or any(c.isspace() for c in ident):
+        raise ValueError(f"actor id {ident!r} cannot be a user name (no ':' or white space: passwords.txt is user:password)")
+
+
+def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
+    """Zenoh's ``access_control`` section: deny by default, then one rule per user and
+    permission kind, for that user only (``users``: a role's, or one actor's, whose rules
+    name its own id)."""
     from common.bus import Keys
 
     keys = Keys(run)
     rules, subjects, policies = [], [], []
-    for role, granted in PERMISSIONS.items():
+    for user, (role, ident) in users(actors, shared_actor).items():
         kinds: dict[str, list[str]] = {}
-        for kind, names in granted.items():
+        for kind, names in PERMISSIONS[role].items():
+            names = [name.replace("{id}", ident) for name in names]
             if kind in ADVANCED:
                 for base_kind, suffix in ADVANCED[kind]:
                     kinds.setdefault(base_kind, []).extend(k + suffix for k in names)
@@ -135,16 +173,16 @@ def access_control(run: str) -> dict:
         ids = []
         for kind, keys_of_kind in kinds.items():
             for message, flow in MESSAGES[kind]:
-                rule_id = f"{role}-{kind}-{message}-{flow}"
+                rule_id = f"{user}:{kind}-{message}-{flow}"  # (no user name holds a ':')
                 rules.append({"id": rule_id, "messages": [message], "flows": [flow], "permission": "allow",
                               "key_exprs": [_key(keys, k) for k in keys_of_kind]})
                 ids.append(rule_id)
-        rule_id = f"{role}-declarations"
+        rule_id = f"{user}:declarations"
         rules.append({"id": rule_id, "messages": [m for m, _ in DECLARATIONS], "flows": ["egress"], "permission": "allow",
                       "key_exprs": [f"{keys.prefix}/**", f"{keys.prefix}/**/@adv/**"]})
         ids.append(rule_id)
-        subjects.append({"id": role, "usernames": [role]})
-        policies.append({"id": role, "rules": ids, "subjects": [role]})
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"id": user, "rules": ids, "subjects": [user]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -195,14 +233,20 @@ def _write_private(path: str, data: bytes | str) -> None:
 
 
 def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.0.0.1:7447",
-             listen: str = "tls/127.0.0.1:7447", mount: str | None = None, owner: int | None = None) -> str:
+             listen: str = "tls/127.0.0.1:7447", mount: str | None = None, owner: int | None = None,
+             actors=(), shared_actor: bool | None = None) -> str:
     """Write the secure profile for ``run`` into ``out`` (see the module docstring); returns
     ``out``. ``mount``: where the services will see this directory (a container's mount
     point), if not at ``out`` itself; ``owner``: the user id to own the files (the image's
-    user, 1000, for compose). Refuses to overwrite a directory that has secrets."""
+    user, 1000, for compose); ``actors``: ids that get an identity of their own
+    (``<id>.json5``); ``shared_actor``: also the shared ``actor.json5`` (default: only when
+    no actor id is given). Refuses to overwrite a directory that has secrets."""
     from common.bus import Keys
 
     Keys(run)  # the run name is valid
+    actors = list(actors)
+    shared_actor = not actors if shared_actor is None else shared_actor
+    accounts = users(actors, shared_actor)  # the actor ids are valid
     for endpoint in (connect, listen):
         if not endpoint.startswith("tls/"):
             raise ValueError(f"endpoint {endpoint!r}: the secure profile uses TLS only (tls/HOST:PORT)")
@@ -217,7 +261,7 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
     _write_private(os.path.join(out, "ca.pem"), ca)
     _write_private(os.path.join(out, "router.pem"), router_cert)
     _write_private(os.path.join(out, "router.key"), router_key)
-    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    passwords = {user: secrets.token_urlsafe(24) for user in accounts}
     _write_private(os.path.join(out, "passwords.txt"), "".join(f"{r}:{p}\n" for r, p in passwords.items()))
     router = {
         "mode": "router",
@@ -227,19 +271,19 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
                              "root_ca_certificate": f"{seen}/ca.pem"}},
             "auth": {"usrpwd": {"dictionary_file": f"{seen}/passwords.txt"}},
         },
-        "access_control": access_control(run),
+        "access_control": access_control(run, actors, shared_actor),
         "plugins_loading": {"enabled": False},  # zenohd: no REST API, no storages
     }
     _write_private(os.path.join(out, "router.json5"), json.dumps(router, indent=1))
-    for role, password in passwords.items():
+    for user, password in passwords.items():
         client = {
             "mode": "client",
             "connect": {"endpoints": [connect]},
             # The CA inline: a role's file is all another machine needs to join.
             "transport": {"link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca).decode()}},
-                          "auth": {"usrpwd": {"user": role, "password": password}}},
+                          "auth": {"usrpwd": {"user": user, "password": password}}},
         }
-        _write_private(os.path.join(out, f"{role}.json5"), json.dumps(client, indent=1))
+        _write_private(os.path.join(out, f"{user}.json5"), json.dumps(client, indent=1))
     if owner is not None:
         for name in [".", *os.listdir(out)]:
             os.chown(os.path.join(out, name), owner, owner)
@@ -257,14 +301,24 @@ def main(argv=None) -> int:
     parser.add_argument("--mount", default=None,
                         help="where the services and router will see this directory (e.g. a container mount point)")
     parser.add_argument("--owner", type=int, default=None, help="user id to own the files (compose: the image's, 1000)")
+    parser.add_argument("--actors", type=int, default=0, metavar="N",
+                        help="an identity of its own for each of actor-0 ... actor-N-1 (the launcher's actor ids)")
+    parser.add_argument("--actor", action="append", default=[], metavar="ID",
+                        help="an identity of its own for the actor with this --id (repeatable): <ID>.json5")
+    parser.add_argument("--shared-actor", action="store_true",
+                        help="also the shared actor identity, actor.json5, for actors of any id (compose replicas); "
+                             "written anyway when no actor id is given")
     args = parser.parse_args(argv)
+    actors = [f"actor-{i}" for i in range(args.actors)] + args.actor
     try:
-        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, args.owner)
+        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, args.owner, actors,
+                 True if args.shared_actor else None)
     except (ValueError, FileExistsError, PermissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    files = [f"{user}.json5" for user in users(actors, args.shared_actor or not actors)]
     print(f"wrote the secure profile for run {args.run} to {args.out} (owner-only): router.json5 for the router, "
-          f"{', '.join(r + '.json5' for r in ROLES)} for the services (--zenoh-config)")
+          f"{', '.join(files)} for the services (--zenoh-config)")
     return 0
 
 

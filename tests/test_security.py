@@ -1,4 +1,5 @@
-"""The secure profile against a real hub on loopback: TLS, passwords per role, access rules.
+"""The secure profile against a real hub on loopback: TLS, passwords per role and per actor,
+access rules.
 
 Also: a default (non-secure) local run listens on no network port, only on a Unix socket that
 no other user can reach; and every receiver takes a message's sender from its key, never from
@@ -26,6 +27,7 @@ from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
 
 RUN = "sec"
+ACTORS = ["actor-0", "actor-1"]  # identities of their own in the test hub's profile, beside the shared one
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +36,7 @@ def secure_hub(tmp_path_factory):
     secrets = str(tmp_path_factory.mktemp("sec") / "secrets")
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
-    generate(secrets, RUN, connect=endpoint, listen=endpoint)
+    generate(secrets, RUN, connect=endpoint, listen=endpoint, actors=ACTORS, shared_actor=True)
     hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--zenoh-config", f"{secrets}/router.json5"],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -83,6 +85,24 @@ def test_secrets_are_owner_only_and_never_printed(tmp_path):
                            cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "already holds" in again.stderr
     assert dict(line.split(":", 1) for line in (out / "passwords.txt").read_text().split()) == passwords
+
+
+def test_each_actor_id_given_gets_an_identity_of_its_own_and_bad_ids_are_refused(tmp_path):
+    out = tmp_path / "secrets"
+    result = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(out), "--run", RUN,
+                             "--actors", "2", "--actor", "remote-0"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    users = ["actor-0", "actor-1", "remote-0"]
+    passwords = dict(line.split(":", 1) for line in (out / "passwords.txt").read_text().split())
+    assert sorted(passwords) == sorted([r for r in ROLES if r != "actor"] + users)  # no shared actor unless asked
+    assert not (out / "actor.json5").exists() and len(set(passwords.values())) == len(passwords)
+    for user in users:
+        assert json.loads((out / f"{user}.json5").read_text())["transport"]["auth"]["usrpwd"]["user"] == user
+        assert stat.S_IMODE(os.stat(out / f"{user}.json5").st_mode) == 0o600
+    for bad in ("evaluator", "learner-2", "actor", "a:b", "a/b", "*"):
+        refused = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(tmp_path / "x"), "--run", RUN,
+                                  "--actor", bad], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 2 and "actor id" in refused.stderr, (bad, refused.stderr)
 
 
 def test_no_credentials_wrong_password_or_plain_tcp_cannot_open_a_session(secure_hub):
@@ -172,6 +192,63 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
     finally:
         for bus in buses.values():
             bus.close()
+
+
+def test_an_actor_with_an_identity_of_its_own_publishes_under_its_own_id_only(secure_hub):
+    """actor-0's credentials: its own keys arrive (the positive control, key by key); the same
+    messages under actor-1's keys, or under another role's, never do, and it cannot hold
+    actor-1's liveliness token. The shared actor identity may still speak for any actor id
+    (compose replicas), never for another role."""
+    secrets, _ = secure_hub
+    buses = {user: session(secrets, user) for user in ("launcher", "replay", "recorder", "actor-0", "actor")}
+    keys = buses["launcher"].keys
+    try:
+        watchers = [  # who acts on each kind of key: replay, the recorder, the operator
+            buses["replay"].session.declare_subscriber(keys.transitions + "/*", zenoh.handlers.FifoChannel(64)),
+            buses["recorder"].session.declare_subscriber(keys.episode_logs + "/**", zenoh.handlers.FifoChannel(64)),
+            buses["launcher"].session.declare_subscriber(keys.stats + "/**", zenoh.handlers.FifoChannel(64)),
+            buses["launcher"].session.declare_subscriber(keys.episodes + "/**", zenoh.handlers.FifoChannel(64)),
+        ]
+        time.sleep(0.5)
+
+        def arrived(user: str, key: str) -> bool:
+            buses[user].put(key, f"{user} on {key}".encode())
+            time.sleep(0.4)
+            got = [sample for watcher in watchers for sample in iter(watcher.try_recv, None)]
+            assert all(str(sample.key_expr) == key for sample in got)
+            return bool(got)
+
+        def sender_keys(role: str, ident: str) -> list[str]:
+            return ([keys.transitions_of(ident)] if role == "actor" else []) + [
+                keys.stats_of(role, ident), keys.episodes_of(role, ident), keys.episode_logs_of(role, ident)]
+
+        own, other = sender_keys("actor", "actor-0"), sender_keys("actor", "actor-1")
+        roles = sender_keys("learner", "0") + sender_keys("evaluator", "evaluator")
+        assert [arrived("actor-0", key) for key in own] == [True] * 4  # positive control
+        assert [arrived("actor-0", key) for key in other + roles] == [False] * (4 + 6)
+        assert [arrived("actor", key) for key in other] == [True] * 4  # the shared identity: any actor
+        assert [arrived("actor", key) for key in roles] == [False] * 6  # ... and no other role
+        # Liveliness: actor-0 may hold its own token only.
+        tokens = [buses["actor-0"].session.liveliness().declare_token(keys.alive_of("actor", ident))
+                  for ident in ("actor-0", "actor-1")]
+        time.sleep(0.5)
+        alive = set(buses["launcher"].alive(timeout=1.0))
+        assert "actor/actor-0" in alive and "actor/actor-1" not in alive, alive
+        for token in tokens:
+            token.undeclare()
+    finally:
+        for bus in buses.values():
+            bus.close()
+
+
+def test_an_actor_whose_id_is_not_its_credentials_is_refused_at_start(secure_hub, tmp_path):
+    secrets, _ = secure_hub
+    base = [sys.executable, "-m", "actors", "--run", RUN, "--run-dir", str(tmp_path / "run"),
+            "--zenoh-config", f"{secrets}/actor-0.json5"]
+    result = subprocess.run([*base, "--id", "actor-1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 78 and "credentials" in result.stderr and "--id actor-0" in result.stderr, result.stderr
+    result = subprocess.run([*base[:-2], "--id", "evaluator"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode != 0 and "takes the name of the evaluator role" in result.stderr, result.stderr
 
 
 def test_permissions_cover_every_role_and_name_real_keys():
@@ -301,6 +378,9 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     episodes = os.listdir(tmp_path / "run" / "episodes")
     assert {"actor-0", "actor-1", "evaluator"} <= set(episodes), episodes  # the recorder got them all
     assert stat.S_IMODE(os.stat(tmp_path / "run" / "secrets").st_mode) == 0o700
+    # each actor on an identity of its own, which the hub lets publish under its own id only
+    profile = set(os.listdir(tmp_path / "run" / "secrets"))
+    assert {"actor-0.json5", "actor-1.json5"} <= profile and "actor.json5" not in profile, profile
     assert not any(secret in log for secret in open(tmp_path / "run" / "secrets" / "passwords.txt").read().split())
 
 
@@ -482,3 +562,13 @@ def test_transitions_forged_for_another_actor_are_dropped_and_its_own_chunks_sti
     deliver()
     assert bus.dropped["bad_name"] == 2 and server.limiter.inserts == 8
 
+
+def test_a_profile_without_an_identity_for_every_actor_is_refused_before_the_run_starts(tmp_path):
+    secrets = tmp_path / "secrets"
+    generate(str(secrets), "run", actors=["actor-0"])
+    started = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "launcher", "--secure", "--secrets", str(secrets), "--actors", "2",
+                             "--listen", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120, env=dict(os.environ, HOME=str(tmp_path)))
+    assert result.returncode != 0 and "no identity for actor-1" in result.stderr, result.stderr[-2000:]
+    assert time.monotonic() - started < 60 and not (tmp_path / "run" / "summary.json").exists()
