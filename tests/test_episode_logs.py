@@ -334,3 +334,24 @@ def test_an_episodes_steps_are_one_record_that_reads_back_per_step():
     assert [s["action"] for s in steps] == actions.tolist() and [s["action_name"] for s in steps] == [names[a] for a in actions]
     assert [s["reward"] for s in steps] == rewards.astype(np.float64).tolist()
     assert np.isnan(steps[5]["q"][1]) and steps[5]["q"][0] == rounded[5, 0] and steps[6]["q"] == rounded[6].tolist()
+
+
+def test_a_gif_shows_the_agent_on_each_target_it_was_tested_on(run_dir, tmp_path):
+    from PIL import Image
+
+    from tools.agent_gif import FRAME_MS, HOLD_FRAMES, pick_episodes
+
+    chosen = pick_episodes(str(run_dir / "episodes"))
+    index = read_index(str(run_dir / "episodes" / "index.jsonl"))
+    assert set(chosen) == {e["target"] for e in index if e["source"] == "evaluator"}
+    for target, e in chosen.items():  # the newest weights that played this target
+        assert e["meta"]["weight_version"] == max(i["weight_version"] for i in index
+                                                  if i["source"] == "evaluator" and i["target"] == target)
+    out = tmp_path / "agent.gif"
+    assert subprocess.run([sys.executable, "-m", "tools.view", str(run_dir), "--gif", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120).returncode == 0
+    gif, shown_ms = Image.open(out), 0
+    for i in range(gif.n_frames):  # Pillow merges identical frames into one of a longer duration
+        gif.seek(i)
+        shown_ms += gif.info["duration"]
+    assert shown_ms == (max(len(e["frames"]) for e in chosen.values()) + HOLD_FRAMES) * FRAME_MS  # the longest, then held

@@ -4,6 +4,7 @@
     python -m tools.view RUN_DIR --episode 12 [--source actor-0]   # open it in the viewer
     python -m tools.view RUN_DIR --episode 12 --save ep12.rrd      # headless: write an .rrd
     python -m tools.view RUN_DIR --episode 12 --frames ep12.png    # a strip of its frames
+    python -m tools.view RUN_DIR --gif [OUT.gif]   # the agent on each target (tools/agent_gif.py)
 
 Episodes are read from the MCAP files (which every episode reaches), so an episode can be
 saved or shown even when the recorder skipped its .rrd (``--rrd-every``).
@@ -73,7 +74,14 @@ def main(argv=None) -> int:
     parser.add_argument("--save", default=None, help="write the episode as an .rrd here instead of opening a viewer")
     parser.add_argument("--frames", default=None, help="write a PNG strip of the episode's frames here")
     parser.add_argument("--last", type=int, default=20, help="how many episodes to list")
+    parser.add_argument("--gif", nargs="?", const="", default=None, metavar="OUT",
+                        help="write an animated GIF of the agent on each target (default RUN_DIR/agent.gif)")
     args = parser.parse_args(argv)
+    if args.gif is not None:
+        from tools.agent_gif import write_gif
+
+        print(f"wrote {write_gif(args.run_dir, args.gif or None)}")
+        return 0
     root = os.path.join(args.run_dir, "episodes")
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} does not exist (was the run started with --no-episode-logs?)")
