@@ -11,7 +11,10 @@ Semantics, per supervised child:
   themselves at the step budget; everyone ends once the run is over).
 * **Hung**: the process runs but its heartbeat (``stats``, at least once a second from every
   service) or its liveliness token has been missing for ``hang_timeout`` seconds, counted
-  from its start at the earliest. It is SIGKILLed and counts as a failure. Children without
+  from its start at the earliest; before its first stats since it started, for
+  ``max(hang_timeout, start_grace)``: starting (importing torch and pybullet, opening a
+  session) took over 15 s on a loaded 2-core machine, and a short ``--hang-timeout`` then
+  killed every service as it started. It is SIGKILLed and counts as a failure. Children without
   a heartbeat (the hub) are only watched for dying.
 * **Restart** after a backoff of ``backoff_start * 2^(k-1)`` seconds (capped at
   ``backoff_max``) for the k-th failure of that role within ``failure_window``; same command
@@ -48,13 +51,13 @@ class Child:
 class Supervisor:
     def __init__(self, spawn: Callable[[str, list[str]], object], *, hang_timeout: float = 60.0,
                  max_failures: int = 5, failure_window: float = 300.0, backoff_start: float = 1.0,
-                 backoff_max: float = 30.0, clock: Callable[[], float] = time.monotonic,
+                 backoff_max: float = 30.0, start_grace: float = 120.0, clock: Callable[[], float] = time.monotonic,
                  report: Callable[[str], None] = print, log_hint: str = "see logs/{name}.log"):
         if hang_timeout <= 0 or max_failures < 1 or failure_window <= 0 or backoff_start < 0:
             raise ValueError("hang_timeout and failure_window must be > 0, max_failures >= 1, backoff_start >= 0")
         self.spawn, self.clock, self.report, self.log_hint = spawn, clock, report, log_hint
         self.hang_timeout, self.max_failures, self.failure_window = hang_timeout, max_failures, failure_window
-        self.backoff_start, self.backoff_max = backoff_start, backoff_max
+        self.backoff_start, self.backoff_max, self.start_grace = backoff_start, backoff_max, start_grace
         self.children: list[Child] = []
         self.restarts: list[dict] = []
         self._failures: dict[str, list[float]] = {}
@@ -106,9 +109,13 @@ class Supervisor:
     def _hung(self, child: Child, alive: set[str], seen_at: dict[str, float], now: float) -> str | None:
         if child.heartbeat is None:
             return None
-        last = max(child.started, seen_at.get(child.heartbeat, float("-inf")))
-        if now - last > self.hang_timeout:
-            return f"hung: no stats for {now - last:.0f} s"
+        seen = seen_at.get(child.heartbeat, float("-inf"))
+        if seen < child.started:  # not heard from since it started: still starting, or hung at start
+            if now - child.started > max(self.hang_timeout, self.start_grace):
+                return f"hung: no stats for {now - child.started:.0f} s since it started"
+            return None
+        if now - seen > self.hang_timeout:
+            return f"hung: no stats for {now - seen:.0f} s"
         if child.heartbeat in alive:
             child.missing_since = None
         elif child.missing_since is None:

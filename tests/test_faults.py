@@ -278,6 +278,25 @@ def test_supervisor_restarts_a_dead_service_with_backoff_and_gives_up_on_a_faili
     assert message and "learner failed 3 times" in message and "logs/learner.log" in message
 
 
+def test_a_service_still_starting_gets_the_start_grace_then_the_hang_timeout():
+    supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
+    learner = supervisor.add("learner", "learner", ["learner"], "learner/0")
+    clock.now += 60  # importing torch on a loaded machine: no stats yet, not hung
+    assert supervisor.check(set(), {}) is None and not learner.proc.killed
+    clock.now += 61
+    first = learner.proc
+    supervisor.check(set(), {})
+    assert first.killed and "no stats for 121 s since it started" in lines[-1]
+    supervisor.check(set(), {})  # restarted; once heard from, the hang timeout counts
+    seen = {"learner/0": clock.now + 1}
+    clock.now += 5
+    assert supervisor.check({"learner/0"}, seen) is None
+    clock.now += 7
+    second = learner.proc
+    supervisor.check({"learner/0"}, seen)
+    assert second.killed and "hung: no stats for 11 s" in lines[-1]
+
+
 def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
     supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
     actor = supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")
