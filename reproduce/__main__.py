@@ -34,7 +34,6 @@ import dataclasses
 import json
 import os
 import shutil
-import socket
 import signal
 import subprocess
 import sys
@@ -156,12 +155,6 @@ def cells(profile: str) -> list[Cell]:
     return out
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _summary(run_dir: str) -> dict | None:
     """A run's summary.json, or None where there is none (not started, or killed)."""
     try:
@@ -229,15 +222,18 @@ def resumable(run_dir: str) -> bool:
     return summary is None or not summary.get("failed")  # no summary: it was killed, not failed
 
 
-def launcher_argv(cell: Cell, seed: int, run_dir: str, actors: int, extra: list[str], listen: str) -> list[str]:
+def launcher_argv(cell: Cell, seed: int, run_dir: str, actors: int, extra: list[str]) -> list[str]:
+    # No --listen: each run's bus is a Unix socket of its own that only this user reaches
+    # (runs side by side need no free ports).
     return [sys.executable, "-m", "launcher", "--task", cell.task, "--agent", cell.agent, "--reward", cell.reward,
             "--seed", str(seed), "--actors", str(actors),
-            "--run-dir", run_dir, "--listen", listen, "--no-episode-logs", *cell.flags, *extra]
+            "--run-dir", run_dir, "--no-episode-logs", *cell.flags, *extra]
 
 
 def settings(argv: list[str]) -> list[str]:
     """What a run's launcher command says about the run: its flags, less the interpreter, the
-    run directory and the port (which differ between machines, checkouts and tries)."""
+    run directory and the port of runs made before the private default (which differ between
+    machines, checkouts and tries)."""
     out, skip = [], False
     for a in argv[1:]:
         if skip:
@@ -261,7 +257,7 @@ def runs_of_other_settings(jobs, root: str, actors: int, extra: list[str]) -> li
                 recorded = json.load(f)["command"]
         except (OSError, json.JSONDecodeError, KeyError):
             continue
-        if settings(recorded) != settings(launcher_argv(cell, seed, run_dir, actors, extra, "")):
+        if settings(recorded) != settings(launcher_argv(cell, seed, run_dir, actors, extra)):
             stale.append(f"{cell.name} seed {seed}")
     return stale
 
@@ -280,7 +276,7 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
     else:
         shutil.rmtree(run_dir, ignore_errors=True)
         os.makedirs(run_dir)
-    argv = launcher_argv(cell, seed, run_dir, actors, extra, f"tcp/127.0.0.1:{_free_port()}")
+    argv = launcher_argv(cell, seed, run_dir, actors, extra)
     started = time.time()
     with open(os.path.join(run_dir, "launcher.log"), "ab") as log:
         process = RUNS.start(argv, log)

@@ -130,10 +130,10 @@ def test_runs_made_with_other_settings_are_named_not_kept(tmp_path):
     cell = next(c for c in cells("paper") if c.name == "stacking-2-gdqn")
     run_dir = cell.run_dir(str(tmp_path), 0)
     os.makedirs(run_dir)
-    same = launcher_argv(cell, 0, run_dir, 2, [], "tcp/127.0.0.1:1234")
-    with open(os.path.join(run_dir, "cell.json"), "w") as f:
-        json.dump({"command": ["/elsewhere/python", *same[1:]]}, f)  # another interpreter and port: the same run
-    assert runs_of_other_settings([(cell, 0)], str(tmp_path), 2, []) == []
+    same = launcher_argv(cell, 0, run_dir, 2, [])
+    with open(os.path.join(run_dir, "cell.json"), "w") as f:  # another interpreter, and a port (runs made before
+        json.dump({"command": ["/elsewhere/python", *same[1:3], "--listen", "tcp/127.0.0.1:1234", *same[3:]]}, f)
+    assert runs_of_other_settings([(cell, 0)], str(tmp_path), 2, []) == []  # the private default): the same run
     with open(os.path.join(run_dir, "cell.json"), "w") as f:
         json.dump({"command": same[:-1] + ["999"]}, f)  # another budget
     assert runs_of_other_settings([(cell, 0)], str(tmp_path), 2, []) == ["stacking-2-gdqn seed 0"]
