@@ -33,7 +33,8 @@ ENDPOINT_ENV = "TGS_CONNECT"  # comma-separated endpoints, used when --connect i
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Zenoh's framing on top of the largest payload the wire accepts.
 RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
-UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
+UNIX_SOCKET = "unixsock-stream/"
+MISS_HEARTBEAT_S = 1.0  # how often a cached publisher tells its subscribers its last sequence number  # Zenoh's Unix socket transport; its endpoint is a path
 
 
 # Messages whose key names their sender: kind -> (the Keys attribute they live under, the
@@ -312,7 +313,10 @@ class Bus:
 
     def send_cached(self, key: str, kind: str, cache: int, **fields) -> None:
         """``send`` through a Zenoh advanced publisher that keeps the last ``cache`` messages
-        of ``key``: a subscriber that (re)starts later and asks for history gets them."""
+        of ``key``: a subscriber that (re)starts later and asks for history gets them, and one
+        that missed some (the hub restarted between them) notices the gap in the publisher's
+        sequence numbers, from its next message or its heartbeat (``MISS_HEARTBEAT_S``,
+        sent when something new went out), and asks for what it missed."""
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = zenoh.ext.declare_advanced_publisher(
@@ -321,6 +325,7 @@ class Bus:
                 reliability=zenoh.Reliability.RELIABLE,
                 cache=zenoh.ext.CacheConfig(cache, replies_config=zenoh.ext.RepliesConfig(
                     congestion_control=zenoh.CongestionControl.BLOCK)),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=MISS_HEARTBEAT_S),
                 publisher_detection=True,
             )
             self._publishers[key] = publisher
@@ -346,11 +351,16 @@ class Bus:
         if history:
             subscriber = zenoh.ext.declare_advanced_subscriber(
                 self.session, key, handler,
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history))
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+            self._declared.append(subscriber)
+            # What recovery could not fetch (gone from the publisher's cache) is counted.
+            misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
+            self._declared.append(misses)  # (undeclared before its subscriber: the list closes in reverse)
         else:
-            subscriber = self.session.declare_subscriber(key, handler)
-        self._declared.append(subscriber)
-        return Inbox(subscriber, kind, self)
+            subscriber, misses = self.session.declare_subscriber(key, handler), None
+            self._declared.append(subscriber)
+        return Inbox(subscriber, kind, self, misses)
 
     def queryable(self, key: str, capacity: int = 64):
         queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
@@ -418,9 +428,14 @@ class Inbox:
     key names: a payload whose own ``role`` or ``source`` disagrees is dropped and counted
     (``sender_mismatch``), so what a receiver reads in those fields is always the key's."""
 
-    def __init__(self, subscriber, kind, bus: "Bus"):
-        self.subscriber, self.kind, self.bus = subscriber, kind, bus
+    def __init__(self, subscriber, kind, bus: "Bus", misses=None):
+        self.subscriber, self.kind, self.bus, self.misses = subscriber, kind, bus, misses
         self.dropped = bus.dropped
+
+    def _count_misses(self) -> None:
+        while self.misses is not None and (miss := self.misses.try_recv()) is not None:
+            self.bus.dropped["missed"] += miss.nb - 1
+            self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held")
 
     def _decode(self, sample) -> dict | None:
         key = str(sample.key_expr)
@@ -437,6 +452,7 @@ class Inbox:
 
     def poll(self, limit: int = 1 << 30) -> Iterator[tuple[str, dict]]:
         """Yield up to ``limit`` (key, message) pairs that are waiting; never blocks."""
+        self._count_misses()
         for _ in range(limit):
             sample = self.subscriber.try_recv()
             if sample is None:

@@ -166,9 +166,11 @@ class TrainConfig:
     actors: number of actor processes the launcher starts.
     send_every: an actor publishes its transitions in chunks of this many.
     episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
-        recorder's logs, so that a restarted recorder still writes the ones that finished
-        while it was down (Zenoh advanced publisher cache; with frames at cell resolution an
-        episode log of 40 steps is ~12 KB: under 1 MB an actor at 64).
+        recorder's logs, so that a restarted recorder, or one cut off while the hub
+        restarted, still writes the ones that finished meanwhile (Zenoh advanced publisher
+        cache, asked again when a gap shows; with frames at cell resolution an episode log of
+        40 steps is ~12 KB: ~12 MB an actor at 1,024, which is ~20 s of an actor's short
+        early episodes; 64 lost episodes in a restart that took a few seconds).
     publish_every: learner updates between weight broadcasts.
     batches_per_request: batches the learner asks replay for in one sample request; it trains
         on them one after another (rows i, i+k, i+2k, ... make batch i, so each batch spans
@@ -231,7 +233,7 @@ class TrainConfig:
     final_test_greedy: bool = False
     actors: int = 2
     send_every: int = 32
-    episode_log_cache: int = 64
+    episode_log_cache: int = 1024
     publish_every: int = 50
     batches_per_request: int = 4
     checkpoint_every: int = 2000

@@ -473,6 +473,16 @@ def _changed_fields(path: str, new: dict) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
+def _agent_gif(run_dir: str) -> str:
+    """The run's agent.gif (tools/agent_gif.py), or why there is none: a GIF never fails a run."""
+    from tools.agent_gif import write_gif
+
+    try:
+        return write_gif(run_dir) + " (the newest tested agent on each target)"
+    except (SystemExit, OSError, ValueError, KeyError) as error:
+        return f"no GIF ({error})"
+
+
 def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     d = launcher.run_dir
     last = evaluations[-1] if evaluations else None
@@ -507,6 +517,8 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
           f"final: {os.path.join(d, 'final.pt')}; python -m evaluator.evaluate {d} tests them again)")
     print(f"evaluations:    {os.path.join(d, 'evaluations.jsonl')}")
     print(f"episode logs:   {os.path.join(d, 'episodes')} (make view RUN={d})")
+    if not launcher.args.no_episode_logs and evaluations:
+        print(f"the agent:      {_agent_gif(d)}")
     print(f"curves:         {os.path.join(d, 'training.rrd')} (rerun {os.path.join(d, 'training.rrd')})")
 
 

@@ -341,6 +341,7 @@ def test_a_gif_shows_the_agent_on_each_target_it_was_tested_on(run_dir, tmp_path
 
     from tools.agent_gif import FRAME_MS, HOLD_FRAMES, pick_episodes
 
+    assert (run_dir / "agent.gif").exists()  # the launcher wrote one as the run ended
     chosen = pick_episodes(str(run_dir / "episodes"))
     index = read_index(str(run_dir / "episodes" / "index.jsonl"))
     assert set(chosen) == {e["target"] for e in index if e["source"] == "evaluator"}

@@ -38,18 +38,12 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
         # passes unseen while it is away (at 10,000-step epochs one did, in CI).
         "--task", "stacking-2", "--total-steps", "320000", "--epoch-steps", "40000", "--test-steps", "200",
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "100", "--hang-timeout", "15",
-        # A restarted recorder gets the last episode_log_cache episodes of each source: in a cold
-        # CI run its downtime came to ~74 of actor-1's short episodes, more than the default 64.
-        "--episode-log-cache", "512",
-    ], str(tmp_path / "launcher.out"))
+    ], str(tmp_path / "launcher.out"))  # the default episode-log cache: what users run
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     back = {}
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
         for role in KILLED_IN_TURN:  # learner, replay, evaluator, actor-0, recorder, hub
-            if role == "hub":  # the episode logs as they stand before the hub's death (see below)
-                time.sleep(3.0)
-                logged = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
             back[role] = kill_and_wait(launcher, role, bus, port)
             time.sleep(1.0)
         # Frozen, not dead: found hung (no stats, then no token) and replaced.
@@ -71,14 +65,16 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert "resumed from" in (run / "logs" / "learner.log").read_text()
     assert max(back.values()) < 60, back
     assert back["actor-1 (SIGSTOP)"] > 15  # not before the hang timeout
-    # No finished episode is missing from the logs, the recorder's own downtime included: per
-    # source process, episode numbers run 0, 1, 2, ... without a gap and without a repeat. Checked
-    # on the logs from before the hub was killed: episodes in flight when the hub dies can be
-    # lost (docs/RELIABILITY.md), and their sources may die later in this test.
+    # No finished episode is missing from the logs, through the recorder's own downtime and the
+    # hub's: per source process, episode numbers run 0, 1, 2, ... without a gap and without a
+    # repeat, in the whole index at the end (what a source put while the hub or the recorder was
+    # down comes back from its cache).
+    logged = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
     by_process = {}
     for entry in logged:
         by_process.setdefault((entry["source"], entry["source_start"]), []).append(entry["episode"])
-    assert len(by_process) >= 4  # actor-0 twice, actor-1, the evaluator twice (before the hub's death)
+    assert len(by_process) >= 5  # actor-0 twice, actor-1 twice, the evaluator twice
+    assert summary["final_stats"]["recorder/0"]["dropped"].get("missed", 0) == 0
     for process, episodes in by_process.items():
         assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
 
@@ -241,3 +237,56 @@ def test_an_unreachable_router_is_reported_by_name_and_the_launcher_gives_up(tmp
         assert replay.poll() is None
     finally:
         assert stop(replay) == 0, tail(str(log))
+
+
+def test_cached_messages_put_while_the_hub_was_down_are_recovered_after_it_is_back(tmp_path):
+    """The episode logs' path (``send_cached`` and a subscriber with history): what a source put
+    while the hub was dead reaches the subscriber once the hub is back, from the source's cache
+    (Zenoh's miss detection: the next message or heartbeat shows the gap, recovery asks)."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+
+    def hub():
+        return subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
+                                stdout=open(tmp_path / "hub.log", "ab"), stderr=subprocess.STDOUT)
+
+    first = hub()
+    source = sink = None
+    processes = [first]
+    try:
+        source, sink = (open_bus("cached", connect=[endpoint], timeout=30) for _ in range(2))
+        key = source.keys.prefix + "/test/cached"
+        inbox = sink.subscribe(key, "flow", history=100)
+        got: set[int] = set()
+
+        def put(numbers):
+            for i in numbers:
+                source.send_cached(key, "flow", 200, inserts=i, env_steps=i, credit=1, actors=1)
+
+        def collect(want: set[int], seconds: float) -> None:
+            deadline = time.monotonic() + seconds
+            while not want <= got and time.monotonic() < deadline:
+                got.update(m["inserts"] for _, m in inbox.poll())
+                time.sleep(0.05)
+
+        put(range(10))
+        collect(set(range(10)), 20)
+        assert got == set(range(10))  # the positive control: live delivery
+        first.kill()
+        first.wait()
+        put(range(10, 30))  # nobody routes these now
+        second = hub()
+        processes.append(second)
+        wait_for(lambda: source.connected() and sink.connected(), 60, what="both sessions back on the new hub")
+        put(range(30, 35))
+        collect(set(range(35)), 30)
+        assert got == set(range(35)), sorted(set(range(35)) - got)
+        assert sink.dropped.get("missed", 0) == 0
+    finally:
+        for bus in (source, sink):
+            if bus is not None:
+                bus.close()
+        for proc in processes:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=30)
