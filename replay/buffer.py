@@ -10,6 +10,13 @@ FIFO ring). The frame ring holds ``frame_capacity`` frames (default 1.5 x capaci
 transition whose frames have been overwritten is evicted too, so with very short episodes
 (more than one frame in three being a goal or first frame) fewer than ``capacity``
 transitions stay. Memory is bounded by ``frame_capacity`` images plus the index rows.
+Eviction stays first in, first out: when a frame that a stored transition needs is
+overwritten, that transition goes together with every one inserted before it. Transitions
+of interleaved episodes are not stored in the order of their oldest frames (an episode's
+later chunks still need its goal, written at its start), so each chunk's oldest frame is
+kept in a heap beside the ring; in a run sized as usual these transitions have long gone by
+capacity before their frames are overwritten, and only a stalled actor's episode, or a
+buffer far smaller than the episodes, takes others with it.
 
 Sampling is with replacement, uniform over the stored transitions, or, with
 ``prioritized``, in proportion to priority^α with importance-sampling weights
@@ -49,6 +56,8 @@ Relabelled transitions add inserts but no steps.
 """
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
 
 from replay.priorities import MIN_PRIORITY, SumTree
@@ -87,6 +96,8 @@ class ReplayBuffer:
         self._next = np.zeros(c, np.int64)
         self._goal = np.zeros(c, np.int64)
         self._oldest = np.zeros(c, np.int64)  # the oldest frame a row needs
+        # (oldest frame some rows need, the last global id among them): a heap, for eviction
+        self._needs: list[tuple[int, int]] = []
         self._action = np.zeros(c, np.uint8)
         self._reward = np.zeros(c, np.float32)
         self._discount = np.zeros(c, np.float32)
@@ -157,8 +168,12 @@ class ReplayBuffer:
         hindsight = chunk["hindsight_goals"]
         if n and (chunk["goal_ref"].min() < -1 or chunk["goal_ref"].max() >= len(hindsight)):
             raise ValueError(f"goal_ref outside -1..{len(hindsight) - 1}")
-        if len(hindsight) and len(frames) and hindsight.shape[1:] != frames.shape[1:]:
-            raise ValueError(f"hindsight goals of shape {hindsight.shape[1:]}, frames {frames.shape[1:]}")
+        # every image of the chunk the buffer's shape, before any is written (nothing half-inserted)
+        shapes = {tuple(images.shape[1:]) for images in (frames, hindsight) if len(images)}
+        shapes |= {tuple(chunk["goal"].shape)} if chunk["chunk"] == 0 else set()
+        shapes |= {tuple(self.frames.shape[1:])} if self.frames is not None else set()
+        if len(shapes) > 1:
+            raise ValueError(f"images of shapes {sorted(shapes)} (frames, goals, the buffer's) in one chunk")
         if chunk["chunk"] == 0:
             local.extend(self._add_frames(chunk["goal"][None]))
         if len(frames):
@@ -170,13 +185,15 @@ class ReplayBuffer:
         self._obs[slots] = ids[chunk["obs_index"]]
         self._next[slots] = ids[chunk["next_index"]]
         self._goal[slots] = goal_ids[chunk["goal_ref"] + 1]
-        self._oldest[slots] = np.minimum(self._obs[slots], self._goal[slots])
+        self._oldest[slots] = np.minimum(np.minimum(self._obs[slots], self._next[slots]), self._goal[slots])
         self._action[slots] = chunk["actions"]
         self._reward[slots] = chunk["rewards"]
         self._discount[slots] = chunk["discounts"]
         priorities = np.asarray(chunk["priorities"], np.float32)
         self._set_priorities(slots, np.where(priorities < 0, self.max_priority, priorities))
         self.head += n
+        if n:
+            heapq.heappush(self._needs, (int(self._oldest[slots].min()), self.head - 1))
         self.env_steps += int((chunk["goal_ref"] == -1).sum())
         self._episodes.pop(actor, None)  # re-inserted last: the dict's order is recency
         if chunk["last"]:
@@ -231,6 +248,16 @@ class ReplayBuffer:
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         """Take back a ``state()``; raises ValueError when it does not fit this buffer."""
+        needed = ["capacity", "frame_capacity", "frames", *self.COUNTERS, *(n.lstrip("_") for n in self.ROWS)]
+        missing = [name for name in needed if name not in state and name != "priority"]
+        if missing:
+            raise ValueError(f"the snapshot lacks {', '.join(missing)}")
+        for name in ("capacity", "frame_capacity", *self.COUNTERS):
+            if np.shape(state[name]) != () or not np.issubdtype(np.asarray(state[name]).dtype, np.integer):
+                raise ValueError(f"the snapshot's {name} is not a number")
+        tail, head = int(state["tail"]), int(state["head"])
+        if not 0 <= tail <= head <= tail + self.capacity:
+            raise ValueError(f"the snapshot's counters disagree: transitions {tail}..{head} in a capacity of {self.capacity}")
         for name in ("capacity", "frame_capacity"):
             if int(state[name]) != getattr(self, name):
                 raise ValueError(f"the snapshot's {name} is {int(state[name])}, this buffer's {getattr(self, name)}")
@@ -253,23 +280,41 @@ class ReplayBuffer:
             self.frames = np.empty((self.frame_capacity,) + frames.shape[1:], np.uint8)
             self.frames[: len(frames)] = frames
         self._episodes.clear()
+        self._needs = self._needs_of_rows(self.tail, self.head)
         # Ids sent out before the restart may name transitions lost with it, and new inserts
         # would take those ids again: move every id on by a multiple of the capacity (slots
         # stay where they are), so that priority updates from before come in as stale.
         jump = self.capacity * -(-ID_JUMP_ON_RESTORE // self.capacity)
         self.head, self.tail = self.head + jump, self.tail + jump
+        self._needs = [(oldest, last + jump) for oldest, last in self._needs]
         if self.tree is not None:  # only stored rows can be drawn
             stored = np.zeros(self.capacity, bool)
             stored[np.arange(self.tail, self.head) % self.capacity] = True
             self.tree.rebuild(np.where(stored, self._priority.astype(np.float64) ** self.priority_exponent, 0.0))
 
+    def _needs_of_rows(self, start: int, stop: int) -> list[tuple[int, int]]:
+        """The eviction heap of stored rows ``start``..``stop - 1``: a row is listed only if it
+        needs an older frame than every row after it (the others go before it or with it)."""
+        if stop <= start:
+            return []
+        oldest = self._oldest[np.arange(start, stop) % self.capacity]
+        later = np.minimum.accumulate(oldest[::-1])[::-1]  # the oldest frame needed from each row on
+        keep = np.flatnonzero(oldest < np.append(later[1:], np.iinfo(np.int64).max))
+        needs = list(zip(oldest[keep].tolist(), (keep + start).tolist()))
+        heapq.heapify(needs)
+        return needs
+
     def _evict(self) -> None:
         before = self.tail
         self.tail = max(self.tail, self.head - self.capacity)
         oldest_frame = self.frames_written - self.frame_capacity
-        # Rows are evicted oldest first, by capacity or once a frame they need is overwritten.
-        while self.tail < self.head and self._oldest[self.tail % self.capacity] < oldest_frame:
-            self.tail += 1
+        # Rows are evicted oldest first, by capacity or once a frame they need is overwritten
+        # (a frame some rows need is overwritten: they go, and every row before them).
+        needs = self._needs
+        while needs and needs[0][0] < oldest_frame:
+            self.tail = max(self.tail, heapq.heappop(needs)[1] + 1)
+        if len(needs) > 2 * self.capacity + 64:  # chunks without frames: keep it to the stored rows
+            self._needs = self._needs_of_rows(self.tail, self.head)
         if self.tree is not None:
             # evicted rows whose slot no newer row has taken over must not be drawn
             gone = np.arange(max(before, self.head - self.capacity), self.tail)
