@@ -3,13 +3,16 @@
 A checkpoint is a dict of tensors, plain numbers and strings saved with ``torch.save`` to a
 temporary file that is then renamed over the target, so a crash never leaves half a file.
 They are loaded with ``torch.load(weights_only=True)``, which refuses anything but tensors
-and plain containers.
+and plain containers. A saved file is a zip archive with a CRC-32 per record, which
+``torch.load`` does not check (a bit flipped on disk inside a tensor loads as another number,
+silently): ``load`` checks them first.
 """
 from __future__ import annotations
 
 import glob
 import os
 import re
+import zipfile
 
 import torch
 
@@ -24,14 +27,32 @@ def save_atomic(path: str, state: dict) -> None:
     os.replace(tmp, path)
 
 
+class DamagedFile(Exception):
+    """A saved file whose bytes changed after it was written."""
+
+
+def _check_records(path: str) -> None:
+    """Every record of a saved file (a zip archive, as ``torch.save`` writes) against its
+    CRC-32; a file that is no zip archive at all is left to ``torch.load`` to refuse."""
+    if not zipfile.is_zipfile(path):
+        return
+    with zipfile.ZipFile(path) as archive:
+        bad = archive.testzip()
+    if bad is not None:
+        raise DamagedFile(f"its record {bad!r} does not match its checksum (bytes changed on disk)")
+
+
 def load(path: str, device="cpu") -> dict:
     """A saved state; ValueError when the file is not one (damaged, cut short, or something
     else: torch's own message would advise loading it with code execution allowed, which a
     file of unknown origin must never be)."""
     try:
+        _check_records(path)
         return torch.load(path, map_location=device, weights_only=True)
     except FileNotFoundError:
         raise
+    except DamagedFile as error:
+        raise ValueError(f"{path} is damaged: {error}") from None
     except Exception as error:
         raise ValueError(f"{path} is not a saved agent or checkpoint of this project (torch cannot read it as "
                          f"plain tensors: {type(error).__name__})") from None
