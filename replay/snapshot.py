@@ -17,16 +17,21 @@ Format. One uncompressed ``.npz`` of plain arrays (no pickle: loaded with
 one, so a crash mid-write leaves the previous snapshot intact (as Reverb's checkpoints and
 this project's learner checkpoints do). ``contract`` records the data contract the
 transitions were made under; a snapshot of another contract is refused, not mixed in.
+``members`` names every array the file holds (format 2): a zip archive's own directory can
+lose entries to a flipped bit in its count and still read, and the zip's CRC-32s catch
+changed bytes only in the entries that remain. A file that is damaged, cut short or lacks an
+array is refused with ``ValueError`` naming it (the replay server then stops for good: a
+restart would meet the same file).
 """
 from __future__ import annotations
 
 import os
-import zipfile
 
 import numpy as np
 
 FILE = "replay-snapshot.npz"
-FORMAT = 1
+FORMAT = 2  # 1: without ``members`` (still read)
+READABLE_FORMATS = (1, 2)
 
 
 def save(path: str, arrays: dict[str, np.ndarray], contract: str) -> int:
@@ -35,7 +40,8 @@ def save(path: str, arrays: dict[str, np.ndarray], contract: str) -> int:
     tmp = f"{path}.tmp-{os.getpid()}"
     try:
         with open(tmp, "wb") as f:
-            np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), **arrays)
+            members = np.array(sorted(["format", "contract", *arrays]))
+            np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), members=members, **arrays)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -54,11 +60,19 @@ def load(path: str, contract: str) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        raise ValueError(f"replay snapshot {path} cannot be read: {error}") from None
-    if int(arrays.pop("format", -1)) != FORMAT:
+    except Exception as error:  # zipfile and numpy raise many types for a damaged file (even RuntimeError)
+        raise ValueError(f"replay snapshot {path} cannot be read ({type(error).__name__}: {error})") from None
+    try:
+        fmt = int(arrays.pop("format", -1))
+        members = [str(name) for name in arrays.pop("members", np.array([], str)).reshape(-1)]
+        found = str(arrays.pop("contract", ""))
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"replay snapshot {path} cannot be read ({type(error).__name__}: {error})") from None
+    if fmt not in READABLE_FORMATS:
         raise ValueError(f"replay snapshot {path} has another format")
-    found = str(arrays.pop("contract", ""))
+    missing = sorted(set(members) - {"format", "contract"} - set(arrays))
+    if fmt >= 2 and (not members or missing):
+        raise ValueError(f"replay snapshot {path} is damaged: it lacks {', '.join(missing) or 'its list of arrays'}")
     if found != contract:
         raise ValueError(f"replay snapshot {path} holds transitions of contract {found!r}, this run's is {contract!r}")
     return arrays
