@@ -25,12 +25,33 @@ from recorder.episode_files import APP_ID, read_episodes, read_index, rerun_blue
 ACTIONS = {3: ("left", "right", "down"), 4: ("left", "right", "up", "down")}
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # how an MCAP file starts and how a finished one ends
+
+
 def find_episode(root: str, source: str, episode: int) -> dict:
+    unfinished = []
     for path in sorted(glob.glob(os.path.join(root, source, "*.mcap"))):
-        for found in read_episodes(path):
-            if found["meta"]["episode"] == episode:
+        episodes = read_episodes(path)  # a file cut short reads up to the cut
+        for found in episodes:
+            if found["meta"].get("episode") == episode:
                 return found
-    raise SystemExit(f"error: episode {episode} of {source!r} is not in {os.path.join(root, source)}")
+        if not _finished(path):
+            unfinished.append(f"{path} ends early (cut short, damaged, or still being written) and holds "
+                              f"{len(episodes)} whole episode{'s' * (len(episodes) != 1)}"
+                              + (f", {episodes[0]['meta'].get('episode')} to {episodes[-1]['meta'].get('episode')}"
+                                 if episodes else ""))
+    raise SystemExit(f"error: episode {episode} of {source!r} is not in {os.path.join(root, source)}"
+                     + "".join(f"\n  {line}" for line in unfinished))
+
+
+def _finished(path: str) -> bool:
+    """Whether an MCAP file ends as a closed writer leaves it."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, os.path.getsize(path) - len(MCAP_MAGIC)))
+            return f.read() == MCAP_MAGIC and os.path.getsize(path) > 2 * len(MCAP_MAGIC)
+    except OSError:
+        return False
 
 
 def episode_arrays(found: dict):
@@ -86,11 +107,13 @@ def main(argv=None) -> int:
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} does not exist (was the run started with --no-episode-logs?)")
     if args.episode is None:
-        entries = [e for e in read_index(os.path.join(root, "index.jsonl")) if args.source in ("all", e["source"])]
+        columns = ("source", "episode", "target", "reason", "OR", "length", "weight_version")
+        entries = [e for e in read_index(os.path.join(root, "index.jsonl"))  # lines of another shape: damaged, skipped
+                   if isinstance(e, dict) and all(k in e for k in columns) and args.source in ("all", e["source"])]
         print(f"{len(entries)} episodes from {args.source} (--source actor-0 / evaluator / all); the last {args.last}:")
         print(f"{'source':<12}{'episode':>8}  {'target':<12}{'reason':<11}{'OR':>6} {'length':>6} {'weights':>8}")
         for e in entries[-args.last:]:
-            orr = "" if e["OR"] is None else f"{e['OR']:.2f}"
+            orr = f"{e['OR']:.2f}" if isinstance(e["OR"], (int, float)) else ""
             print(f"{e['source']:<12}{e['episode']:>8}  {e['target']:<12}{e['reason']:<11}{orr:>6} {e['length']:>6} {'v' + str(e['weight_version']):>8}")
         print("open one: python -m tools.view RUN_DIR --source SOURCE --episode N [--save out.rrd]")
         return 0
