@@ -173,11 +173,18 @@ def encode(kind: str, **fields) -> bytes:
     return msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **fields}, default=_default, use_bin_type=True)
 
 
+MAX_RANK = 8  # no array on the wire has more dimensions
+
+
 def _unpack_array(value: Any, name: str, schema: Array | None) -> np.ndarray:
     if not (isinstance(value, dict) and list(value) == ["nd"] and isinstance(value["nd"], list) and len(value["nd"]) == 3):
         raise WireError("bad_field", f"{name} is not an array")
     code, shape, data = value["nd"]
-    if code not in _DTYPES or type(shape) is not list or any(type(s) is not int or s < 0 for s in shape):
+    # (A list as the code is unhashable; a huge or very long shape makes numpy raise: both
+    # were errors other than WireError, which crash a receiver instead of being counted.)
+    if (type(code) is not str or code not in _DTYPES or type(shape) is not list or len(shape) > MAX_RANK
+            or any(type(s) is not int or s < 0 for s in shape)
+            or math.prod(max(s, 1) for s in shape) > MAX_MESSAGE_BYTES):  # (an empty array's other sides too)
         raise WireError("bad_field", f"{name} has a bad dtype or shape")
     if not isinstance(data, bytes):
         raise WireError("bad_field", f"{name} data is not bytes")
@@ -202,8 +209,8 @@ def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[
     if message.get("v") != SCHEMA_VERSION:
         raise WireError("wrong_version", f"schema {message.get('v')!r}, expected {SCHEMA_VERSION}")
     kind = message.get("kind")
-    if kind not in SCHEMAS:
-        raise WireError("unknown_kind", repr(kind))
+    if type(kind) is not str or kind not in SCHEMAS:
+        raise WireError("unknown_kind", repr(kind)[:80])
     if expect is not None and kind not in ((expect,) if isinstance(expect, str) else expect):
         raise WireError("unexpected_kind", f"{kind}, expected {expect}")
     for name, schema in SCHEMAS[kind].items():

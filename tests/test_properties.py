@@ -81,47 +81,6 @@ def test_every_kind_has_a_valid_example():
     assert set(VALID) == set(wire.SCHEMAS)
 
 
-def _hashable(value) -> bool:
-    try:
-        hash(value)
-    except TypeError:
-        return False
-    return True
-
-
-def _known_wire_defect(payload: bytes, error: Exception) -> bool:
-    """The defects of ``wire.decode`` reported in issue 31 (common/wire.py is being edited by
-    someone else; the strict xfail tests below reproduce each): a ``kind`` or an array dtype
-    code that is a list or a map (TypeError: unhashable), and an empty array whose shape
-    numpy cannot make (over 64 dimensions, or a dimension past 2**63: ValueError). Any
-    other exception is a new defect."""
-    if not isinstance(error, (TypeError, ValueError)) or isinstance(error, wire.WireError):
-        return False
-    try:
-        message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception:
-        return False
-    if not isinstance(message, dict):
-        return False
-    if not _hashable(message.get("kind")):
-        return True
-
-    def arrays(value):
-        if isinstance(value, dict):
-            if list(value) == ["nd"] and isinstance(value["nd"], list) and len(value["nd"]) == 3:
-                yield value["nd"]
-            for item in value.values():
-                yield from arrays(item)
-
-    for code, shape, _ in arrays(message):
-        if not _hashable(code):
-            return True
-        if isinstance(shape, list) and 0 in shape and all(type(s) is int for s in shape) and (
-                len(shape) > 64 or max(shape) >= 2**63 or math.prod(s for s in shape if s) * 8 >= 2**63):
-            return True
-    return False
-
-
 def decode_or_refuse(payload: bytes):
     """``wire.decode`` must give a message or a WireError, nothing else."""
     try:
@@ -130,8 +89,6 @@ def decode_or_refuse(payload: bytes):
         assert error.reason and isinstance(error.reason, str)
         return None
     except Exception as error:  # noqa: BLE001 - what the property is about
-        if _known_wire_defect(payload, error):
-            return None
         raise AssertionError(f"wire.decode raised {type(error).__name__}: {error} on {payload[:200]!r}") from error
 
 
@@ -229,9 +186,8 @@ def test_a_valid_message_of_every_kind_round_trips(kind):
     assert _same(message, fields)
 
 
-# Minimal reproductions of the codec's defects (common/wire.py, not ours to edit now): each
-# must become a WireError; ``strict`` makes these fail once fixed, so that the markers and
-# ``_known_wire_defect`` go.
+# What property testing found in the codec (each let a TypeError or ValueError out, which
+# crashed the receiving service instead of being counted); now each is a WireError.
 def _raw(**message):
     return msgpack.packb({"v": wire.SCHEMA_VERSION, **message}, use_bin_type=True)
 
@@ -250,8 +206,6 @@ WIRE_DEFECTS = {
 }
 
 
-@pytest.mark.xfail(strict=True, raises=(TypeError, ValueError),
-                   reason="issue 31: wire.decode lets TypeError/ValueError out (bus.Inbox catches only WireError)")
 @pytest.mark.parametrize("case", sorted(WIRE_DEFECTS))
 def test_known_codec_defect_is_a_wire_error(case):
     with pytest.raises(wire.WireError):
