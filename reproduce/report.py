@@ -474,7 +474,7 @@ def _steady_table_lines(results: dict, table: str) -> list[str]:
         rows.append([_task_label(table, s["task"]), s["column"], _estimate(_of(s, STEADY), n),
                      _estimate(_of(s, STEADY, "IQM"), n), _estimate(_of(s, "final_paper_SR"), n),
                      _estimate(_of(s, other), n), _estimate(_of(s, "last3_strict_SR"), n),
-                     _solved(s["targets_solved"], s["targets"]),
+                     *([_solved(s["targets_solved"], s["targets"])] if table == "stacking" else []),
                      "–" if s["step_limit_share"] is None else f"{s['step_limit_share']:.0%}",
                      "–" if s["env_steps"] is None else f"{s['env_steps']:,}",
                      "–" if s["wall_min"] is None else f"{s['wall_min']:.1f} min", str(n)])
@@ -482,7 +482,7 @@ def _steady_table_lines(results: dict, table: str) -> list[str]:
     header = ["grid" if table == "grid" else "blocks", "agent" if table == "grid" else "variant",
               "final agent strict SR, mean [95% CI]", "final agent strict SR, IQM [95% CI]",
               "final agent paper SR, mean [95% CI]", f"{other_label}, mean [95% CI]",
-              "last 3 strict SR, mean [95% CI]", f"targets solved (final SR ≥ {SOLVED_SR}), mean",
+              "last 3 strict SR, mean [95% CI]", *([f"targets solved (final SR ≥ {SOLVED_SR}), mean"] if table == "stacking" else []),
               "step limit", "env steps", "wall", "seeds"]
     return ["### Steady measure (ours, not comparable with the paper's column)", "",
             *_markdown_table(header, rows, "No run yet."), ""]
@@ -550,8 +550,8 @@ def _runs_lines(results: dict, table: str) -> list[str]:
     mark = {m: " (the paper's measure)" if m == measure else "" for m in MEASURES}
     header = ["cell", "seed", "best epoch by paper SR", f"paper SR{mark['best_paper_SR']} (successes of finished episodes)", *(["OR"] if stacking else []),
               "best epoch by strict SR", f"strict SR{mark['best_strict_SR']}", "last 3 strict SR",
-              "final agent strict SR [95% Wilson]", "final agent paper SR", f"targets solved (final SR ≥ {SOLVED_SR})",
-              "final test episodes", "step limit",
+              "final agent strict SR [95% Wilson]", "final agent paper SR",
+              *([f"targets solved (final SR ≥ {SOLVED_SR})"] if stacking else []), "final test episodes", "step limit",
               "env steps", "wall"]
     rows = []
     for s in results["cells"].values():
@@ -566,7 +566,7 @@ def _runs_lines(results: dict, table: str) -> list[str]:
                          _number(r["best_strict_SR"]), _number(r["last3_strict_SR"]),
                          _number(r["final_strict_SR"]) + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
                          _number(r["final_paper_SR"]),
-                         _solved(r.get("final_targets_solved"), len(r.get("final_SR_by_target") or {})),
+                         *([_solved(r.get("final_targets_solved"), len(r.get("final_SR_by_target") or {}))] if stacking else []),
                          str(r["final_episodes"] or "–"), f"{r['step_limit_share']:.0%}",
                          f"{r['env_steps']:,}", "–" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"])
     if not rows:
