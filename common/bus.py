@@ -33,8 +33,8 @@ ENDPOINT_ENV = "TGS_CONNECT"  # comma-separated endpoints, used when --connect i
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Zenoh's framing on top of the largest payload the wire accepts.
 RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
-UNIX_SOCKET = "unixsock-stream/"
-MISS_HEARTBEAT_S = 1.0  # how often a cached publisher tells its subscribers its last sequence number  # Zenoh's Unix socket transport; its endpoint is a path
+UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
+MISS_HEARTBEAT_S = 1.0  # how often a cached publisher tells its subscribers its last sequence number
 
 
 # Messages whose key names their sender: kind -> (the Keys attribute they live under, the
@@ -285,10 +285,12 @@ class Bus:
         self._closed = False
 
     # -- what went wrong ------------------------------------------------------------------------
-    def drop(self, reason: str, detail: str = "") -> None:
-        """Count a rejected message; the first of each reason is logged, the rest only counted."""
-        self.dropped[reason] += 1
-        if self.dropped[reason] == 1:
+    def drop(self, reason: str, detail: str = "", count: int = 1) -> None:
+        """Count ``count`` rejected (or lost) messages; the first time of each reason is logged,
+        later ones only counted."""
+        first = not self.dropped[reason]
+        self.dropped[reason] += count
+        if first:
             log.warning("dropped a message (%s): %s; further ones are counted in stats", reason, detail or reason)
 
     def connected(self) -> bool:
@@ -434,8 +436,7 @@ class Inbox:
 
     def _count_misses(self) -> None:
         while self.misses is not None and (miss := self.misses.try_recv()) is not None:
-            self.bus.dropped["missed"] += miss.nb - 1
-            self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held")
+            self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held", miss.nb)
 
     def _decode(self, sample) -> dict | None:
         key = str(sample.key_expr)

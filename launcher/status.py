@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="run name (its directory under runs/) or run directory")
     parser.add_argument("--connect", default=None,
-                        help="hub endpoint(s) (default: the run directory's endpoint file, else $TGS_CONNECT, "
+                        help="hub endpoint(s) (default $TGS_CONNECT, else the run directory's endpoint file, "
                              "else tcp/127.0.0.1:7447)")
     parser.add_argument("--seconds", type=float, default=2.0, help="how long to listen for stats")
     parser.add_argument("--json", action="store_true", help="print the raw stats as JSON")

@@ -46,7 +46,7 @@ MEASURES = {
 }
 STEADY = "final_strict_SR"  # our steady measure
 # A target counts as solved by the final agent at this strict SR or more. At the paper profile
-# a target's SR is nearly all or nothing (0.9-1.0 or 0-0.05): the count says how many of the
+# a target's SR is nearly all or nothing (125 of 130 at 0.75 or more, or 0.15 or less): the count says how many of the
 # task's targets the agent learned at all, which a mean SR over targets hides.
 SOLVED_SR = 0.5
 # (X, Y) pairs of columns of one table, compared on the same task as P(X > Y).
