@@ -163,6 +163,16 @@ def check_run_dir(run_dir: str, final_epoch: int) -> dict:
             "mcap_messages": messages, "rrd_files": len(rrds)}
 
 
+def container(project: str, service: str) -> str:
+    """The name of a service's (first) container, found by compose's labels: compose v1 and
+    v2 name containers differently (project_service_1, project-service-1)."""
+    names = sh("docker", "ps", "-a", "--filter", f"label=com.docker.compose.project={project}",
+               "--filter", f"label=com.docker.compose.service={service}", "--format", "{{.Names}}").stdout.split()
+    if not names:
+        raise AssertionError(f"no container of service {service!r} in project {project!r}")
+    return sorted(names)[0]
+
+
 def actor_sources(run_dir: str) -> set[str]:
     return {os.path.basename(p) for p in glob.glob(os.path.join(run_dir, "episodes", "actor-*"))}
 
@@ -208,7 +218,7 @@ def main(argv=None) -> int:
         deadline = time.monotonic() + 420
         while proc.poll() is None and time.monotonic() < deadline:
             if not killed and os.path.exists(os.path.join(runs, "first", "evaluations.jsonl")):  # epoch 1 is in
-                result = sh("docker", "exec", f"{project}_learner_1", "python", "-c",
+                result = sh("docker", "exec", container(project, "learner"), "python", "-c",
                             "import psutil; [c.kill() for c in psutil.Process(1).children()]", check=False)
                 killed = result.returncode == 0
                 say("killed the learner's process inside its container" if killed else f"kill failed: {result.stderr}")
@@ -235,7 +245,13 @@ def main(argv=None) -> int:
         log_c = open(os.path.join(runs, "up-c.log"), "w")
         proc = subprocess.Popen([*up, "--scale", "actor=4"], cwd=ROOT, env=env_c, stdout=log_c, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 300
-        while len(actor_sources(os.path.join(runs, "second"))) < 4 and time.monotonic() < deadline and proc.poll() is None:
+        # Stopped once all four actors have logged episodes and the first test epoch is in, so
+        # the learner has trained: a stop before its container has even started (seen in CI,
+        # where `up` was slower to recreate it) leaves it nothing to checkpoint.
+        def training() -> bool:
+            return (len(actor_sources(os.path.join(runs, "second"))) == 4
+                    and os.path.exists(os.path.join(runs, "second", "evaluations.jsonl")))
+        while not training() and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(1)
         sources = actor_sources(os.path.join(runs, "second"))
         sh(*compose, "stop", env=env_c, timeout=180)
@@ -244,9 +260,13 @@ def main(argv=None) -> int:
         output = open(log_c.name).read()
         assert len(sources) == 4, (sources, output[-3000:])
         # From the container's own log: `up` stops streaming logs once it starts aborting.
-        learner = sh("docker", "logs", f"{project}_learner_1", check=False)
+        learner = sh("docker", "logs", container(project, "learner"), check=False)
         learner_log = learner.stdout + learner.stderr
-        assert "learner INFO stopped after" in learner_log and "checkpoint" in learner_log, learner_log[-3000:]
+        if not ("learner INFO stopped after" in learner_log and "checkpoint" in learner_log):
+            containers = sh("docker", "ps", "-a", "--format", "{{.Names}} {{.Status}}", check=False).stdout
+            raise AssertionError(f"run c: the learner did not log its final checkpoint; `docker logs` returned "
+                                 f"{learner.returncode}:\n{learner_log[-3000:]}\ncontainers:\n{containers}\n"
+                                 f"up's log:\n{output[-3000:]}")
         assert glob.glob(os.path.join(runs, "second", "checkpoints", "*.pt"))
         say(f"run c: 4 actors with distinct ids (and so seeds) {sorted(sources)}, stopped cleanly with a final checkpoint")
 
@@ -271,6 +291,9 @@ def main(argv=None) -> int:
         say(f"passed in {time.monotonic() - STARTED:.0f} s")
         return 0
     except Skip as why:
+        if os.environ.get("TGS_CI"):  # CI must run compose, not pass without it
+            say(f"FAILED under TGS_CI, which needs the compose test to run: {why}")
+            return 1
         say(f"SKIPPED: {why}")
         return 0
     finally:
