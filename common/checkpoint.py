@@ -16,15 +16,14 @@ import zipfile
 
 import torch
 
+from common.files import atomic_path
+
 PATTERN = "learner-{:09d}.pt"
 
 
 def save_atomic(path: str, state: dict) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    torch.save(state, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:  # a file name, not a file object: torch names the archive's records after it
+        torch.save(state, tmp)
 
 
 class DamagedFile(Exception):

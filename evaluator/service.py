@@ -41,6 +41,7 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
+from common.files import atomic_write
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations, trained
 from common.service import Heartbeat
@@ -210,12 +211,8 @@ class Evaluator:
                             "epsilon": epsilon, "break_loops": break_loops, "tests": tests}
         report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,
                   "agents": agents, "time": time.time()}
-        tmp = self.final_test_path + ".tmp"
-        with open(tmp, "w") as f:
+        with atomic_write(self.final_test_path, "w") as f:
             json.dump(report, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.final_test_path)
         for name, agent in agents.items():
             for set_name, t in agent["tests"].items():
                 log.info("final test, %s on %s: SR %.3f [%.3f, %.3f] (paper %.3f) over %d episodes", agent["label"],

@@ -29,6 +29,8 @@ import os
 
 import numpy as np
 
+from common.files import atomic_write
+
 FILE = "replay-snapshot.npz"
 FORMAT = 2  # 1: without ``members`` (still read)
 READABLE_FORMATS = (1, 2)
@@ -37,18 +39,9 @@ READABLE_FORMATS = (1, 2)
 def save(path: str, arrays: dict[str, np.ndarray], contract: str) -> int:
     """Write a snapshot atomically; returns its size in bytes."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            members = np.array(sorted(["format", "contract", *arrays]))
-            np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), members=members, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)  # the previous snapshot stays as it was
-        raise
+    with atomic_write(path) as f:  # on an exception, the previous snapshot stays as it was
+        members = np.array(sorted(["format", "contract", *arrays]))
+        np.savez(f, format=np.int64(FORMAT), contract=np.array(contract), members=members, **arrays)
     return os.path.getsize(path)
 
 

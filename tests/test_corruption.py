@@ -138,6 +138,21 @@ def test_a_flipped_bit_in_a_checkpoints_tensor_is_caught_by_its_checksum(checkpo
         checkpoint.load(str(damaged_path))
 
 
+
+# -- the atomic writes under all of them -------------------------------------------------------
+def test_a_write_that_fails_midway_leaves_the_previous_file_and_no_temporary_one(tmp_path):
+    from common.files import atomic_write
+
+    path = tmp_path / "report.json"
+    with atomic_write(str(path), "w") as f:
+        f.write("first")
+    mode = os.stat(path).st_mode
+    with pytest.raises(RuntimeError), atomic_write(str(path)) as f:
+        f.write(b"second, cut short")
+        raise RuntimeError("the writer failed")
+    assert path.read_text() == "first" and os.stat(path).st_mode == mode
+    assert [p.name for p in tmp_path.iterdir()] == ["report.json"]
+
 # -- saved agents (the evaluator's loader) ------------------------------------------------------
 @pytest.fixture(scope="module")
 def saved_agent(tmp_path_factory):
