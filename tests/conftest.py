@@ -1,5 +1,4 @@
 import os
-import socket
 import sys
 
 import pytest
@@ -8,13 +7,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def free_port() -> int:
-    """A TCP port on loopback that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def port():
+    from tests.helpers import free_port  # not at the top: tests.helpers imports torch, which unit tests may not need
+
     return free_port()

@@ -14,8 +14,7 @@ from common.config import TrainConfig
 from common.episode_buffer import expand_frames
 from recorder.episode_files import read_episodes, read_index
 from recorder.service import EPISODES_PER_RRD
-from tests.conftest import free_port
-from tests.helpers import ROOT, tail, wait_for
+from tests.helpers import ROOT, free_port, tail, wait_for
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
 

@@ -22,9 +22,9 @@ import zenoh
 from common.bus import RX_MESSAGE_LIMIT, Bus, Unreachable, ZenohConfigError, make_config, open_bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from conftest import ROOT, free_port
 from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
+from tests.helpers import ROOT, free_port
 
 RUN = "sec"
 ACTORS = ["actor-0", "actor-1"]  # identities of their own in the test hub's profile, beside the shared one

@@ -14,8 +14,7 @@ from common import wire
 from common.bus import Bus, open_bus
 from common.checkpoint import newest_checkpoint
 from recorder.episode_files import read_index
-from tests.conftest import free_port
-from tests.helpers import ROOT, tail, wait_for
+from tests.helpers import ROOT, free_port, tail, wait_for
 
 
 def finish(launcher, tmp_path, timeout):
