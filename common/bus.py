@@ -285,13 +285,16 @@ class Bus:
         self._closed = False
 
     # -- what went wrong ------------------------------------------------------------------------
-    def drop(self, reason: str, detail: str = "", count: int = 1) -> None:
+    def drop(self, reason: str, detail: str = "", count: int = 1, warn: bool = True) -> bool:
         """Count ``count`` rejected (or lost) messages; the first time of each reason is logged,
-        later ones only counted."""
+        later ones only counted. ``warn=False`` counts without logging, for a drop expected in
+        normal operation or one its caller logs in its own way. Returns whether this was the
+        first time of its reason."""
         first = not self.dropped[reason]
         self.dropped[reason] += count
-        if first:
+        if first and warn:
             log.warning("dropped a message (%s): %s; further ones are counted in stats", reason, detail or reason)
+        return first
 
     def connected(self) -> bool:
         """Whether this session reaches anyone (a router or a peer) right now."""
@@ -381,7 +384,7 @@ class Bus:
             try:
                 return wire.decode(reply.ok.payload.to_bytes(), kind)
             except wire.WireError as error:
-                self.dropped[error.reason] += 1
+                self.drop(error.reason, warn=False)  # counted, not logged: to the caller it is no answer
         return None
 
     def declare_alive(self, role: str, source: str):

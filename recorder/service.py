@@ -113,8 +113,7 @@ class Recorder:
             try:
                 writer.flush()
             except Exception as error:  # as in write_or_drop: count, log the first, go on
-                self.bus.dropped["write_failed"] += 1
-                if self.bus.dropped["write_failed"] == 1:
+                if self.bus.drop("write_failed", warn=False):
                     log.exception("could not write episodes to %s: %s", writer.path, error)
         self._last_rrd_flush = time.monotonic()
 
@@ -168,8 +167,7 @@ class Recorder:
         try:
             self.write(message)
         except Exception as error:  # a logging service must not end the run over one episode
-            self.bus.dropped["write_failed"] += 1
-            if self.bus.dropped["write_failed"] == 1:
+            if self.bus.drop("write_failed", warn=False):  # logged here, with its traceback
                 log.exception("could not write an episode of %r: %s", message.get("source"), error)
 
     def stats(self) -> dict:

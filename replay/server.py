@@ -109,7 +109,7 @@ class ReplayServer:
             self.bus.drop(error.reason, f"a chunk from {message['source'][:40]!r}: {error}")
             return
         except OrphanChunk as error:  # expected after a restart of either side: count, do not warn
-            self.dropped["orphan_chunk"] += 1
+            self.bus.drop("orphan_chunk", warn=False)
             log.debug("%s", error)
             return
         except ValueError as error:
@@ -131,7 +131,7 @@ class ReplayServer:
         try:
             request = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", "sample_request")
         except wire.WireError as error:
-            self.dropped[error.reason] += 1
+            self.bus.drop(error.reason, warn=False)  # the refusal tells the asker why
             query.reply(self.bus.keys.sample, wire.encode("refused", reason=f"bad_request:{error.reason}", size=len(self.buffer)))
             return
         batch_size = request["batch_size"]
