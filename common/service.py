@@ -200,18 +200,25 @@ def refuse_configuration(message: str) -> None:
     sys.exit(CONFIG_ERROR_EXIT_CODE)
 
 
+# When this process last called ``Heartbeat.beat`` (time.monotonic()), for the watchdog. One
+# for the process, not one per Heartbeat: the watchdog watches the process (it starts before
+# the service has made its Heartbeat) and a beat from any of its loops is progress.
+_last_beat = 0.0
+
+
 def start_watchdog(timeout: float, stop: threading.Event) -> None:
     """Exit the process when its service loop stops beating for ``timeout`` seconds.
 
     A hung loop (a deadlock, a wait that never returns) cannot stop itself, and Docker's
-    restart policy only acts on an exit: so a thread checks ``Heartbeat.last_beat`` and ends
-    the process with ``HUNG_EXIT_CODE`` for the supervisor to restart it.
+    restart policy only acts on an exit: so a thread checks ``_last_beat`` and ends the
+    process with ``HUNG_EXIT_CODE`` for the supervisor to restart it.
     """
-    Heartbeat.last_beat = time.monotonic()
+    global _last_beat
+    _last_beat = time.monotonic()
 
     def watch():
         while not stop.wait(1.0):
-            silent = time.monotonic() - Heartbeat.last_beat
+            silent = time.monotonic() - _last_beat
             if silent > timeout:
                 logging.getLogger("watchdog").error("no progress for %.0f s: exiting for a restart", silent)
                 logging.shutdown()
@@ -233,11 +240,10 @@ class Heartbeat:
         self.key = bus.keys.stats_of(role, source)
         self._last = float("-inf")
 
-    last_beat = 0.0  # the process's newest call to beat(), for the watchdog
-
     def beat(self, fields, force: bool = False) -> bool:
+        global _last_beat
         now = time.monotonic()
-        Heartbeat.last_beat = now
+        _last_beat = now
         if now - self._last < self.every and not force:
             return False
         self._last = now
