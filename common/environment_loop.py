@@ -8,14 +8,17 @@ observers still hold the finished episode while it does.
 
 Observers are objects with ``begin(obs)`` (the first observation of an episode, a dict with
 ``observation``, ``desired_goal``, ``achieved_goal``) and ``step(step)``: the actor's n-step
-adder and the episode log (``common.episode_buffer``) are two.
+adder and the episode log (``common.episode_buffer``) are two. What a policy and an observer
+must offer is declared in ``common.interfaces`` (``ActingPolicy``, ``EpisodeObserver``).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import Any, Iterable, NamedTuple
 
 import numpy as np
+
+from common.interfaces import ActingPolicy, EpisodeObserver
 
 
 class Step(NamedTuple):
@@ -60,7 +63,8 @@ class EpisodeResult:
 
 
 class EnvironmentLoop:
-    def __init__(self, env, policy, rng: np.random.Generator, observers=(), source_start: int = 0):
+    def __init__(self, env, policy: ActingPolicy, rng: np.random.Generator,
+                 observers: Iterable[EpisodeObserver | None] = (), source_start: int = 0):
         self.env, self.policy, self.rng = env, policy, rng
         self.observers = [o for o in observers if o is not None]
         self.source_start = source_start

@@ -1,8 +1,9 @@
 """What every service process shares: flags for the bus, signals, logging, liveliness.
 
-A service is a class with ``run(stop)`` where ``stop`` is a ``threading.Event`` set by
-SIGINT/SIGTERM or by a ``control`` stop message. ``main()`` of each service parses the shared
-flags, opens the bus, declares the liveliness token, runs, and always closes the bus.
+A service is a class with ``run(stop, check_control)`` (``common.interfaces.Service``) where
+``stop`` is a ``threading.Event`` set by SIGINT/SIGTERM or by a ``control`` stop message.
+``main()`` of each service parses the shared flags, opens the bus, declares the liveliness
+token, runs, and always closes the bus.
 """
 from __future__ import annotations
 
@@ -15,12 +16,14 @@ import signal
 import sys
 import threading
 import time
+from typing import Callable
 
 import threadpoolctl
 
 from common import bus as bus_module
 from common.bus import Bus, ZenohConfigError, endpoints
 from common.config import TrainConfig, add_config_arguments, config_from_args
+from common.interfaces import Service
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
@@ -127,7 +130,8 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def serve(args, run: str, role: str, source: str, build, config: TrainConfig | None = None) -> None:
+def serve(args, run: str, role: str, source: str, build: Callable[[Bus, TrainConfig], Service],
+          config: TrainConfig | None = None) -> None:
     """Open the bus, build the service (``build(bus, config)``), declare it alive once it is
     ready, run it until stopped, and always close the bus. ``config`` None: take the run's
     configuration from the bus (``config_from_bus``)."""

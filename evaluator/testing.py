@@ -37,6 +37,7 @@ from typing import Callable
 import numpy as np
 
 from common.environment_loop import EnvironmentLoop, EpisodeResult
+from common.interfaces import ActingPolicy
 from common.results import success_rates, wilson_interval
 
 
@@ -47,7 +48,7 @@ class LoopBreaker:
     was tried there, the greedy one. Exploration (epsilon) is the wrapped policy's, unchanged.
     ``breaks`` counts the choices it changed."""
 
-    def __init__(self, policy):
+    def __init__(self, policy: ActingPolicy):
         self.policy, self.tried, self.breaks = policy, {}, 0
 
     @property
@@ -92,7 +93,7 @@ class Ensemble:
         return int(np.argmax(q)), q
 
 
-def agent_loop(env, policy, rng, break_loops: bool = False) -> EnvironmentLoop:
+def agent_loop(env, policy: ActingPolicy, rng, break_loops: bool = False) -> EnvironmentLoop:
     """The loop a test runs ``policy`` in; with ``break_loops`` the policy wrapped in a fresh
     ``LoopBreaker``, which acts and observes (its count: ``loop.policy.breaks``)."""
     if not break_loops:

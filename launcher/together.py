@@ -13,6 +13,7 @@ import threadpoolctl
 import torch
 
 from common.bus import Bus, ZenohConfigError
+from common.interfaces import Service
 from common.service import base_parser, bus_arguments, setup, stop_on_signals, watch_control
 
 ROLES = ("replay", "learner", "evaluator")
@@ -34,7 +35,7 @@ def main(argv=None) -> None:
         bus = Bus(run, **where, mode="router" if where["listen"] else None)
     except ZenohConfigError as error:
         raise SystemExit(f"error: {error}") from None
-    services = []
+    services: list[tuple[str, Service]] = []
     if "replay" in args.roles:
         from replay.server import ReplayServer
 
