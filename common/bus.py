@@ -349,23 +349,36 @@ class Bus:
         itself: Zenoh delivers a local put in the putting thread, so a put into a full inbox
         that the same thread drains waits forever (a flood of junk on ``stats/**`` froze the
         launcher's loop that way, in its own heartbeat's put)."""
-        if latest_only:
-            handler = zenoh.handlers.RingChannel(1)
-        else:
-            handler = zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
-        if history:
+        def make_handler():
+            if latest_only:
+                return zenoh.handlers.RingChannel(1)
+            return zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
+
+        if not history:
+            subscriber = self.session.declare_subscriber(key, make_handler())
+            self._declared.append(subscriber)
+            return Inbox(subscriber, None, kind, self)
+
+        def declare_with_history():
             subscriber = zenoh.ext.declare_advanced_subscriber(
-                self.session, key, handler,
+                self.session, key, make_handler(),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
-            self._declared.append(subscriber)
             # What recovery could not fetch (gone from the publisher's cache) is counted.
             misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
-            self._declared.append(misses)  # (undeclared before its subscriber: the list closes in reverse)
-        else:
-            subscriber, misses = self.session.declare_subscriber(key, handler), None
-            self._declared.append(subscriber)
-        return Inbox(subscriber, kind, self, misses)
+            self._declared += [subscriber, misses]  # (the misses undeclared first: the list closes in reverse)
+            return subscriber, misses
+
+        return Inbox(*declare_with_history(), kind, self, redeclare=declare_with_history)
+
+    def undeclare(self, *entities) -> None:
+        """Undeclare entities this bus declared (a subscription renewed by ``Inbox.ask_history_again``)."""
+        for entity in entities:
+            self._declared = [e for e in self._declared if e is not entity]
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with its session: nothing left to release
+                pass
 
     def queryable(self, key: str, capacity: int = 64):
         queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
@@ -433,13 +446,41 @@ class Inbox:
     key names: a payload whose own ``role`` or ``source`` disagrees is dropped and counted
     (``sender_mismatch``), so what a receiver reads in those fields is always the key's."""
 
-    def __init__(self, subscriber, kind, bus: "Bus", misses=None):
-        self.subscriber, self.kind, self.bus, self.misses = subscriber, kind, bus, misses
+    def __init__(self, subscriber, misses, kind, bus: "Bus", redeclare=None):
+        self.subscriber, self.misses, self.kind, self.bus, self._redeclare = subscriber, misses, kind, bus, redeclare
         self.dropped = bus.dropped
+        self._retired: list = []  # channels of subscriptions replaced by ask_history_again, read before the new one
+
+    def ask_history_again(self) -> None:
+        """For a subscription with history: ask every cached publisher for its history again,
+        as a fresh subscriber would (what it sends repeats messages seen before). Zenoh asks
+        only when the subscriber starts and when a publisher appears; a reply cut off by a
+        router restart is not asked again, and the publisher's earlier messages are then
+        never delivered (recorder/gaps.py is how the recorder notices)."""
+        if self._redeclare is None:
+            raise ValueError("ask_history_again needs a subscription made with history")
+        old, old_misses = self.subscriber, self.misses
+        self.subscriber, self.misses = self._redeclare()
+        # The old subscription stops receiving; what already waits in its channel is still read.
+        self._retired.append(old.handler)
+        self._count_misses()
+        self.bus.undeclare(old_misses, old)
 
     def _count_misses(self) -> None:
         while self.misses is not None and (miss := self.misses.try_recv()) is not None:
             self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held", miss.nb)
+
+    def _next_sample(self):
+        """The next waiting sample: those left in retired subscriptions' channels first."""
+        while self._retired:
+            try:
+                sample = self._retired[0].try_recv()
+            except zenoh.ZError:  # "empty and closed": all of it read
+                sample = None
+            if sample is not None:
+                return sample
+            self._retired.pop(0)
+        return self.subscriber.try_recv()
 
     def _decode(self, sample) -> dict | None:
         key = str(sample.key_expr)
@@ -458,7 +499,7 @@ class Inbox:
         """Yield up to ``limit`` (key, message) pairs that are waiting; never blocks."""
         self._count_misses()
         for _ in range(limit):
-            sample = self.subscriber.try_recv()
+            sample = self._next_sample()
             if sample is None:
                 return
             message = self._decode(sample)

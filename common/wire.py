@@ -111,7 +111,8 @@ STATS_FIELDS = {
     "actor": Record(steps=int, episodes=int, weight_version=int, weight_load_latency_ms=(float, None), epsilon=float,
                     throttled_s=float, **_DROPPED),
     "evaluator": Record(epochs=int, best=(dict, None), last=(dict, None), weight_version=int, **_DROPPED),
-    "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, **_DROPPED),
+    "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, history_asks=int, episodes_lost=int,
+                       **_DROPPED),
     "launcher": Record(restarts=int, recent_restarts=list, children=int, **_DROPPED),
 }
 

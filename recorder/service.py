@@ -17,7 +17,11 @@ history when it starts (and when a publisher appears). History repeats episodes 
 written before the restart; ``(source, source_start, episode)`` identifies an episode
 (``source_start``: its process's start time, since a restarted actor counts from 0 again),
 and those already in ``index.jsonl`` are skipped. An episode older than the cache's last
-``episode_log_cache`` of its source is lost.
+``episode_log_cache`` of its source is lost. Zenoh asks once per start and per new publisher:
+a router restart in the middle of those replies leaves a hole that nothing asks for again,
+so the recorder watches each source's episode numbers for gaps and asks every source again
+when one stays open (``recorder/gaps.py``); what still cannot be had is counted
+(``episodes_lost`` in its stats) and logged.
 
 Who sent an episode is the key it came on, ``episode_logs/<role>/<source>`` (in a secure run,
 what the hub let that sender publish under): an episode whose payload names another role or
@@ -40,6 +44,7 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
 from common.service import Heartbeat
+from recorder.gaps import EpisodeGaps
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
                                     save_blueprint, unused_path)
 
@@ -48,7 +53,8 @@ MAX_OPEN_FILES = 64
 EPISODES_PER_FILE = 10_000  # then a new MCAP file: a writer's in-memory index grows with its file
 EPISODES_PER_RRD = 500  # then a new Rerun recording: each file stays small enough to open at once (~10 MB)
 RRD_FLUSH_SECONDS = 1.0  # buffered episodes go to the Rerun file at least this often (a SIGKILL loses at most this)
-MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: the last 64 of each source) from new ones
+GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS = 5.0, 20.0, 3  # a gap open this long is asked for, at most this often, this many times
+MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: up to episode_log_cache of each source) from new ones
 
 
 class Recorder:
@@ -61,6 +67,12 @@ class Recorder:
         self.index_path = os.path.join(self.root, "index.jsonl")
         self.written: collections.OrderedDict[tuple, None] = collections.OrderedDict(
             (_episode_id(e), None) for e in read_index(self.index_path, last=MAX_REMEMBERED))
+        self.gaps = EpisodeGaps(GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS)
+        for source, start, episode in self.written:
+            if isinstance(episode, int):
+                self.gaps.known(source, start, episode)
+        self._lost_logged = 0
+        self._next_gap_check = 0.0
         self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256,
                                    history=config.episode_log_cache)
         self.repeats = 0
@@ -127,6 +139,7 @@ class Recorder:
         f = message["fields"]
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
         key = (source, start, message["episode"])
+        self.gaps.seen(source, start, message["episode"], time.monotonic())
         if key in self.written:
             self.repeats += 1  # history a restarted recorder asked for: written before
             return
@@ -172,7 +185,21 @@ class Recorder:
 
     def stats(self) -> dict:
         return {"episodes": self.episodes, "steps": self.steps, "open_files": len(self.writers),
-                "repeats_skipped": self.repeats}
+                "repeats_skipped": self.repeats, "history_asks": self.gaps.asks, "episodes_lost": self.gaps.lost}
+
+    def check_gaps(self, now: float) -> None:
+        """Ask every source for its cached episodes again when a gap in one's episode numbers
+        stays open; log the episodes given up as lost."""
+        overdue = self.gaps.check(now)
+        if overdue:
+            log.warning("episodes missing for %.0f s or more; asking every source for its cached episodes again: %s",
+                        GAP_WAIT_S, "; ".join(overdue[:5]) + (f"; and {len(overdue) - 5} more" if len(overdue) > 5 else ""))
+            self.inbox.ask_history_again()
+        if self.gaps.lost > self._lost_logged:
+            ranges = ", ".join(f"{source} {first}-{last}" for source, _, first, last in self.gaps.lost_ranges[-5:])
+            log.warning("%d episode(s) lost: no source held them any more after %d asks (latest: %s)",
+                        self.gaps.lost - self._lost_logged, MAX_ASKS, ranges)
+            self._lost_logged = self.gaps.lost
 
     def run(self, stop, check_control=lambda: False) -> None:
         try:
@@ -181,8 +208,12 @@ class Recorder:
                 for _, message in self.inbox.poll(16):
                     self.write_or_drop(message)
                     busy = True
-                if time.monotonic() - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
+                now = time.monotonic()
+                if now - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
                     self.flush_rrd()
+                if now >= self._next_gap_check:
+                    self.check_gaps(now)
+                    self._next_gap_check = now + 1.0
                 self.heartbeat.beat(self.stats)
                 if not busy:
                     stop.wait(0.005)

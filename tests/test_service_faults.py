@@ -43,9 +43,6 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
         for role in KILLED_IN_TURN:  # learner, replay, evaluator, actor-0, recorder, hub
-            if role == "hub":  # the episode logs as they stand before the hub's death (see below)
-                time.sleep(3.0)
-                logged = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
             back[role] = kill_and_wait(launcher, role, bus, port)
             time.sleep(1.0)
         # Frozen, not dead: found hung (no stats, then no token) and replaced.
@@ -67,18 +64,19 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert "resumed from" in (run / "logs" / "learner.log").read_text()
     assert max(back.values()) < 60, back
     assert back["actor-1 (SIGSTOP)"] > 15  # not before the hang timeout
-    # No finished episode is missing from the logs through the recorder's own downtime, at the
-    # default cache: per source process, episode numbers run 0, 1, 2, ... without a gap and
-    # without a repeat, in the index as it stood before the hub was killed. After the hub's
-    # death a gap can still open (seen once: the restarted actor-0 lost 175 episodes when the
-    # hub died soon after the restarted recorder had come back; docs/RELIABILITY.md): a known
-    # loss of the product, not yet fixed, so this check stops where it holds.
+    # No finished episode is missing from the logs, through the recorder's own downtime and the
+    # hub's, at the default cache: per source process, episode numbers run 0, 1, 2, ... without
+    # a gap and without a repeat. (Once, before the recorder watched for gaps, the restarted
+    # actor-0 lost 175 episodes: the hub died while the restarted recorder's history replies
+    # were under way, and Zenoh never asked again; docs/RELIABILITY.md.)
     by_process = {}
-    for entry in logged:
+    for entry in read_index(os.path.join(run_dir, "episodes", "index.jsonl")):
         by_process.setdefault((entry["source"], entry["source_start"]), []).append(entry["episode"])
-    assert len(by_process) >= 4  # actor-0 twice, actor-1, the evaluator twice (before the hub's death)
+    assert len(by_process) >= 5  # actor-0 twice, actor-1 twice, the evaluator twice
     for process, episodes in by_process.items():
         assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
+    recorder = summary["final_stats"].get("recorder/0", {})
+    assert recorder.get("episodes_lost") == 0, recorder
 
 
 ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, dropped={})
@@ -292,3 +290,43 @@ def test_cached_messages_put_while_the_hub_was_down_are_recovered_after_it_is_ba
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=30)
+
+
+def test_a_subscriber_asking_for_history_again_gets_the_cached_messages_again(tmp_path):
+    """``Inbox.ask_history_again`` (the recorder's answer to a gap Zenoh's recovery left open):
+    a fresh history query, every cached message again, and live ones still arrive."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
+                           stdout=open(tmp_path / "hub.log", "ab"), stderr=subprocess.STDOUT)
+    source = sink = None
+    try:
+        source, sink = (open_bus("again", connect=[endpoint], timeout=30) for _ in range(2))
+        key = source.keys.prefix + "/test/cached"
+        inbox = sink.subscribe(key, "flow", history=100)
+        got: list[int] = []
+
+        def collect(count: int, seconds: float) -> None:
+            deadline = time.monotonic() + seconds
+            while len(got) < count and time.monotonic() < deadline:
+                got.extend(m["inserts"] for _, m in inbox.poll())
+                time.sleep(0.05)
+
+        for i in range(10):
+            source.send_cached(key, "flow", 200, inserts=i, env_steps=i, credit=1, actors=1)
+        collect(10, 20)
+        assert got == list(range(10))  # live delivery first
+        declared = len(sink._declared)
+        inbox.ask_history_again()
+        collect(20, 20)
+        assert got[10:] == list(range(10)), got  # the whole cache again
+        source.send_cached(key, "flow", 200, inserts=10, env_steps=10, credit=1, actors=1)
+        collect(21, 20)
+        assert got[20:] == [10]  # one live message, once: the old subscription is gone
+        assert len(sink._declared) == declared  # and undeclared, not piling up
+    finally:
+        for bus in (source, sink):
+            if bus is not None:
+                bus.close()
+        hub.terminate()
+        hub.wait(timeout=30)

@@ -1,0 +1,105 @@
+"""Which episodes of each source the recorder has not seen, and when to ask for them again.
+
+Every source process numbers its finished episodes 0, 1, 2, ... (``source_start`` tells a
+restarted process from its predecessor), so a number that arrives before its predecessors
+shows a gap. Most gaps close by themselves within a second or two (history replies, Zenoh's
+own recovery after a missed message). One that stays open longer than ``wait`` seconds is
+*overdue*: the recorder then asks every source for its cached episodes again
+(``Inbox.ask_history_again``), at most once every ``ask_every`` seconds. Why Zenoh's recovery
+is not enough: a restarted recorder asks each source for its history once, when it starts;
+if the router restarts while those replies are under way, the rest never comes, and the
+first episode that arrives afterwards is taken as where that source begins.
+
+A gap still open after ``max_asks`` asks (plus ``ask_every`` for the last answer) is given
+up: its episodes are counted as lost (they are older than the source's cache, or the source
+is gone) and never asked for again.
+
+Memory is bounded: per source process, the lowest number not yet seen and the numbers seen
+above it (a gap given up moves the lowest number past it).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass
+class _Source:
+    next: int  # the lowest episode number not seen yet
+    above: set  # numbers seen above ``next``
+    open_since: float | None = None  # when the current gap was first seen
+    asks: int = 0  # asks made since it opened
+
+
+class EpisodeGaps:
+    def __init__(self, wait: float = 5.0, ask_every: float = 20.0, max_asks: int = 3):
+        if wait < 0 or ask_every <= 0 or max_asks < 1:
+            raise ValueError(f"need wait >= 0, ask_every > 0, max_asks >= 1; got {wait}, {ask_every}, {max_asks}")
+        self.wait, self.ask_every, self.max_asks = wait, ask_every, max_asks
+        self.sources: dict[tuple, _Source] = {}
+        self.last_ask: float | None = None
+        self.asks = 0  # how many times every source was asked again
+        self.lost = 0  # episodes given up
+        self.lost_ranges: list[tuple] = []  # (source, source_start, first, last) of each gap given up, newest last
+
+    def known(self, source: str, start, episode: int) -> None:
+        """An episode written before this process started (from the index): where its source's
+        numbering stands, without claiming the numbers before it (the index keeps only the
+        last entries, so its oldest number of a source is not where that source began)."""
+        state = self.sources.get((source, start))
+        if state is None:
+            self.sources[(source, start)] = _Source(episode + 1, set())
+        else:
+            self.seen(source, start, episode, now=None)
+
+    def seen(self, source: str, start, episode: int, now: float | None) -> None:
+        """An episode arrived (or was already written)."""
+        state = self.sources.setdefault((source, start), _Source(0, set()))
+        if episode < state.next or episode in state.above:
+            return
+        if episode == state.next:
+            state.next += 1
+            while state.next in state.above:
+                state.above.discard(state.next)
+                state.next += 1
+        else:
+            state.above.add(episode)
+        if not state.above:
+            state.open_since, state.asks = None, 0
+        elif state.open_since is None:
+            state.open_since = now
+
+    def gaps(self) -> dict[tuple, tuple[int, int]]:
+        """Each source process with a gap: (first missing, last missing) of its lowest gap."""
+        return {key: (s.next, min(s.above) - 1) for key, s in self.sources.items() if s.above}
+
+    def check(self, now: float) -> list[str]:
+        """Whether to ask every source again now; returns a line per overdue gap when it is
+        time to ask (empty: do not ask). Gives up the gaps that got their last answer."""
+        self._give_up(now)
+        overdue = [(key, s) for key, s in self.sources.items()
+                   if s.above and s.open_since is not None and now - s.open_since >= self.wait]
+        if not overdue or (self.last_ask is not None and now - self.last_ask < self.ask_every):
+            return []
+        self.last_ask = now
+        self.asks += 1
+        lines = []
+        for (source, start), s in overdue:
+            s.asks += 1
+            lines.append(f"{source} (process started {start}): episodes {s.next}-{min(s.above) - 1}")
+        return lines
+
+    def _give_up(self, now: float) -> None:
+        """Each source's lowest gap, once asked for ``max_asks`` times and answered: lost."""
+        if self.last_ask is None or now - self.last_ask < self.ask_every:
+            return
+        for (source, start), s in self.sources.items():
+            if not s.above or s.asks < self.max_asks:
+                continue
+            first, last = s.next, min(s.above) - 1
+            self.lost += last - first + 1
+            self.lost_ranges = (self.lost_ranges + [(source, start, first, last)])[-20:]
+            s.next = last + 1
+            while s.next in s.above:
+                s.above.discard(s.next)
+                s.next += 1
+            s.open_since, s.asks = (now, 0) if s.above else (None, 0)  # a gap above it gets its own asks
