@@ -324,7 +324,10 @@ def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
     assert "no liveliness token" in lines[-1]
     # the hub has no heartbeat: only its death counts
     clock.now += 100
-    assert not hub.proc.killed
+    seen.update({"actor/actor-0": clock.now, "replay/0": clock.now})
+    hub_spawns = spawned.count("hub")
+    assert supervisor.check({"actor/actor-0", "replay/0"}, seen) is None
+    assert not hub.proc.killed and spawned.count("hub") == hub_spawns == 1
     # an actor that ends at the budget is done, not restarted
     actor.proc.code = 0
     seen.update({"replay/0": clock.now})
