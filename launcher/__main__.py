@@ -434,7 +434,8 @@ def main(argv=None) -> int:
         "config": json.loads(c.to_json()), "final_evaluation": evaluations[-1] if evaluations else None,
         "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
         "skipped_epochs": sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
-        "restarts": restarts, "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
+        "restarts": restarts, "token_losses": launcher.supervisor.token_losses,
+        "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
         "final_stats": dict(monitor.stats) if monitor else {},  # each service's last stats message
     }
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:

@@ -60,6 +60,7 @@ class Supervisor:
         self.backoff_start, self.backoff_max, self.start_grace = backoff_start, backoff_max, start_grace
         self.children: list[Child] = []
         self.restarts: list[dict] = []
+        self.token_losses: list[dict] = []  # every gap in a running child's liveliness token
         self._failures: dict[str, list[float]] = {}
 
     def add(self, role: str, name: str, argv: list[str], heartbeat: str | None) -> Child:
@@ -117,12 +118,22 @@ class Supervisor:
         if now - seen > self.hang_timeout:
             return f"hung: no stats for {now - seen:.0f} s"
         if child.heartbeat in alive:
+            if child.missing_since is not None:
+                self._token_lost(child, now)
             child.missing_since = None
         elif child.missing_since is None:
             child.missing_since = now
         elif now - max(child.started, child.missing_since) > self.hang_timeout:
+            self._token_lost(child, now)
             return f"hung: no liveliness token for {now - max(child.started, child.missing_since):.0f} s"
         return None
+
+    def _token_lost(self, child: Child, now: float) -> None:
+        """A running child's token was missing from ``missing_since`` to ``now`` (back, or
+        given up on): every such gap is kept for the run's summary, however short."""
+        missing = now - max(child.started, child.missing_since)
+        self.token_losses.append({"time": round(time.time() - missing, 3), "role": child.role, "name": child.name,
+                                  "missing_s": round(missing, 2)})
 
     def _failed(self, child: Child, reason: str, now: float) -> str | None:
         recent = [t for t in self._failures.get(child.role, []) if now - t <= self.failure_window] + [now]

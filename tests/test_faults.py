@@ -322,6 +322,7 @@ def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
         seen.update({"actor/actor-0": clock.now, "replay/0": clock.now})
         supervisor.check({"replay/0"}, seen)
     assert "no liveliness token" in lines[-1]
+    assert [(loss["name"], loss["missing_s"]) for loss in supervisor.token_losses] == [("actor-0", 11.0)]
     # the hub has no heartbeat: only its death counts
     clock.now += 100
     seen.update({"actor/actor-0": clock.now, "replay/0": clock.now})
@@ -379,3 +380,16 @@ def test_an_actor_that_ignores_its_credit_is_not_obeyed(offline_bus, tmp_path):
     before = server.limiter.inserts
     server.insert(dict(firsts[0], episode=500, last=True))
     assert server.limiter.inserts > before
+
+
+def test_supervisor_records_every_liveliness_token_gap_even_a_short_one():
+    supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
+    supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")
+    seen = {"actor/actor-0": clock.now}
+    assert supervisor.check({"actor/actor-0"}, seen) is None
+    for alive in (set(), set(), {"actor/actor-0"}):  # gone for two rounds, then back
+        clock.now += 1
+        seen["actor/actor-0"] = clock.now
+        assert supervisor.check(alive, seen) is None
+    assert [(loss["name"], loss["missing_s"]) for loss in supervisor.token_losses] == [("actor-0", 2.0)]
+    assert spawned == ["actor-0"]  # short of the hang timeout: recorded, not restarted

@@ -26,6 +26,7 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
     assert summary["restarts"] == []
+    assert summary["token_losses"] == []  # a healthy run: every service's token held throughout
     # The learning rate followed replay's step clock from 5e-4 down towards 1e-4 at 3,000 steps
     # (the learner's last batch may come before the last steps: the grid world's actors outrun it).
     assert 1e-4 * 0.999 <= summary["final_stats"]["learner/0"]["lr"] < 4e-4, summary["final_stats"]["learner/0"]
