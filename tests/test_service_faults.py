@@ -184,6 +184,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
         # the launcher's own record (no restarts), which does not depend on liveliness.
         alive_before = alive_among(bus, services | actors, tries=15)
         assert services <= alive_before and alive_before & actors, alive_before
+        launcher_beats = bus.subscribe(bus.keys.stats_of("launcher", "0"), "stats", drop_oldest=True)
         for _ in range(70):
             for key, payload in hostile_messages(bus, rng):
                 bus.put(key, payload)
@@ -192,6 +193,11 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
             for reply in bus.request(bus.keys.sample, rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), timeout=2.0):
                 pass
         assert alive_before <= alive_among(bus, alive_before), "a service lost its liveliness token"
+        # The launcher's own loop was not frozen by the flood (it once was, in a put inside its
+        # own subscription's callback): its heartbeat still comes, fresh, after it.
+        for _ in launcher_beats.poll():
+            pass
+        assert launcher_beats.wait(15) is not None, "the launcher's heartbeat stopped after the flood"
     finally:
         bus.close()
     summary, _ = finish(launcher, tmp_path, 300)
