@@ -381,7 +381,12 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     # each actor on an identity of its own, which the hub lets publish under its own id only
     profile = set(os.listdir(tmp_path / "run" / "secrets"))
     assert {"actor-0.json5", "actor-1.json5"} <= profile and "actor.json5" not in profile, profile
-    assert not any(secret in log for secret in open(tmp_path / "run" / "secrets" / "passwords.txt").read().split())
+    # No password in any output of the run: the launcher's whole output and every service's log.
+    passwords = [line.split(":", 1)[1] for line in open(tmp_path / "run" / "secrets" / "passwords.txt").read().split()]
+    outputs = {"launcher.log": (tmp_path / "launcher.log").read_text()}
+    outputs.update({p.name: p.read_text(errors="replace") for p in (tmp_path / "run" / "logs").glob("*.log")})
+    assert len(passwords) >= 6 and len(outputs) >= 6, (len(passwords), sorted(outputs))
+    assert not [name for name, text in outputs.items() if any(p in text for p in passwords)]
 
 
 def test_the_hub_drops_a_message_larger_than_the_wire_carries_as_it_arrives(tmp_path):
