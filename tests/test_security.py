@@ -175,6 +175,11 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
                                                                    lambda query: query.reply(keys.weights_latest, b"fake"))
         time.sleep(0.5)
         assert [r for r in buses["evaluator"].session.get(keys.weights_latest, timeout=1.0) if r.ok] == []
+        genuine_latest = buses["learner"].session.declare_queryable(keys.weights_latest,
+                                                                    lambda query: query.reply(keys.weights_latest, b"real"))
+        time.sleep(0.5)  # the positive control: the learner's answer is heard, the actor's still not
+        assert [r.ok.payload.to_bytes() for r in buses["evaluator"].session.get(keys.weights_latest, timeout=2.0)
+                if r.ok] == [b"real"]
         # Transitions: only actors insert them.
         replay_inbox = buses["replay"].session.declare_subscriber(keys.transitions + "/*", zenoh.handlers.FifoChannel(16))
         time.sleep(0.5)
@@ -186,8 +191,9 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
         time.sleep(0.5)
         buses["learner"].put(keys.stats_of("learner", "0"), b"learner stats")
         buses["evaluator"].put(keys.evaluation, b"an evaluation")
-        assert received(spy) == []
-        for entity in (impostor, genuine, impostor_latest):
+        buses["learner"].put(keys.weights, b"weights for the actors")  # the positive control: it may read these
+        assert received(spy) == [b"weights for the actors"]
+        for entity in (impostor, genuine, impostor_latest, genuine_latest):
             entity.undeclare()
     finally:
         for bus in buses.values():
