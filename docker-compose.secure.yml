@@ -1,6 +1,6 @@
 # The secure variant of docker-compose.yml: TLS only, a password per role, and access control
 # that lets each role do only its own part (docs/SECURITY.md). Once, make the secrets:
-#   make compose-secrets          # -> ./secrets (owner-only, for the image's user, uid 1000)
+#   docker compose build && make compose-secrets   # -> ./secrets (owner-only, for the image's user tgs)
 # then:
 #   docker compose -f docker-compose.yml -f docker-compose.override.yml -f docker-compose.secure.yml \
 #     up --build --abort-on-container-exit --exit-code-from monitor

@@ -232,13 +232,29 @@ def _write_private(path: str, data: bytes | str) -> None:
     os.chmod(path, 0o600)  # O_CREAT's mode does not apply to a file that was already there
 
 
+def image_user_id(image: str, user: str = "tgs") -> int:
+    """The user id that ``user`` has inside the Docker image ``image`` (asked of the image
+    itself, never assumed): who must own a compose run's secrets to read them."""
+    import subprocess
+
+    try:
+        result = subprocess.run(["docker", "run", "--rm", "--network", "none", "--entrypoint", "id", image, "-u", user],
+                                capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        raise ValueError(f"cannot ask the image {image!r} for its user {user!r}: {error}") from None
+    if result.returncode != 0 or not result.stdout.strip().isdigit():
+        raise ValueError(f"cannot ask the image {image!r} for its user {user!r} (build it first: docker compose "
+                         f"build): {(result.stderr or result.stdout).strip()[-300:]}")
+    return int(result.stdout)
+
+
 def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.0.0.1:7447",
              listen: str = "tls/127.0.0.1:7447", mount: str | None = None, owner: int | None = None,
              actors=(), shared_actor: bool | None = None) -> str:
     """Write the secure profile for ``run`` into ``out`` (see the module docstring); returns
     ``out``. ``mount``: where the services will see this directory (a container's mount
-    point), if not at ``out`` itself; ``owner``: the user id to own the files (the image's
-    user, 1000, for compose); ``actors``: ids that get an identity of their own
+    point), if not at ``out`` itself; ``owner``: the user id to own the files (for compose,
+    the image's user: ``image_user_id``); ``actors``: ids that get an identity of their own
     (``<id>.json5``); ``shared_actor``: also the shared ``actor.json5`` (default: only when
     no actor id is given). Refuses to overwrite a directory that has secrets."""
     from common.bus import Keys
@@ -300,7 +316,10 @@ def main(argv=None) -> int:
     parser.add_argument("--listen", default="tls/127.0.0.1:7447", help="the endpoint the router config listens on")
     parser.add_argument("--mount", default=None,
                         help="where the services and router will see this directory (e.g. a container mount point)")
-    parser.add_argument("--owner", type=int, default=None, help="user id to own the files (compose: the image's, 1000)")
+    owner = parser.add_mutually_exclusive_group()
+    owner.add_argument("--owner", type=int, default=None, help="user id to own the files")
+    owner.add_argument("--owner-of-image", default=None, metavar="IMAGE",
+                       help="the files owned by the image's user tgs, its id asked of IMAGE (compose, run as root)")
     parser.add_argument("--actors", type=int, default=0, metavar="N",
                         help="an identity of its own for each of actor-0 ... actor-N-1 (the launcher's actor ids)")
     parser.add_argument("--actor", action="append", default=[], metavar="ID",
@@ -311,7 +330,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     actors = [f"actor-{i}" for i in range(args.actors)] + args.actor
     try:
-        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, args.owner, actors,
+        owner_id = image_user_id(args.owner_of_image) if args.owner_of_image else args.owner
+        generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, owner_id, actors,
                  True if args.shared_actor else None)
     except (ValueError, FileExistsError, PermissionError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -271,11 +271,11 @@ def main(argv=None) -> int:
         say(f"run c: 4 actors with distinct ids (and so seeds) {sorted(sources)}, stopped cleanly with a final checkpoint")
 
         say("run d: the secure variant (docker-compose.secure.yml): TLS, a password per role, access control")
-        from launcher.security import generate
+        from launcher.security import generate, image_user_id
 
         secrets = os.path.join(runs, "secrets")
         generate(secrets, "third", connect=f"tls/127.0.0.1:{port}", listen=f"tls/127.0.0.1:{port}", mount="/secrets",
-                 owner=1000 if os.geteuid() == 0 else None)
+                 owner=image_user_id(image) if os.geteuid() == 0 else None)
         secure = [*compose[:-2], "-f", "docker-compose.secure.yml", "-f", TEST_FILE, "-f", TEST_SECURE_FILE]
         env_d = dict(env, TGS_RUN="third", TGS_ARGS=run_args(6000, 2000),
                      TGS_SECRETS=secrets, TGS_SECURE_CONNECT=f"tls/127.0.0.1:{port}")
