@@ -22,6 +22,17 @@ With --connect ENDPOINT the services join a router elsewhere instead of the embe
 if that router cannot be reached within --connect-timeout seconds the launcher says so and
 ends.
 
+--roles: the roles this launcher supervises (default all of them, as above), so that a run can
+span hosts: one launcher per host, each with its share. The launcher without --connect starts
+the hub, as above; the others --connect to it. The launcher of replay is the run's home: its
+flags are the run's configuration, and replay serves it on the bus; any other launcher takes it
+from there as a remote actor does (`common.service.config_from_bus`), writes only its logs and
+summary.json into its own run directory, and gives its actors ids from --first-actor on. The
+launcher of the evaluator ends the run as above; the others end when they hear the run's stop
+on the bus (the evaluator's, after its final test, or the one a launcher sends as it stops the
+run). Ctrl-C on a host stops the whole run, unless that host runs only actors: actors join and
+leave a run freely.
+
 --secure: the bus takes TLS only, a password per role and per actor, and access rules that
 let each role do only its own part, and each actor publish under its own id only
 (docs/SECURITY.md). Its certificates, passwords and Zenoh configs are
@@ -46,20 +57,45 @@ import time
 from tqdm import tqdm
 
 from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
-from common.config import TrainConfig, add_config_arguments, config_from_args
-from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, make_run_dir
+from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
+from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, config_from_bus, container_id, make_run_dir
 from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
+from common.wire import ROLES as BUS_ROLES, WireError, check_name
 from launcher.curves import TrainingCurves
 from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
 from launcher.monitor import Monitor
 from launcher.supervisor import Supervisor
 
 STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
+# The roles a launcher can supervise (--roles): every role on the bus but the launcher's own, in
+# the order they start. The hub is none of them: the launcher without --connect starts it.
+ROLES = tuple(role for role in BUS_ROLES if role != "launcher")
+
+
+def _roles(text: str) -> tuple[str, ...]:
+    """--roles: comma-separated role names, each one of ``ROLES``."""
+    given = [r.strip() for r in text.split(",") if r.strip()]
+    for role in given:
+        if role not in ROLES:
+            raise argparse.ArgumentTypeError(f"unknown role {role!r} (allowed: {', '.join(ROLES)})")
+    if not given:
+        raise argparse.ArgumentTypeError(f"name at least one role (allowed: {', '.join(ROLES)})")
+    return tuple(role for role in ROLES if role in given)
 
 
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run-dir", default=None, help="run directory (default runs/<time>-<task>-<agent>)")
+    parser.add_argument("--run-dir", default=None,
+                        help="run directory (default runs/<time>-<task>-<agent>, or runs/<run> with --run)")
+    parser.add_argument("--run", default=None, metavar="NAME",
+                        help="the run's name on the bus (default: the run directory's name); a launcher without replay "
+                             "joins the run of this name")
+    parser.add_argument("--roles", type=_roles, default=ROLES, metavar="ROLE[,ROLE...]",
+                        help=f"the roles this launcher supervises, of {', '.join(ROLES)} (default: all); the others run "
+                             "on other hosts, each under a launcher of its own (see above)")
+    parser.add_argument("--first-actor", type=int, default=0, metavar="K",
+                        help="this launcher's actors are actor-K ... actor-(K+N-1) for --actors N: on several hosts, "
+                             "give each its own range (their ids and seeds follow it)")
     parser.add_argument("--listen", default=None,
                         help="endpoint of the embedded hub (default: a Unix socket only this user can reach; "
                              "tcp/0.0.0.0:7447 lets other machines join, with --secure best)")
@@ -89,6 +125,22 @@ def parse(argv):
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.max_failures < 1:
         parser.error(f"--max-failures must be >= 1, got {args.max_failures}")
+    if args.first_actor < 0:
+        parser.error(f"--first-actor must be >= 0, got {args.first_actor}")
+    if args.run is not None:
+        try:
+            check_name(args.run, "run name")  # a chunk of every key of the run
+        except WireError as error:
+            parser.error(f"--run: {error}")
+    if "replay" not in args.roles:  # joining a run: its configuration is the bus's
+        if args.run is None and args.run_dir is None:
+            parser.error("a launcher without replay joins a run: name it with --run NAME")
+        if config_given(argparse.Namespace(**dict(vars(args), actors=None))):
+            parser.error("a launcher without replay takes the run's configuration from the bus (its replay serves it); "
+                         "give run flags, --actors aside, to the launcher of replay")
+        if args.secure:
+            parser.error("--secure with a launcher that joins a run is not supported: join a secure run with "
+                         "`python -m actors --zenoh-config <its identity>` (docs/SECURITY.md)")
     if args.secrets and not args.secure:
         parser.error("--secrets goes with --secure")
     if args.secure and args.zenoh_config:
@@ -149,22 +201,41 @@ def _wait_for_hub(endpoint: str, timeout: float, proc) -> None:
 class Launcher:
     def __init__(self, args):
         self.args = args
-        self.config = config_from_args(args)
-        c = self.config
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        self.run_dir = os.path.abspath(args.run_dir or os.path.join("runs", f"{stamp}-{c.task.replace(':', '-')}-{c.agent}-{c.reward}"))
-        self.run = os.path.basename(self.run_dir)
+        self.roles = args.roles
+        # The launcher of replay is the run's home: its flags are the run's configuration (replay
+        # serves it on the bus), its run directory holds config.json. Any other takes the
+        # configuration from the bus once it is connected (start).
+        self.home = "replay" in self.roles
+        self.config = config_from_args(args) if self.home else None
+        if args.run_dir or args.run:
+            self.run_dir = os.path.abspath(args.run_dir or os.path.join("runs", args.run))
+        else:
+            c, stamp = self.config, datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+            self.run_dir = os.path.abspath(os.path.join("runs", f"{stamp}-{c.task.replace(':', '-')}-{c.agent}-{c.reward}"))
+        self.run = args.run or os.path.basename(self.run_dir)
         config_path = os.path.join(self.run_dir, "config.json")
-        self.continued = os.path.exists(config_path)
-        if c.init_weights and not self.continued:
-            _check_initial_weights(c)
+        self.continued = self.home and os.path.exists(config_path)
+        if not self.home and os.path.exists(config_path):
+            # On the home's machine, the home's directory: this launcher's summary and log would mix with its.
+            raise SystemExit(f"error: {self.run_dir} is a run's own directory (it holds config.json): give this "
+                             "launcher a --run-dir of its own")
+        if self.home and self.config.init_weights and not self.continued:
+            _check_initial_weights(self.config)
         make_run_dir(os.path.join(self.run_dir, "logs"))
         os.chmod(self.run_dir, 0o700)  # checkpoints, logs and secrets are the owner's alone
         if self.continued:
-            self.config = c = _keep_replay_capacity(config_path, c, given=args.replay_capacity is not None)
-            self.changed = _changed_fields(config_path, json.loads(c.to_json()))
-        with open(config_path, "w") as f:
-            json.dump(json.loads(c.to_json()), f, indent=1, sort_keys=True)
+            self.config = _keep_replay_capacity(config_path, self.config, given=args.replay_capacity is not None)
+            self.changed = _changed_fields(config_path, json.loads(self.config.to_json()))
+        if self.home:
+            with open(config_path, "w") as f:
+                json.dump(json.loads(self.config.to_json()), f, indent=1, sort_keys=True)
+        # launcher/0 is the home's stats (make status, the tests); any other launcher's are its host's and pid's.
+        self.stats_id = "0" if self.home else container_id()
+        # Stopping this launcher stops the run for every host, unless all it runs are actors:
+        # those join and leave a run freely, as `python -m actors` on another machine does.
+        self.stops_run = self.roles != ("actor",) or not args.connect
+        self.control = None  # without the evaluator: where the run's stop is heard (start)
+        self.stop_heard = False
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
@@ -221,7 +292,10 @@ class Launcher:
         return argv
 
     def actor_ids(self) -> list[str]:
-        return [f"actor-{i}" for i in range(self.config.actors)]
+        """This launcher's actors: --actors of them (on a host that joins, the run's count unless
+        given), numbered from --first-actor on."""
+        count = self.config.actors if self.args.actors is None else self.args.actors
+        return [f"actor-{i}" for i in range(self.args.first_actor, self.args.first_actor + count)]
 
     def prepare_secrets(self) -> None:
         """A profile with an identity of its own for every actor (the hub lets actor-K publish
@@ -271,25 +345,36 @@ class Launcher:
         if bus is None:
             return None
         self.alive = bus.watch_alive()
+        if "evaluator" not in self.roles:
+            self.control = bus.subscribe(bus.keys.control, "control", drop_oldest=True)
+        if self.config is None:
+            self.say(f"joining run {self.run} at {self.connect}: waiting for its configuration (its replay server serves it)")
+            self.config = config_from_bus(bus, self.stopping)  # as a remote actor takes it
+            if self.config is None:
+                return None
         for role in ("replay", "learner", "evaluator"):
-            self.supervisor.add(role, role, self.service_argv(role), f"{role}/0")
+            if role in self.roles:
+                self.supervisor.add(role, role, self.service_argv(role), f"{role}/0")
         needed = {"replay/0", "learner/0", "evaluator/0"}
-        if not self.args.no_episode_logs:
+        if "recorder" in self.roles and not self.args.no_episode_logs:
             self.supervisor.add("recorder", "recorder", self.service_argv("recorder", ["--rrd-every", str(self.args.rrd_every)]),
                                 "recorder/0")
             needed.add("recorder/0")
-        # Actors start once the others are up, so that no early epoch boundary goes by
-        # before the evaluator can see it.
+        if "actor" not in self.roles:
+            return bus
+        # Actors start once the others are up (here or on other hosts), so that no early epoch
+        # boundary goes by before the evaluator can see it.
         deadline = time.monotonic() + 120
         while not needed <= self.alive.poll():
             if self.interrupted or self.supervise({}):
                 return None
             if time.monotonic() > deadline:
-                raise SystemExit(f"error: {sorted(needed - self.alive.poll())} did not come up within 120 s; see {self.run_dir}/logs")
+                missing = sorted(needed - self.alive.poll())
+                elsewhere = "" if all(m.split("/")[0] in self.roles for m in missing) else " (or on the hosts that run them)"
+                raise SystemExit(f"error: {missing} did not come up within 120 s; see {self.run_dir}/logs{elsewhere}")
             time.sleep(0.2)
-        for i in range(self.config.actors):
-            self.supervisor.add("actor", f"actor-{i}", self.service_argv("actors", ["--index", str(i)], f"actor-{i}"),
-                                f"actor/actor-{i}")
+        for index, ident in enumerate(self.actor_ids(), start=self.args.first_actor):
+            self.supervisor.add("actor", ident, self.service_argv("actors", ["--index", str(index)], ident), f"actor/{ident}")
         return bus
 
     def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:
@@ -305,6 +390,9 @@ class Launcher:
         evaluator writes it before it publishes it, so a lost message does not matter)."""
         if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
             return True
+        last = monitor.stats.get("evaluator/0", {}).get("last") or {}  # for a launcher that joined after it went by
+        if isinstance(last.get("epoch"), int) and last["epoch"] >= self.config.final_epoch:
+            return True
         evaluator = next((c for c in self.supervisor.children if c.role == "evaluator"), None)
         if evaluator is not None and evaluator.proc.poll() is not None:
             results = read_evaluations(os.path.join(self.run_dir, "evaluations.jsonl"))
@@ -312,12 +400,26 @@ class Launcher:
         return False
 
     def run_over(self, monitor: Monitor) -> bool:
-        """The final test epoch is in, and the final test after it (when the run has one)."""
-        return self.final_epoch_in(monitor) and (self.config.final_test_episodes == 0
-                                                 or final_test_done(self.run_dir, self.config.final_epoch))
+        """The final test epoch is in, and the final test after it (when the run has one): on
+        disk where this launcher runs the evaluator; elsewhere, the evaluator's stop after it."""
+        if not self.final_epoch_in(monitor):
+            return False
+        if "evaluator" not in self.roles:
+            # Its stop, or its token gone once the final epoch is in: the end does not hang on one message.
+            return self.heard_stop() or "evaluator/0" not in self.alive.poll()
+        return self.config.final_test_episodes == 0 or final_test_done(self.run_dir, self.config.final_epoch)
+
+    def heard_stop(self) -> bool:
+        """Without the evaluator: whether the run's stop has come on the bus (the evaluator's at
+        the run's end, or a launcher's as it stops the run). The evaluator's launcher does not
+        listen: it ends the run itself, and a stray stop only makes its services exit early, to
+        be restarted (docs/RELIABILITY.md)."""
+        if self.control is not None:
+            self.stop_heard |= any(m["command"] == "stop" for _, m in self.control.poll())
+        return self.stop_heard
 
     def stop_all(self, bus: Bus | None) -> None:
-        if bus is not None:
+        if bus is not None and self.stops_run:
             try:
                 bus.send(bus.keys.control, "control", command="stop")
             except Exception:
@@ -360,10 +462,8 @@ def _check_initial_weights(config) -> None:
 def main(argv=None) -> int:
     args = parse(argv)
     launcher = Launcher(args)
-    c = launcher.config
-    practice = f" (actors also practise on {', '.join(c.practice_sets)})" if c.practice_sets else ""
-    print(f"run {launcher.run}: {c.task}{practice}, {c.agent}, reward {c.reward}, preset {c.preset}, {c.actors} actors, "
-          f"{c.total_steps:,} steps\nrun directory {launcher.run_dir}", flush=True)
+    if launcher.home:  # elsewhere, once the configuration has come from the bus
+        _print_header(launcher)
     if launcher.continued:
         print("continuing the run in this directory: its learner checkpoint, replay snapshot and test epochs are picked up"
               + (f" (changed since: {', '.join(launcher.changed)})" if launcher.changed else ""), flush=True)
@@ -377,9 +477,13 @@ def main(argv=None) -> int:
     try:
         bus = launcher.start()
         if bus is not None:
-            curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect)
+            c = launcher.config
+            if not launcher.home:
+                _print_header(launcher)
+            # The run's curves are its home's; a launcher that joins writes only its logs and summary.
+            curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect) if launcher.home else None
             monitor = Monitor(bus, c.total_steps, curves)
-            heartbeat = Heartbeat(bus, "launcher", "0")
+            heartbeat = Heartbeat(bus, "launcher", launcher.stats_id)
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.
             deadline = time.monotonic() + 10
@@ -391,7 +495,7 @@ def main(argv=None) -> int:
                        smoothing=0.05, mininterval=0.5 if sys.stderr.isatty() else 15.0)
             while not launcher.interrupted:
                 monitor.poll()
-                if launcher.run_over(monitor):
+                if launcher.run_over(monitor) or launcher.heard_stop():
                     break
                 if launcher.supervise(monitor.seen_at, budget_done=monitor.env_steps >= c.total_steps):
                     break
@@ -426,14 +530,22 @@ def main(argv=None) -> int:
         if launcher.bus is not None:
             launcher.bus.close()
         launcher.remove_endpoint()
-    evaluations = read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl"))
+    c = launcher.config  # None: a launcher that joined was stopped before the run's configuration came
+    evaluator_here = "evaluator" in launcher.roles
+    # The test epochs: the evaluator's file where it runs, else those heard on the bus (a launcher that joined late heard fewer).
+    evaluations = (read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl")) if evaluator_here
+                   else list(monitor.evaluations) if monitor else [])
+    ended_early = launcher.stop_heard and not (monitor is not None and launcher.final_epoch_in(monitor))
     restarts = launcher.supervisor.summary()
     summary = {
         "run": launcher.run, "run_dir": launcher.run_dir, "interrupted": launcher.interrupted,
-        "failed": launcher.failed, "env_steps": monitor.env_steps if monitor else 0,
-        "config": json.loads(c.to_json()), "final_evaluation": evaluations[-1] if evaluations else None,
+        "roles": list(launcher.roles), "hub": not args.connect,
+        "actors": launcher.actor_ids() if c is not None and "actor" in launcher.roles else [],  # this launcher's own
+        "failed": launcher.failed, "run_stopped_before_its_end": ended_early, "env_steps": monitor.env_steps if monitor else 0,
+        "config": json.loads(c.to_json()) if c else None, "final_evaluation": evaluations[-1] if evaluations else None,
         "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
-        "skipped_epochs": sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations}),
+        "skipped_epochs": (sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations})
+                           if evaluator_here else None),
         "restarts": restarts, "token_losses": launcher.supervisor.token_losses,
         "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
         "final_stats": dict(monitor.stats) if monitor else {},  # each service's last stats message
@@ -444,7 +556,14 @@ def main(argv=None) -> int:
         name = launcher.failed.split()[0]
         print(f"error: {launcher.failed}; the end of its log:\n{launcher.tail(name)}", file=sys.stderr)
         return 1
-    _print_summary(launcher, evaluations)
+    if ended_early:
+        print(f"the run was stopped before its final test epoch (a stop on the bus); this launcher's logs and summary: "
+              f"{launcher.run_dir}", file=sys.stderr)
+        return 1
+    if evaluator_here:
+        _print_summary(launcher, evaluations)
+    elif c is not None:
+        _print_joined_summary(launcher, evaluations)
     if restarts:
         print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
               + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
@@ -482,6 +601,32 @@ def _agent_gif(run_dir: str) -> str:
         return write_gif(run_dir) + " (the newest tested agent on each target)"
     except (SystemExit, OSError, ValueError, KeyError) as error:
         return f"no GIF ({error})"
+
+
+def _print_header(launcher: Launcher) -> None:
+    c = launcher.config
+    practice = f" (actors also practise on {', '.join(c.practice_sets)})" if c.practice_sets else ""
+    actors = f"{c.actors} actors, " if launcher.roles == ROLES else ""  # else: this launcher's own, below
+    print(f"run {launcher.run}: {c.task}{practice}, {c.agent}, reward {c.reward}, preset {c.preset}, {actors}"
+          f"{c.total_steps:,} steps\nrun directory {launcher.run_dir}", flush=True)
+    if launcher.roles != ROLES:
+        actors = f" ({', '.join(launcher.actor_ids())})" if "actor" in launcher.roles else ""
+        hub = f", joined at {launcher.args.connect}" if launcher.args.connect else ", and the hub"
+        print(f"this launcher: {', '.join(launcher.roles)}{actors}{hub}", flush=True)
+
+
+def _print_joined_summary(launcher: Launcher, evaluations: list[dict]) -> None:
+    """A launcher without the evaluator: the run's end as heard on the bus, and where this host's files are."""
+    last = evaluations[-1] if evaluations else None
+    if launcher.interrupted:
+        pass  # said above; the run goes on without this launcher's actors, or stops with its other roles
+    elif last:
+        print(f"the run ended: final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f} "
+              f"(paper's SR {paper_sr(last):.3f}) over {last['episodes']} episodes")
+    else:
+        print("the run ended (its final test epoch went by before this launcher heard it)")
+    print(f"this launcher ran {', '.join(launcher.roles)}; its logs and summary: {launcher.run_dir}; the run's results "
+          "(evaluations, best agent, final test) are in the run directory of its evaluator's host")
 
 
 def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:

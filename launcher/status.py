@@ -49,12 +49,15 @@ def report(alive: list[str], stats: dict[str, dict]) -> str:
 
 
 def _launcher(stats: dict) -> list[str]:
-    launcher = stats.get("launcher/0")
-    if not launcher:
-        return []
-    recent = "; ".join(f"{r['name']} {r['reason']}" + (f", back after {r['back_after_s']} s" if r.get("back_after_s") else "")
-                       for r in launcher["recent_restarts"])
-    return [f"launcher: {launcher['children']} services running, {launcher['restarts']} restarts" + (f" (recent: {recent})" if recent else "")]
+    """A line per launcher: the run's home is launcher/0; one on another host (--roles) has its host's id."""
+    lines = []
+    for key in sorted(k for k in stats if k.startswith("launcher/")):
+        launcher = stats[key]
+        recent = "; ".join(f"{r['name']} {r['reason']}" + (f", back after {r['back_after_s']} s" if r.get("back_after_s") else "")
+                           for r in launcher["recent_restarts"])
+        lines.append(f"{'launcher' if key == 'launcher/0' else key}: {launcher['children']} services running, "
+                     f"{launcher['restarts']} restarts" + (f" (recent: {recent})" if recent else ""))
+    return lines
 
 
 def _replay(stats: dict) -> list[str]:
