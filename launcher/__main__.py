@@ -480,9 +480,11 @@ def main(argv=None) -> int:
             c = launcher.config
             if not launcher.home:
                 _print_header(launcher)
-            # The run's curves are its home's; a launcher that joins writes only its logs and summary.
-            curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect) if launcher.home else None
-            monitor = Monitor(bus, c.total_steps, curves)
+            # Subscribed before the curves open (tensorboardX imports torch: seconds), so that no
+            # early test epoch goes by unseen. The run's curves are its home's; a launcher that
+            # joins writes only its logs and summary.
+            monitor = Monitor(bus, c.total_steps)
+            curves = monitor.curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect) if launcher.home else None
             heartbeat = Heartbeat(bus, "launcher", launcher.stats_id)
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.

@@ -5,6 +5,11 @@ One recording (id ``<run>-training``) saved to ``<run-dir>/training.rrd`` and, w
 test-epoch SR (strict and the paper's), OR, the best SR so far and the held-out set's SR and OR
 where the run has one, learner loss and mean Q, actors' epsilon, replay
 size, weight version, training-episode success. A blueprint lays them out as a grid of plots.
+
+The same scalars, under the same names, also go to TensorBoard event files in
+``<run-dir>/tensorboard`` (tensorboardX; ``tensorboard --logdir runs/`` compares runs), with
+the environment steps as TensorBoard's step. tensorboardX imports torch, so it is imported
+here, when a run's curves open (after the services have started), not with the launcher.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import os
 import rerun as rr
 import rerun.blueprint as rrb
 
+TENSORBOARD_DIR = "tensorboard"
 PLOTS = (
     ("eval", "Test epochs: SR (strict, paper), OR, held-out"),
     ("train", "Training episodes: success (moving mean)"),
@@ -28,24 +34,31 @@ PLOTS = (
 
 class TrainingCurves:
     def __init__(self, run_dir: str, run: str, connect_url: str | None = None):
+        from tensorboardX import SummaryWriter
+
         self.path = os.path.join(run_dir, "training.rrd")
+        self.tensorboard = SummaryWriter(logdir=os.path.join(run_dir, TENSORBOARD_DIR), flush_secs=10)
         self.rec = rr.RecordingStream("target-stacking", recording_id=f"{run}-training")
         sinks = [rr.FileSink(self.path)]
         if connect_url:
             sinks.append(rr.GrpcSink(connect_url))
         self.rec.set_sinks(*sinks)
         self.rec.send_blueprint(rrb.Blueprint(rrb.Grid(*[rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS])))
-        self.steps = 0
+        self.steps = self._step = 0
         self._successes: list[float] = []  # the last 100 training episodes
         self._episodes = 0
 
-    def _at(self, env_steps: int) -> None:
+    def _at(self, env_steps: int, exact: bool = False) -> None:
+        """Log what follows at ``env_steps``: exactly there (a test epoch, at its boundary),
+        or, for running stats that may arrive late, at the newest step seen so far."""
         self.steps = max(self.steps, int(env_steps))
-        self.rec.set_time("env_steps", sequence=self.steps)
+        self._step = int(env_steps) if exact else self.steps
+        self.rec.set_time("env_steps", sequence=self._step)
 
     def _scalar(self, path: str, value) -> None:
         if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             self.rec.log(path, rr.Scalars(float(value)))
+            self.tensorboard.add_scalar(path, float(value), global_step=self._step)
 
     def stats(self, role: str, source: str, fields: dict, env_steps: int) -> None:
         self._at(env_steps)
@@ -61,7 +74,7 @@ class TrainingCurves:
             self._scalar(f"actors/epsilon/{source}", fields.get("epsilon"))
 
     def evaluation(self, fields: dict) -> None:
-        self._at(fields["env_steps"])
+        self._at(fields["env_steps"], exact=True)
         self._scalar("eval/SR", fields["SR"])
         self._scalar("eval/SR_paper", fields.get("SR_paper"))
         self._scalar("eval/OR", fields.get("OR"))
@@ -81,5 +94,6 @@ class TrainingCurves:
             self._scalar("train/success", sum(self._successes) / len(self._successes))
 
     def close(self) -> None:
+        self.tensorboard.close()
         self.rec.flush()
         self.rec.disconnect()

@@ -26,8 +26,9 @@ MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 
 
 class Monitor:
-    def __init__(self, bus: Bus, total_steps: int, curves=None):
-        self.bus, self.total_steps, self.curves = bus, total_steps, curves
+    def __init__(self, bus: Bus, total_steps: int):
+        self.bus, self.total_steps = bus, total_steps
+        self.curves = None  # the run's TrainingCurves, set once they are open (they take seconds)
         # Monitoring: a flood must not hold the senders, nor the launcher's own heartbeat (a
         # put on stats/** from the thread that drains this inbox: Bus.subscribe). A heartbeat
         # lost to a flood is one of many before a service counts as hung; a lost evaluation is
@@ -150,11 +151,11 @@ def main(argv=None) -> int:
                 return True
             return bool(results) and any(e["epoch"] >= final for e in read_evaluations(results))
 
+        monitor = Monitor(bus, config.total_steps)  # subscribed first: the curves take seconds to open
         if args.run_dir:
             from launcher.curves import TrainingCurves
 
-            curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
-        monitor = Monitor(bus, config.total_steps, curves)
+            curves = monitor.curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
         if over():
             print(f"run {args.run} is already over: its final test epoch ({final}) is in {results}; "
                   "start a new run under another name (see the README)", flush=True)

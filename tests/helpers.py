@@ -91,3 +91,26 @@ def check_run_dir(run):
     best = checkpoint.load(str(run / "best.pt"))
     assert best["epoch"] == best_evaluation(evaluations)["epoch"]  # the best, not just one of them
     return evaluations
+
+
+def tensorboard_scalars(logdir) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar in a directory's TensorBoard event files, by tag: (step, value) pairs.
+    Reads the TFRecord framing (length, its CRC, the record, its CRC) and tensorboardX's
+    Event message: what TensorBoard itself reads."""
+    import glob
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(glob.glob(os.path.join(str(logdir), "events.out.tfevents.*"))):
+        data = open(path, "rb").read()
+        at = 0
+        while at + 12 <= len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event()
+            event.ParseFromString(data[at + 12:at + 12 + length])
+            at += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars

@@ -7,7 +7,7 @@ import psutil
 import pytest
 import torch
 
-from tests.helpers import check_run_dir, launch, tail, wait_for, wait_for_launcher
+from tests.helpers import check_run_dir, launch, tail, tensorboard_scalars, wait_for, wait_for_launcher
 
 
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
@@ -27,6 +27,10 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
     assert summary["restarts"] == []
     assert summary["token_losses"] == []  # a healthy run: every service's token held throughout
+    # The curves also went to TensorBoard, against environment steps: each test epoch's SR.
+    scalars = tensorboard_scalars(tmp_path / "run" / "tensorboard")
+    assert [step for step, _ in scalars.get("eval/SR", [])] == [e["env_steps"] for e in evaluations], sorted(scalars)
+    assert {"eval/SR_paper", "learner/loss", "replay/size", "actors/epsilon/actor-0"} <= set(scalars), sorted(scalars)
     # The learning rate followed replay's step clock from 5e-4 down towards 1e-4 at 3,000 steps
     # (the learner's last batch may come before the last steps: the grid world's actors outrun it).
     assert 1e-4 * 0.999 <= summary["final_stats"]["learner/0"]["lr"] < 4e-4, summary["final_stats"]["learner/0"]
