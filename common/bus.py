@@ -34,6 +34,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Zenoh's framing on top of the largest payload the wire accepts.
 RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
 UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
+ACCEPT_PENDING, ACCEPT_TIMEOUT_MS = 4096, 5000  # handshakes under way at once, and how long one may take
 MISS_HEARTBEAT_S = 1.0  # how often a cached publisher tells its subscribers its last sequence number
 
 
@@ -206,6 +207,15 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     # A message larger than the wire ever carries is dropped by Zenoh as it arrives, before it
     # is reassembled and copied (the default limit is 1 GiB: a 100 MiB put cost the hub 120 MB).
     _insert(config, "transport/link/rx/max_message_size", RX_MESSAGE_LIMIT, source)
+    # No shared-memory transport: nothing here puts payloads in shared memory, and each session
+    # that negotiates it cost the hub a mapping; ~350 idle sessions of one client made it
+    # refuse every new one, the learner's included (measured; without it, 600 and more got in).
+    _insert(config, "transport/shared_memory/enabled", False, source)
+    # Connections that never finish their handshake (a flood of bare TCP sockets) hold one of
+    # the hub's pending slots until the accept timeout: 200 of them made it refuse new
+    # sessions at once under Zenoh's defaults (100 slots, 10 s).
+    _insert(config, "transport/unicast/accept_pending", ACCEPT_PENDING, source)
+    _insert(config, "transport/unicast/accept_timeout", ACCEPT_TIMEOUT_MS, source)
     if mode == "peer" and not listen and "listen" not in tree:
         _insert(config, "listen/endpoints", [], source)  # Zenoh's default for a peer: tcp/[::]:0, every interface
     _insert_tree(config, tree, source)

@@ -157,7 +157,7 @@ def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
     """Zenoh's ``access_control`` section: deny by default, then one rule per user and
     permission kind, for that user only (``users``: a role's, or one actor's, whose rules
     name its own id)."""
-    from common.bus import Keys
+    from common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, Keys
 
     keys = Keys(run)
     rules, subjects, policies = [], [], []
@@ -257,7 +257,7 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
     the image's user: ``image_user_id``); ``actors``: ids that get an identity of their own
     (``<id>.json5``); ``shared_actor``: also the shared ``actor.json5`` (default: only when
     no actor id is given). Refuses to overwrite a directory that has secrets."""
-    from common.bus import Keys
+    from common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, Keys
 
     Keys(run)  # the run name is valid
     actors = list(actors)
@@ -286,6 +286,9 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
             "link": {"tls": {"listen_certificate": f"{seen}/router.pem", "listen_private_key": f"{seen}/router.key",
                              "root_ca_certificate": f"{seen}/ca.pem"}},
             "auth": {"usrpwd": {"dictionary_file": f"{seen}/passwords.txt"}},
+            # As common/bus.py sets for the project's own hub: for zenohd, which reads only this file.
+            "shared_memory": {"enabled": False},
+            "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS},
         },
         "access_control": access_control(run, actors, shared_actor),
         "plugins_loading": {"enabled": False},  # zenohd: no REST API, no storages

@@ -583,3 +583,46 @@ def test_a_profile_without_an_identity_for_every_actor_is_refused_before_the_run
                             cwd=ROOT, capture_output=True, text=True, timeout=120, env=dict(os.environ, HOME=str(tmp_path)))
     assert result.returncode != 0 and "no identity for actor-1" in result.stderr, result.stderr[-2000:]
     assert time.monotonic() - started < 60 and not (tmp_path / "run" / "summary.json").exists()
+
+
+def test_a_flood_of_idle_sessions_and_bare_sockets_does_not_lock_a_service_out(tmp_path):
+    """Hundreds of idle Zenoh sessions (Zenoh's default settings, as anyone's client has) and
+    bare TCP connections that never finish a handshake: a service still opens its session
+    within seconds, and its messages arrive (once ~350 such sessions locked every newcomer out,
+    and 200 bare sockets made the hub refuse new sessions at once)."""
+    import socket
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
+                           stdout=open(tmp_path / "hub.log", "wb"), stderr=subprocess.STDOUT)
+    flood, sockets, buses = [], [], []
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                sockets.append(socket.create_connection(("127.0.0.1", port), timeout=1))
+                break
+            except OSError:
+                assert time.monotonic() < deadline, (tmp_path / "hub.log").read_text()
+                time.sleep(0.2)
+        for _ in range(450):
+            flood.append(zenoh.open(client_config(endpoint)))
+        sockets += [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(300)]
+        started = time.monotonic()
+        buses = [open_bus(RUN, threading.Event(), connect=[endpoint], timeout=20) for _ in range(2)]
+        assert time.monotonic() - started < 10
+        inbox = buses[1].subscribe(buses[1].keys.control, "control")
+        time.sleep(0.5)
+        buses[0].send(buses[0].keys.control, "control", command="stop")
+        message = inbox.wait(5)
+        assert message is not None and message["command"] == "stop"  # the service's session works
+    finally:
+        for bus in buses:
+            bus.close()
+        for session in flood:
+            session.close()
+        for s in sockets:
+            s.close()
+        hub.terminate()
+        hub.wait(timeout=30)
