@@ -46,8 +46,12 @@ x-healthcheck: &healthcheck
 services:
   zenoh:
     image: eclipse/zenoh:1.10.2
-    # No REST API: it would let anyone who reaches it read and write the bus.
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    # No REST API: it would let anyone who reaches it read and write the bus. No shared-memory
+    # transport and room for 4,096 handshakes at once (5 s each), as the project's own hub has:
+    # under Zenoh's defaults ~350 idle sessions, or 200 stalled connections, locked newcomers out.
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none",
+              "--cfg=transport/shared_memory/enabled:false", "--cfg=transport/unicast/accept_pending:4096",
+              "--cfg=transport/unicast/accept_timeout:5000"]
     # Its port is published in docker-compose.override.yml (read by a plain `docker compose up`).
 
   replay:
