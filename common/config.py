@@ -17,7 +17,8 @@ import tomllib
 from typing import Any
 
 from common import wire
-from envs import REWARD_MODES
+from envs import spec
+from envs.spec import REWARD_MODES, TASK_FORMS
 
 PRESETS = ("fast", "paper")
 AGENTS = ("gdqn", "dqn")
@@ -25,7 +26,6 @@ NETWORKS = ("mlp", "cnn")
 DEVICES = ("auto", "cpu", "cuda")
 # The fields with a fixed set of values: resolve() checks them, --help lists them.
 CHOICES = {"reward": REWARD_MODES, "agent": AGENTS, "preset": PRESETS, "network": NETWORKS, "device": DEVICES}
-TASK_FORMS = ("stacking-2", "stacking-3", "stacking-4", "stacking:SET", "grid-N")
 # Fields a former version had, each with the value at which it changed nothing: saved agents
 # and run directories that carry one at that value still load (TrainConfig.from_json).
 REMOVED_FIELDS = {"egocentric_rows": False}
@@ -244,17 +244,15 @@ class TrainConfig:
     # -- derived views ------------------------------------------------------------------------
     @property
     def is_grid(self) -> bool:
-        return self.task.startswith("grid-")
+        return spec.is_grid_task(self.task)
 
     @property
     def target_set(self) -> str:
-        if self.task.startswith("stacking:"):
-            return self.task.split(":", 1)[1]
-        return f"paper-{self.task.split('-')[1]}"
+        return spec.task_target_set(self.task)
 
     @property
     def grid_size(self) -> int:
-        return int(self.task.split("-")[1])
+        return spec.task_grid_size(self.task)
 
     @property
     def goal_conditioned(self) -> bool:
@@ -279,7 +277,10 @@ class TrainConfig:
         }
 
     def make_env(self, target_set: str | None = None, **extra):
-        """The run's environment; ``target_set`` swaps the training targets for another set."""
+        """The run's environment; ``target_set`` swaps the training targets for another set.
+
+        Only actors and the evaluator build environments: the simulator is imported here, on
+        the first call, so that reading the configuration loads none."""
         import envs
 
         env_id, kwargs = self.env_id_and_kwargs(target_set)
@@ -290,7 +291,8 @@ class TrainConfig:
         return () if self.practice_targets in ("", "none") else tuple(self.practice_targets.split(","))
 
     def make_actor_env(self):
-        """The environment actors train in: the task's targets plus ``practice_targets``."""
+        """The environment actors train in: the task's targets plus ``practice_targets``
+        (building them is the simulator's business, imported here as in ``make_env``)."""
         if not self.practice_sets:
             return self.make_env()
         from envs.targets import get_target_set
@@ -333,20 +335,11 @@ class TrainConfig:
     def resolve(self) -> "TrainConfig":
         """A copy with every ``None`` filled in and every value checked."""
         c = dataclasses.replace(self)
-        if not (
-            re.fullmatch(r"stacking-[234]", c.task)
-            or re.fullmatch(r"stacking:[\w-]+", c.task)
-            or re.fullmatch(r"grid-\d+", c.task)
-        ):
-            raise ValueError(
-                f"unknown task {c.task!r}; allowed: stacking-2, stacking-3, stacking-4, "
-                "stacking:<target set>, grid-N (N >= 2)"
-            )
+        spec.check_task_name(c.task)
         if c.is_grid and c.grid_size < 2:
             raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
         if c.heldout_targets is None:
-            random_set = re.fullmatch(r"random-(\d+)(-more)?", "" if c.is_grid else c.target_set)
-            c.heldout_targets = f"random-{random_set.group(1)}-heldout" if random_set else "none"
+            c.heldout_targets = (None if c.is_grid else spec.heldout_set_of(c.target_set)) or "none"
         if c.is_grid:
             for field, given in (("heldout_targets", c.heldout_targets != "none"),
                                  ("practice_targets", bool(c.practice_sets))):
@@ -354,9 +347,7 @@ class TrainConfig:
                     raise ValueError(f"{field} is for stacking tasks; the grid world has no target sets, "
                                      f"got {getattr(c, field)!r}")
         else:
-            from envs.targets import target_set_names
-
-            known = target_set_names()  # by name: building a random set runs physics
+            known = spec.target_set_names()  # by name: building a random set runs physics
             if c.target_set not in known:
                 raise ValueError(f"unknown target set {c.target_set!r} (task {c.task!r}); allowed: {', '.join(known)}")
             if c.heldout_targets != "none":
@@ -454,14 +445,12 @@ class TrainConfig:
                 f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
             )
         if not c.is_grid and c.network == "mlp":
-            from envs.targets import GRID_HEIGHT, GRID_WIDTH
-
             # Actors pool frames before the wire; that is exact (the same input the network
             # would compute itself) only when every pool x pool square lies in one grid cell.
-            cells = GRID_WIDTH * c.pool
-            if GRID_WIDTH != GRID_HEIGHT or c.image_size % cells:
+            cells = spec.GRID_WIDTH * c.pool
+            if spec.GRID_WIDTH != spec.GRID_HEIGHT or c.image_size % cells:
                 raise ValueError(f"image_size {c.image_size} with pool {c.pool}: pooling is exact only when each "
-                                 f"{c.pool}x{c.pool} square lies in one of the {GRID_WIDTH} grid cells across, i.e. "
+                                 f"{c.pool}x{c.pool} square lies in one of the {spec.GRID_WIDTH} grid cells across, i.e. "
                                  f"image_size a multiple of {cells}")
         return c
 

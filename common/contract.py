@@ -21,10 +21,8 @@ import functools
 import numpy as np
 
 from common.wire import WireError, check_name
-from envs import STEP_REWARD_BOUNDS
+from envs.spec import GRID_WORLD_ACTIONS, STACKING_ACTIONS, STEP_REWARD_BOUNDS  # noqa: F401  (re-exported)
 
-STACKING_ACTIONS = ("left", "right", "down")
-GRID_ACTIONS = ("left", "right", "up", "down")
 MAX_CHUNK_TRANSITIONS = 65_536  # far above send_every; bounds the work one message can cause
 
 
@@ -59,7 +57,7 @@ class DataContract:
         return cls(
             observation_shape=(side, side),
             frame_shape=(side // pool, side // pool),
-            action_names=GRID_ACTIONS if config.is_grid else STACKING_ACTIONS,
+            action_names=GRID_WORLD_ACTIONS if config.is_grid else STACKING_ACTIONS,
             gamma=float(config.gamma),
             n_step=int(config.n_step),
             reward=config.reward,

@@ -22,6 +22,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from common import wire
+from envs.spec import MOVING as MOVING_BLOCK
+from envs.spec import STRUCTURE as PLACED_BLOCK
 
 
 class QNetwork(nn.Module):
@@ -111,7 +113,6 @@ class QNetwork(nn.Module):
         return self.body(self.prepare(obs, goal))
 
 
-MOVING_BLOCK = 128  # the moving block's grey level in a stacking observation (envs/stacking.py)
 WALL = 64.0  # what the egocentric view shows outside the scene, in the observation
 
 
@@ -125,9 +126,6 @@ def moving_block_column(obs):
         found = column.any(-1)
         return torch.where(found, column.float().argmax(-1), torch.full_like(found, width // 2, dtype=torch.long))
     return int(column.argmax()) if column.any() else width // 2
-
-
-PLACED_BLOCK = 255  # a placed block's grey level in a stacking observation (envs/stacking.py)
 
 
 def remaining_goal(obs, goal):

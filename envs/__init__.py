@@ -1,21 +1,19 @@
 """The environments: pybullet target stacking and the goal grid world.
 
 Importing the package is cheap (no pybullet, no Gymnasium): the replay server and the learner
-read the names below through the run configuration without loading any simulator.
+read the task's facts (``envs.spec``: actions, grid, reward modes, target-set names) through
+the run configuration without loading any simulator.
 ``make(task_id, **options)`` registers ``TargetStacking-v0`` and ``GoalGridWorld-v0`` with
 Gymnasium on first use and builds one; ``register()`` only registers them (for
 ``gymnasium.make`` or ``check_env``).
 
-Modules: ``stacking`` (the task), ``physics`` (pybullet: placement, stability, rendering),
+Modules: ``spec`` (the tasks' facts, which the others import), ``stacking`` (the task),
+``physics`` (pybullet: placement, stability, rendering),
 ``targets`` (target structures and named sets), ``shaping`` (rewards), ``gridworld``,
 ``builder`` (a scripted policy that builds any target), ``checks`` (step-argument checks).
 """
 from __future__ import annotations
 
-REWARD_MODES = ("sparse", "overlap", "distance")
-# The lowest and highest reward of one step, per mode (envs/shaping.py): the completion reward
-# (0 or 1) plus, when shaped, a term of -1, 0 or +1. The grid world pays 0 or 1, as sparse.
-STEP_REWARD_BOUNDS = {"sparse": (0.0, 1.0), "overlap": (-1.0, 2.0), "distance": (-1.0, 2.0)}
 ENV_IDS = {"TargetStacking-v0": "envs.stacking:TargetStackingEnv", "GoalGridWorld-v0": "envs.gridworld:GoalGridWorldEnv"}
 
 

@@ -14,14 +14,6 @@ ORIENTATIONS = (LYING, STANDING)
 BLOCK_LENGTH = 5  # grid units; the block's height is 1 and its depth 2
 BLOCK_DEPTH = 2
 
-# A block's moves, the stacking task's actions: one grid unit sideways or down. Here, not in
-# envs/stacking.py, so that the learner (which mirrors left and right) loads no simulator.
-ACTIONS = ("left", "right", "down")
-LEFT, RIGHT, DOWN = range(3)
-
-GRID_WIDTH = 16
-GRID_HEIGHT = 16
-
 
 def block_extent(orientation: str) -> tuple[int, int]:
     """Width and height in grid units of a block seen from the front."""

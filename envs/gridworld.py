@@ -19,8 +19,9 @@ import gymnasium as gym
 import numpy as np
 
 from envs.checks import check_step
+from envs.spec import GRID_WORLD_ACTIONS as ACTIONS
+from envs.spec import GRID_WORLD_MARK
 
-ACTIONS = ("left", "right", "up", "down")
 _MOVES = ((0, -1), (0, 1), (-1, 0), (1, 0))  # (row, column) steps; row 0 is the top
 
 
@@ -52,7 +53,7 @@ class GoalGridWorldEnv(gym.Env):
 
     def _plane(self, cell) -> np.ndarray:
         plane = np.zeros((self.size, self.size), dtype=np.uint8)
-        plane[cell] = 255
+        plane[cell] = GRID_WORLD_MARK
         return plane
 
     def _observation(self) -> dict[str, np.ndarray]:

@@ -20,10 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from envs import REWARD_MODES  # defined where the package is cheap to import
-
-STRUCTURE = 255
-MOVING = 128
+from envs.spec import MOVING, REWARD_MODES, STRUCTURE  # noqa: F401  (MOVING re-exported)
 
 
 def check_reward_mode(mode: str) -> str:

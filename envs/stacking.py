@@ -36,9 +36,10 @@ import gymnasium as gym
 import numpy as np
 
 from envs import shaping
-from envs.blocks import ACTIONS, DOWN, LEFT, RIGHT  # noqa: F401  (re-exported: the task's action set)
 from envs.checks import check_step
 from envs.physics import PhysicsParams, PhysicsWorld
+from envs.spec import DOWN, LEFT, MOVING, RIGHT, STRUCTURE  # noqa: F401  (re-exported: the action ids)
+from envs.spec import STACKING_ACTIONS as ACTIONS
 from envs.targets import (
     GRID_HEIGHT,
     GRID_WIDTH,
@@ -138,7 +139,7 @@ class TargetStackingEnv(gym.Env):
         self.world = PhysicsWorld(physics)
         self._pixels = pixel_index(grid_width, grid_height, self.image_size)
         self.pixels_per_cell = _pixels_per_cell(self._pixels, grid_width, self.image_size)
-        self._goal_images = [self._draw(t.occupancy(grid_width, grid_height) * 255) for t in self.targets]
+        self._goal_images = [self._draw(t.occupancy(grid_width, grid_height) * STRUCTURE) for t in self.targets]
         self._distance_fields: dict[int, np.ndarray] = {}
         image = gym.spaces.Box(0, 255, (self.image_size, self.image_size), np.uint8)
         self.observation_space = gym.spaces.Dict(
@@ -170,7 +171,7 @@ class TargetStackingEnv(gym.Env):
             scene = structure.copy()
         else:
             cells = self._cells.copy()
-            paint(cells, self._moving, shaping.MOVING)
+            paint(cells, self._moving, MOVING)
             scene = self._draw(cells)
         return {
             "observation": scene,
@@ -277,7 +278,7 @@ class TargetStackingEnv(gym.Env):
             self._moving = None
             return "collapse"
         self._placed.append(block)
-        paint(self._cells, block, shaping.STRUCTURE)
+        paint(self._cells, block, STRUCTURE)
         self._moving = None
         if len(self._placed) == len(self.target.blocks):
             exact = np.array_equal(self._cells > 0, self.target.occupancy(self.grid_width, self.grid_height))

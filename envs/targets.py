@@ -35,13 +35,18 @@ import numpy as np
 
 from envs.blocks import (  # noqa: F401  (re-exported: the geometry is part of what a target is)
     BLOCK_LENGTH,
-    GRID_HEIGHT,
-    GRID_WIDTH,
     LYING,
     ORIENTATIONS,
     STANDING,
     Block,
     block_extent,
+)
+from envs.spec import (  # noqa: F401  (re-exported: the scene's grid and the sets' names)
+    GRID_HEIGHT,
+    GRID_WIDTH,
+    PAPER_BLOCK_COUNTS,
+    RANDOM_BLOCK_COUNTS,
+    target_set_names,
 )
 
 
@@ -140,10 +145,11 @@ PAPER_TARGETS: dict[int, tuple[Target, ...]] = {
     ),
 }
 
+assert tuple(PAPER_TARGETS) == PAPER_BLOCK_COUNTS, "envs.spec names the paper's target groups"
+
 RANDOM_POOL_SEED = 0
 RANDOM_POOL_ATTEMPTS = 400
 MORE_POOL_ATTEMPTS = 2000
-RANDOM_BLOCK_COUNTS = (2, 3, 4, 5, 6)
 
 
 def is_held_out(target: Target, width: int = GRID_WIDTH, height: int = GRID_HEIGHT) -> bool:
@@ -228,13 +234,6 @@ def _random_pool(n_blocks: int) -> tuple[Target, ...]:
 def _more_pool(n_blocks: int) -> tuple[Target, ...]:
     found = random_targets(n_blocks, MORE_POOL_ATTEMPTS, RANDOM_POOL_SEED + 100 + n_blocks)
     return tuple(dataclasses.replace(t, name=f"r{n_blocks}m-{i:04d}") for i, t in enumerate(found) if not is_held_out(t))
-
-
-def target_set_names() -> list[str]:
-    names = [f"paper-{n}" for n in PAPER_TARGETS]
-    for n in RANDOM_BLOCK_COUNTS:
-        names += [f"random-{n}", f"random-{n}-heldout", f"random-{n}-more"]
-    return names
 
 
 def get_target_set(name: str) -> tuple[Target, ...]:

@@ -34,7 +34,7 @@ import torch
 from torch.nn import functional as F
 
 from common.networks import QNetwork
-from envs.blocks import LEFT, RIGHT
+from envs.spec import LEFT, RIGHT
 from learner import mlp_gradients
 
 

@@ -50,6 +50,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import NonSeekingReader
 
 from common.episode_buffer import expand_frames
+from envs.spec import STACKING_ACTIONS
 
 # One record per episode: a message per step was half of the writer's calls into the SDK.
 STEPS_SCHEMA = {
@@ -195,7 +196,7 @@ def save_blueprint(path: str, action_names) -> None:
     rerun_blueprint(action_names).save(APP_ID, path)
 
 
-def rerun_blueprint(action_names=("left", "right", "down")) -> rrb.Blueprint:
+def rerun_blueprint(action_names=STACKING_ACTIONS) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial2DView(origin="scene", name="Scene"), rrb.Spatial2DView(origin="target", name="Target")),

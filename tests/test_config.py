@@ -76,6 +76,32 @@ def test_replay_learner_recorder_and_launcher_load_no_simulator():
     assert result.stdout.strip() == "[]", result.stdout
 
 
+def test_the_task_spec_is_read_without_the_simulator_modules():
+    """Config, contract, networks, learner and recorder take the task's facts from ``envs.spec``
+    (issue 34): importing them, resolving a configuration and deriving its contract loads no
+    simulator module, and ``envs.spec`` itself loads nothing heavy (not even numpy)."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    heavy = ("pybullet", "gymnasium", "torch", "numpy", "scipy")
+    spec_alone = f"import sys\nimport envs.spec\nprint([m for m in {heavy!r} if m in sys.modules])\n"
+    result = subprocess.run([sys.executable, "-c", spec_alone], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", result.stdout
+
+    program = ("import sys\nimport common.config, common.contract, common.networks, learner.gdqn, recorder.episode_files\n"
+               "print('pybullet' in sys.modules, 'envs.blocks' in sys.modules)\n"
+               "from common.config import TrainConfig\nfrom common.contract import DataContract\n"
+               "for task in ('stacking-2', 'stacking:random-3', 'grid-5'):\n"
+               "    DataContract.from_config(TrainConfig(task=task).resolve())\n"
+               "print(sorted(m for m in sys.modules if m == 'pybullet' or m.startswith('envs.')))\n")
+    result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split("\n")[:2] == ["False False", "['envs.spec']"], result.stdout
+
+
 def test_the_learning_rate_falls_linearly_with_environment_steps_to_lr_final():
     constant = TrainConfig(task="stacking-2", lr=1e-3, preset="paper").resolve()
     assert constant.lr_final == 1e-3 and constant.learning_rate(10**9) == 1e-3

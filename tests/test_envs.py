@@ -55,6 +55,20 @@ def _drive(env, x):
         env.step(RIGHT if env._moving.x < x else LEFT)
 
 
+def test_the_environments_follow_the_task_spec():
+    """What envs.spec says of the tasks is what the environments do: actions, grid, grey levels."""
+    from envs import spec
+
+    env = make(target_set="paper-2", image_size=16)
+    obs, _ = env.reset(seed=0)
+    assert env.action_space.n == len(spec.STACKING_ACTIONS) and (env.grid_width, env.grid_height) == (spec.GRID_WIDTH, spec.GRID_HEIGHT)
+    assert set(np.unique(obs["observation"])) == {0, spec.MOVING} and set(np.unique(obs["desired_goal"])) == {0, spec.STRUCTURE}
+    grid = gym.make("GoalGridWorld-v0", size=5).unwrapped
+    obs, _ = grid.reset(seed=0)
+    assert grid.action_space.n == len(spec.GRID_WORLD_ACTIONS) and obs["observation"].max() == spec.GRID_WORLD_MARK
+    assert [f"paper-{n}" for n in PAPER_TARGETS] == spec.target_set_names()[: len(PAPER_TARGETS)]
+
+
 def test_side_hit_ends_episode_but_landing_places():
     env = _single_block_env(Block("standing", 7, 0), Block("lying", 0, 0))
     env.reset(seed=0)

@@ -20,9 +20,10 @@ import sys
 
 import numpy as np
 
+from envs.spec import GRID_WORLD_ACTIONS, STACKING_ACTIONS
 from recorder.episode_files import APP_ID, read_episodes, read_index, rerun_blueprint, write_rrd
 
-ACTIONS = {3: ("left", "right", "down"), 4: ("left", "right", "up", "down")}
+ACTIONS = {len(names): names for names in (STACKING_ACTIONS, GRID_WORLD_ACTIONS)}  # by the number of Q-values
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # how an MCAP file starts and how a finished one ends
