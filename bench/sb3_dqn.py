@@ -20,7 +20,7 @@ agent plays ``test_steps`` steps at ε ``eval_epsilon`` on a separate environmen
 (test time left out, as the issue that asked for this baseline says). A threshold is reached at
 the first test whose mean over the last ``--window`` tests is at or above it.
 
-Needs ``pip install -r requirements-bench.txt`` (stable-baselines3, pinned).
+Needs ``pip install -r requirements-test.txt`` (stable-baselines3, pinned; `make venv` installs it).
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         from stable_baselines3 import DQN
         from stable_baselines3.common.callbacks import BaseCallback
     except ImportError:
-        print("error: stable-baselines3 is not installed; pip install -r requirements-bench.txt", file=sys.stderr)
+        print("error: stable-baselines3 is not installed; pip install -r requirements-test.txt", file=sys.stderr)
         return 2
     import torch
 
