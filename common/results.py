@@ -138,3 +138,32 @@ def test_table(rows) -> list[str]:
                      f"{t['SR_paper']:.3f} ({plo:.2f}-{phi:.2f}) | "
                      f"{'-' if t.get('OR') is None else format(t['OR'], '.3f')} | {truncated / n if n else 0:.0%} |")
     return lines
+
+
+# -- a test epoch in words: the launcher's end-of-run lines, launcher.status and the evaluator's log
+def describe_rates(result: dict) -> str:
+    """A test result's success rates and overlap: ``SR x (paper's SR y), OR z`` (strict SR, the
+    paper's, and OR where the task measures one; the grid world does not)."""
+    text = f"SR {result['SR']:.3f} (paper's SR {paper_sr(result):.3f})"
+    return text if result.get("OR") is None else f"{text}, OR {result['OR']:.3f}"
+
+
+def describe_test_epoch(result: dict, label: str = "epoch", weights: bool = False) -> str:
+    """One test epoch (a line of ``evaluations.jsonl`` or an ``evaluation`` message) in words:
+    ``<label> E at S steps: SR x (paper's SR y), OR z over N episodes``, then with ``weights``
+    `` (weights vW)``, and ``; held-out T: SR ...`` where the run tests a held-out set too."""
+    text = (f"{label} {result['epoch']} at {result['env_steps']:,} steps: {describe_rates(result)} "
+            f"over {result['episodes']} episodes")
+    if weights:
+        text += f" (weights v{result['weight_version']})"
+    held = result.get("heldout")
+    if isinstance(held, dict) and isinstance(held.get("SR"), (int, float)):
+        text += f"; held-out {held.get('targets')}: {describe_rates(held)}"
+    return text
+
+
+def describe_best(best: dict | None) -> str:
+    """The best epoch (``best_evaluation``'s choice) in words; ``None``: no trained epoch yet."""
+    if best is None:
+        return "best epoch: none (no test epoch had trained weights)"
+    return f"best epoch {best['epoch']}: {describe_rates(best)}"

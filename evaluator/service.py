@@ -43,7 +43,7 @@ from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.files import atomic_write
 from common.policy import Policy
-from common.results import FINAL_TEST_FILE, final_test_done, rank, read_evaluations, trained
+from common.results import FINAL_TEST_FILE, describe_test_epoch, final_test_done, rank, read_evaluations, trained
 from common.service import Heartbeat
 from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
@@ -171,11 +171,7 @@ class Evaluator:
         best = self.best or {}  # none yet while every epoch so far tested untrained weights
         message = dict(result, best_epoch=best.get("epoch"), best_SR=best.get("SR"), best_OR=best.get("OR"))
         self.bus.send(self.bus.keys.evaluation, "evaluation", fields=message)
-        held = result.get("heldout")
-        log.info("epoch %d at %d steps: SR %.3f (paper %.3f) OR %s (%d episodes, weights v%d)%s", result["epoch"],
-                 result["env_steps"], result["SR"], result["SR_paper"],
-                 None if result["OR"] is None else round(result["OR"], 3), result["episodes"], result["weight_version"],
-                 "" if held is None else f"; held-out {held['targets']}: SR {held['SR']:.3f} (paper {held['SR_paper']:.3f})")
+        log.info("%s", describe_test_epoch(result, weights=True))
 
     def final_test(self) -> dict:
         """The final agent and the best one, each on every test set, at least

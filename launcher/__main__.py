@@ -59,7 +59,8 @@ from tqdm import tqdm
 from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
 from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
 from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, config_from_bus, container_id, make_run_dir
-from common.results import best_evaluation, final_test_done, paper_sr, read_evaluations, read_final_test, test_table
+from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
+                            read_evaluations, read_final_test, test_table)
 from common.wire import ROLES as BUS_ROLES, WireError, check_name
 from launcher.curves import TrainingCurves
 from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
@@ -623,8 +624,7 @@ def _print_joined_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     if launcher.interrupted:
         pass  # said above; the run goes on without this launcher's actors, or stops with its other roles
     elif last:
-        print(f"the run ended: final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f} "
-              f"(paper's SR {paper_sr(last):.3f}) over {last['episodes']} episodes")
+        print(f"the run ended: {describe_test_epoch(last, 'final test epoch')}")
     else:
         print("the run ended (its final test epoch went by before this launcher heard it)")
     print(f"this launcher ran {', '.join(launcher.roles)}; its logs and summary: {launcher.run_dir}; the run's results "
@@ -635,15 +635,8 @@ def _print_summary(launcher: Launcher, evaluations: list[dict]) -> None:
     d = launcher.run_dir
     last = evaluations[-1] if evaluations else None
     if last:
-        orr = "" if last.get("OR") is None else f", OR {last['OR']:.3f}"
-        print(f"final test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f} "
-              f"(paper's SR {paper_sr(last):.3f}){orr} over {last['episodes']} episodes (weights v{last['weight_version']})")
-        best = best_evaluation(evaluations)
-        if best is None:
-            print("best epoch: none (no test epoch had trained weights)")
-        else:
-            print(f"best epoch {best['epoch']}: SR {best['SR']:.3f} (paper's SR {paper_sr(best):.3f})"
-                  + ("" if best.get("OR") is None else f", OR {best['OR']:.3f}"))
+        print(describe_test_epoch(last, "final test epoch", weights=True))
+        print(describe_best(best_evaluation(evaluations)))
         last3 = evaluations[-3:]
 
         def mean(value) -> float:

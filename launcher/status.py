@@ -20,7 +20,7 @@ import threading
 import time
 
 from common.bus import Bus, ZenohConfigError, open_bus
-from common.results import paper_sr
+from common.results import describe_best, describe_test_epoch
 from common.service import add_zenoh_config_argument, bus_arguments, container_id
 from launcher.endpoint import read_endpoint
 
@@ -97,12 +97,7 @@ def _evaluator(stats: dict) -> list[str]:
     evaluator = stats.get("evaluator/0")
     if evaluator and evaluator.get("last"):
         last = evaluator["last"]
-        held = last.get("heldout") if isinstance(last.get("heldout"), dict) else None
-        lines.append(f"last test epoch {last['epoch']} at {last['env_steps']:,} steps: SR {last['SR']:.3f}"
-                     + f" (paper's SR {paper_sr(last):.3f})"
-                     + ("" if last.get("OR") is None else f", OR {last['OR']:.3f}")
-                     + ("" if held is None else f"; held-out {held.get('targets')}: SR {held['SR']:.3f}")
-                     + f" (best epoch {evaluator['best']['epoch']}: SR {evaluator['best']['SR']:.3f})")
+        lines.append(f"{describe_test_epoch(last, 'last test epoch')}; {describe_best(evaluator.get('best'))}")
     return lines
 
 

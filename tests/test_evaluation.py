@@ -367,3 +367,17 @@ def test_a_file_that_is_not_a_saved_agent_is_named_so_without_torchs_advice(tmp_
     with pytest.raises(ValueError, match="random.pt is not a saved agent or checkpoint of this project") as caught:
         checkpoint.load(str(junk))
     assert "weights_only" not in str(caught.value)
+
+
+def test_a_test_epoch_is_put_in_words_the_same_way_everywhere():
+    from common.results import describe_best, describe_test_epoch
+
+    result = {"epoch": 3, "env_steps": 12000, "SR": 0.5, "SR_paper": 0.6, "OR": 0.7, "episodes": 20, "weight_version": 9,
+              "heldout": {"targets": "random-2-heldout", "SR": 0.2, "SR_paper": 0.25, "OR": None, "episodes": 10}}
+    assert describe_test_epoch(result, "final test epoch", weights=True) == (
+        "final test epoch 3 at 12,000 steps: SR 0.500 (paper's SR 0.600), OR 0.700 over 20 episodes (weights v9); "
+        "held-out random-2-heldout: SR 0.200 (paper's SR 0.250)")
+    grid = {"epoch": 1, "env_steps": 100, "SR": 0.5, "OR": None, "episodes": 4, "reasons": {"truncated": 2}}
+    assert describe_test_epoch(grid) == "epoch 1 at 100 steps: SR 0.500 (paper's SR 1.000) over 4 episodes"
+    assert describe_best(result) == "best epoch 3: SR 0.500 (paper's SR 0.600), OR 0.700"
+    assert describe_best(None) == "best epoch: none (no test epoch had trained weights)"
