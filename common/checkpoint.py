@@ -6,9 +6,13 @@ They are loaded with ``torch.load(weights_only=True)``, which refuses anything b
 and plain containers. A saved file is a zip archive with a CRC-32 per record, which
 ``torch.load`` does not check (a bit flipped on disk inside a tensor loads as another number,
 silently): ``load`` checks them first.
+
+A saved agent (``SavedAgent``: the evaluator's ``best.pt`` and ``final.pt``) is written with
+``save_agent`` and read with ``load_agent``, which also reads the agent in a learner checkpoint.
 """
 from __future__ import annotations
 
+import dataclasses
 import glob
 import os
 import re
@@ -92,6 +96,58 @@ def newest_readable(directory: str, device="cpu", log=None) -> tuple[str | None,
     return None, None, unreadable
 
 
+@dataclasses.dataclass(frozen=True)
+class SavedAgent:
+    """An agent as saved to act again: the evaluator keeps the best tested one in
+    ``<run-dir>/best.pt`` and the final epoch's in ``final.pt``. A learner checkpoint
+    (``checkpoints/learner-*.pt``) holds one too, untested (no ``epoch``, ``SR``, ``OR``),
+    beside the learner's own state (target network, optimizer, update count)."""
+
+    online: dict  # the Q network's weights, its state_dict (parameter name -> tensor)
+    arch: str  # the network's architecture (``net.arch``): only a network of the same one loads them
+    config: str | None  # the TrainConfig it trained with (TrainConfig.to_json()); None where not saved
+    version: int = 0  # the learner's weight version these weights are
+    epoch: int | None = None  # the test epoch that tested them (None: never tested)
+    env_steps: int = 0  # the run's environment steps at that test epoch (0 where not recorded)
+    SR: float | None = None  # that test epoch's strict SR (common/results.py)
+    OR: float | None = None  # its overlap ratio (0.0 where the task measures none)
+
+    _TYPES = {"version": int, "epoch": (int, type(None)), "env_steps": int, "SR": (float, int, type(None)),
+              "OR": (float, int, type(None)), "config": (str, type(None))}
+
+    def to_state(self) -> dict:
+        """The dict ``torch.save`` writes (plain tensors, numbers and strings; no field left None)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_state(cls, state, path: str) -> "SavedAgent":
+        """The saved agent in a loaded file's dict; ValueError naming ``path`` when it holds none."""
+        if not isinstance(state, dict) or not isinstance(state.get("online"), dict) or not state["online"]:
+            raise ValueError(f"{path} is not a saved agent (it holds no 'online' network)")
+        if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state["online"].items()):
+            raise ValueError(f"{path} is not a saved agent (its 'online' network is not a map of names to tensors)")
+        if not isinstance(state.get("arch"), str):
+            raise ValueError(f"{path} is not a saved agent (it names no network architecture, 'arch')")
+        fields = {f.name: state[f.name] for f in dataclasses.fields(cls) if f.name in state}
+        for name, types in cls._TYPES.items():
+            if name in fields and (isinstance(fields[name], bool) or not isinstance(fields[name], types)):
+                raise ValueError(f"{path} is not a saved agent (its {name!r} is a {type(fields[name]).__name__})")
+        fields.setdefault("config", None)
+        return cls(**fields)
+
+
+def save_agent(path: str, agent: SavedAgent) -> None:
+    """Write ``agent`` to ``path`` atomically (a reader sees the previous file or this one)."""
+    save_atomic(path, agent.to_state())
+
+
+def load_agent(path: str, device="cpu") -> SavedAgent:
+    """The saved agent in ``path`` (``best.pt``, ``final.pt`` or a learner checkpoint).
+    FileNotFoundError when there is no such file; ValueError naming the file when it is damaged
+    or holds no saved agent of this project."""
+    return SavedAgent.from_state(load(path, device), path)
+
+
 def load_initial_weights(path: str, net) -> None:
     """Start ``net`` from the online network of a saved agent (``best.pt``, ``final.pt`` or a
     learner checkpoint): the ``init_weights`` of a run. ValueError naming the file and what is
@@ -99,12 +155,10 @@ def load_initial_weights(path: str, net) -> None:
     if not os.path.isfile(path):
         raise ValueError(f"init_weights {path!r}: no such file (give a best.pt, final.pt or learner checkpoint)")
     try:
-        state = load(path)
+        agent = load_agent(path)
     except Exception as error:  # anything torch refuses to read as plain tensors
         raise ValueError(f"init_weights {path!r}: {error}") from None
-    if not isinstance(state, dict) or not isinstance(state.get("online"), dict):
-        raise ValueError(f"init_weights {path!r} is not a saved agent: it holds no 'online' network")
-    if state.get("arch") != net.arch:
-        raise ValueError(f"init_weights {path!r} holds a {state.get('arch')} network, this run builds a {net.arch} "
+    if agent.arch != net.arch:
+        raise ValueError(f"init_weights {path!r} holds a {agent.arch} network, this run builds a {net.arch} "
                          "(agent, network, hidden, pool, egocentric, remaining_goal and image size must match)")
-    net.load_state_dict(state["online"])
+    net.load_state_dict(agent.online)

@@ -11,8 +11,9 @@ incarnation is the learner's start time, so one from further ahead than clocks d
 real broadcast forever. (Where anyone may publish weights, a forger with a plausible
 incarnation still wins until the learner restarts: docs/SECURITY.md.)
 
-Without a bus (``bus=None``) a policy acts with the weights of a saved agent (``load_state``:
-``best.pt``, ``final.pt`` or a learner checkpoint), as ``python -m evaluator.evaluate`` does.
+Without a bus (``bus=None``) a policy acts with the weights of a saved agent (``load_state`` of a
+``common.checkpoint.SavedAgent`` from ``best.pt``, ``final.pt`` or a learner checkpoint), as
+``python -m evaluator.evaluate`` does.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import time
 import numpy as np
 
 from common.bus import Bus
+from common.checkpoint import SavedAgent
 from common.contract import DataContract
 from common.networks import build_network, load_weights, q_function
 
@@ -43,13 +45,13 @@ class Policy:
         self.load_latency: float | None = None
         self.inbox = None if bus is None else bus.subscribe(bus.keys.weights, "weights", latest_only=True)
 
-    def load_state(self, state: dict) -> None:
-        """Act with a saved agent's weights (``state["online"]``, checked against ``state["arch"]``)."""
-        if state.get("arch") != self.net.arch:
-            raise ValueError(f"the saved agent is a {state.get('arch')}, this configuration builds a {self.net.arch}")
-        self.net.load_state_dict(state["online"])
+    def load_state(self, agent: SavedAgent) -> None:
+        """Act with a saved agent's weights (``agent.online``, checked against ``agent.arch``)."""
+        if agent.arch != self.net.arch:
+            raise ValueError(f"the saved agent is a {agent.arch}, this configuration builds a {self.net.arch}")
+        self.net.load_state_dict(agent.online)
         self.q = q_function(self.net)
-        self.version = int(state.get("version", 0))
+        self.version = agent.version
 
     def _load(self, message: dict) -> bool:
         if (message["incarnation"], message["version"]) <= (self.incarnation, self.version):

@@ -67,21 +67,23 @@ def load_agent(path: str, targets_given: bool):
     from common.policy import Policy
 
     try:
-        state = checkpoint.load(path)
+        agent = checkpoint.load_agent(path)
     except (OSError, ValueError) as error:
         raise SystemExit(f"error: {error}") from None
+    if agent.config is None:
+        raise SystemExit(f"error: {path} is not a saved agent (it holds no training configuration, 'config')")
     try:
-        config = TrainConfig.from_json(state["config"]).resolve()
+        config = TrainConfig.from_json(agent.config).resolve()
     except Exception as error:  # anything that is not a saved agent of this project
         raise SystemExit(f"error: {path} is not a saved agent ({type(error).__name__}: {error})") from None
     if config.is_grid and targets_given:
         raise SystemExit(f"error: {path} is a grid-world agent; --targets is for stacking agents")
     policy = Policy(config, bus=None)
     try:
-        policy.load_state(state)
+        policy.load_state(agent)
     except (ValueError, RuntimeError) as error:
         raise SystemExit(f"error: {path}: {error}") from None
-    label = os.path.basename(path) + (f" (epoch {state['epoch']})" if "epoch" in state else "")
+    label = os.path.basename(path) + (f" (epoch {agent.epoch})" if agent.epoch is not None else "")
     return path, label, config, policy
 
 

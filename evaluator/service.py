@@ -151,11 +151,12 @@ class Evaluator:
             result["heldout"] = sets["heldout"]
         return result
 
-    def _agent_state(self, result: dict) -> dict:
-        return {"online": {k: v.clone() for k, v in self.policy.net.state_dict().items()},
-                "arch": self.policy.net.arch, "config": self.config.to_json(), "epoch": result["epoch"],
-                "env_steps": result["env_steps"], "SR": result["SR"], "OR": result["OR"] or 0.0,
-                "version": result["weight_version"]}
+    def _saved_agent(self, result: dict) -> checkpoint.SavedAgent:
+        """The weights just tested, as ``best.pt`` and ``final.pt`` keep them."""
+        return checkpoint.SavedAgent(
+            online={k: v.clone() for k, v in self.policy.net.state_dict().items()}, arch=self.policy.net.arch,
+            config=self.config.to_json(), version=result["weight_version"], epoch=result["epoch"],
+            env_steps=result["env_steps"], SR=result["SR"], OR=result["OR"] or 0.0)
 
     def record(self, result: dict) -> None:
         with open(self.results_path, "a") as f:
@@ -165,9 +166,9 @@ class Evaluator:
         self.last = result
         if self._better(result):
             self.best = result
-            checkpoint.save_atomic(os.path.join(self.run_dir, "best.pt"), self._agent_state(result))
+            checkpoint.save_agent(os.path.join(self.run_dir, "best.pt"), self._saved_agent(result))
         if result["epoch"] >= self.config.final_epoch:  # the end-of-training agent, for the final test
-            checkpoint.save_atomic(os.path.join(self.run_dir, "final.pt"), self._agent_state(result))
+            checkpoint.save_agent(os.path.join(self.run_dir, "final.pt"), self._saved_agent(result))
         best = self.best or {}  # none yet while every epoch so far tested untrained weights
         message = dict(result, best_epoch=best.get("epoch"), best_SR=best.get("SR"), best_OR=best.get("OR"))
         self.bus.send(self.bus.keys.evaluation, "evaluation", fields=message)
@@ -189,21 +190,21 @@ class Evaluator:
             if not os.path.exists(path):
                 continue
             if saved not in policies:  # the final agent serves up to three variants: load it once
-                state = checkpoint.load(path)
+                saved_agent = checkpoint.load_agent(path)
                 policy = Policy(c, bus=None)
-                policy.load_state(state)
-                policies[saved] = policy, state
-            policy, state = policies[saved]
+                policy.load_state(saved_agent)
+                policies[saved] = policy, saved_agent
+            policy, saved_agent = policies[saved]
             tests = {}
             for test in self.tests.values():
-                log.info("final test: %s (epoch %d, epsilon %g) on %s", AGENT_LABELS[name], state["epoch"], epsilon,
+                log.info("final test: %s (epoch %d, epsilon %g) on %s", AGENT_LABELS[name], saved_agent.epoch, epsilon,
                          test.name)
                 loop = agent_loop(test.env, policy, self.rng, break_loops)
                 tests[test.name] = self._test(test, c.final_test_episodes, loop=loop, epsilon=epsilon)
                 if break_loops:
                     tests[test.name]["loop_breaks"] = loop.policy.breaks
-            agents[name] = {"label": AGENT_LABELS[name], "epoch": int(state["epoch"]),
-                            "env_steps": int(state.get("env_steps", 0)), "weight_version": int(state["version"]),
+            agents[name] = {"label": AGENT_LABELS[name], "epoch": saved_agent.epoch,
+                            "env_steps": saved_agent.env_steps, "weight_version": saved_agent.version,
                             "epsilon": epsilon, "break_loops": break_loops, "tests": tests}
         report = {"epoch": c.final_epoch, "epsilon": c.eval_epsilon, "min_episodes": c.final_test_episodes,
                   "agents": agents, "time": time.time()}

@@ -161,8 +161,8 @@ def saved_agent(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("agent") / "best.pt")
     config = TrainConfig(task="stacking-2").resolve()
     policy = Policy(config, bus=None)
-    checkpoint.save_atomic(path, {"online": policy.net.state_dict(), "arch": policy.net.arch,
-                                  "config": config.to_json(), "epoch": 3, "SR": 0.0, "OR": 0.0, "version": 7})
+    checkpoint.save_agent(path, checkpoint.SavedAgent(online=policy.net.state_dict(), arch=policy.net.arch,
+                                                      config=config.to_json(), version=7, epoch=3, SR=0.0, OR=0.0))
     return path
 
 

@@ -118,8 +118,8 @@ def saved_agent(path, task="stacking-2", epoch=3, **fields):
     """An untrained agent saved as the evaluator saves best.pt (the test needs weights, not skill)."""
     config = TrainConfig(task=task, **fields).resolve()
     policy = Policy(config, bus=None)
-    checkpoint.save_atomic(str(path), {"online": policy.net.state_dict(), "arch": policy.net.arch,
-                                       "config": config.to_json(), "epoch": epoch, "SR": 0.0, "OR": 0.0, "version": 7})
+    checkpoint.save_agent(str(path), checkpoint.SavedAgent(online=policy.net.state_dict(), arch=policy.net.arch,
+                                                           config=config.to_json(), version=7, epoch=epoch, SR=0.0, OR=0.0))
     return config
 
 
@@ -381,3 +381,24 @@ def test_a_test_epoch_is_put_in_words_the_same_way_everywhere():
     assert describe_test_epoch(grid) == "epoch 1 at 100 steps: SR 0.500 (paper's SR 1.000) over 4 episodes"
     assert describe_best(result) == "best epoch 3: SR 0.500 (paper's SR 0.600), OR 0.700"
     assert describe_best(None) == "best epoch: none (no test epoch had trained weights)"
+
+
+def test_a_saved_agent_has_one_shape_written_and_read_back(tmp_path):
+    import torch
+
+    config = TrainConfig(task="stacking-2").resolve()
+    policy = Policy(config, bus=None)
+    agent = checkpoint.SavedAgent(online=policy.net.state_dict(), arch=policy.net.arch, config=config.to_json(),
+                                  version=7, epoch=3, env_steps=4500, SR=0.25, OR=0.5)
+    checkpoint.save_agent(str(tmp_path / "best.pt"), agent)
+    back = checkpoint.load_agent(str(tmp_path / "best.pt"))
+    assert (back.arch, back.config, back.version, back.epoch, back.env_steps, back.SR, back.OR) == \
+        (agent.arch, agent.config, 7, 3, 4500, 0.25, 0.5)
+    assert all(torch.equal(back.online[k], v) for k, v in agent.online.items())
+    # A plain torch file that holds something else: refused by name, no advice about weights_only.
+    for content, what in (({"weights": 1}, "no 'online' network"), ([1, 2], "no 'online' network"),
+                          (dict(agent.to_state(), epoch="3"), "its 'epoch' is a str")):
+        torch.save(content, tmp_path / "other.pt")
+        with pytest.raises(ValueError, match="other.pt is not a saved agent") as refused:
+            checkpoint.load_agent(str(tmp_path / "other.pt"))
+        assert what in str(refused.value) and "weights_only" not in str(refused.value)
