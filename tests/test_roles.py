@@ -42,7 +42,9 @@ def test_a_launcher_without_replay_takes_the_run_from_the_bus_and_writes_no_conf
 
 
 # The tiny budget of the launcher's short run (tests/test_launcher.py), with a short final test.
-TINY = ["--task", "stacking-2", "--total-steps", "3000", "--epoch-steps", "1000", "--test-steps", "200",
+# Long enough (~20 s of one actor on a quiet machine) that the run is still going when the
+# test asks `launcher.status` about it: at 3,000 steps it was over within the status's 3 s.
+TINY = ["--task", "stacking-2", "--total-steps", "24000", "--epoch-steps", "8000", "--test-steps", "200",
         "--min-replay", "300", "--final-test-episodes", "20"]
 
 
