@@ -152,14 +152,16 @@ def main(argv=None) -> int:
             return bool(results) and any(e["epoch"] >= final for e in read_evaluations(results))
 
         monitor = Monitor(bus, config.total_steps)  # subscribed first: the curves take seconds to open
-        if args.run_dir:
-            from launcher.curves import TrainingCurves
-
-            curves = monitor.curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
+        # Said before the curves open (tensorboardX imports torch): the services of a run that is
+        # over exit at once, and `up --abort-on-container-exit` stops this one with them.
         if over():
             print(f"run {args.run} is already over: its final test epoch ({final}) is in {results}; "
                   "start a new run under another name (see the README)", flush=True)
             return 0
+        if args.run_dir:
+            from launcher.curves import TrainingCurves
+
+            curves = monitor.curves = TrainingCurves(args.run_dir, args.run, args.rerun_connect)
         control = bus.subscribe(bus.keys.control, "control", drop_oldest=True)
         bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True,
                    mininterval=0.5 if sys.stderr.isatty() else 15.0)
