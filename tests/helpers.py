@@ -1,6 +1,7 @@
 """Starting and stopping the project's real entry points in tests (by PID, on loopback)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -41,6 +42,19 @@ def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
             proc.kill()
             proc.wait()
     return proc.returncode
+
+
+@contextlib.contextmanager
+def running_hub(tmp_path, endpoint: str):
+    """The project's hub listening on ``endpoint`` for one test (its output in
+    ``tmp_path/hub.log``), stopped afterwards, also when the test fails."""
+    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
+                           stdout=open(os.path.join(str(tmp_path), "hub.log"), "ab"), stderr=subprocess.STDOUT)
+    try:
+        yield hub
+    finally:
+        hub.terminate()
+        hub.wait(timeout=30)
 
 
 def wait_for(predicate, timeout: float, interval: float = 0.2, what: str = "condition"):

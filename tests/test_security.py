@@ -24,7 +24,7 @@ from common.config import TrainConfig
 from common.contract import DataContract
 from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
-from tests.helpers import ROOT, free_port
+from tests.helpers import ROOT, free_port, running_hub
 
 RUN = "sec"
 ACTORS = ["actor-0", "actor-1"]  # identities of their own in the test hub's profile, beside the shared one
@@ -594,35 +594,28 @@ def test_a_flood_of_idle_sessions_and_bare_sockets_does_not_lock_a_service_out(t
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
-                           stdout=open(tmp_path / "hub.log", "wb"), stderr=subprocess.STDOUT)
     flood, sockets, buses = [], [], []
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                sockets.append(socket.create_connection(("127.0.0.1", port), timeout=1))
-                break
-            except OSError:
-                assert time.monotonic() < deadline, (tmp_path / "hub.log").read_text()
-                time.sleep(0.2)
-        for _ in range(450):
-            flood.append(zenoh.open(client_config(endpoint)))
-        sockets += [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(300)]
-        started = time.monotonic()
-        buses = [open_bus(RUN, threading.Event(), connect=[endpoint], timeout=20) for _ in range(2)]
-        assert time.monotonic() - started < 10
-        inbox = buses[1].subscribe(buses[1].keys.control, "control")
-        time.sleep(0.5)
-        buses[0].send(buses[0].keys.control, "control", command="stop")
-        message = inbox.wait(5)
-        assert message is not None and message["command"] == "stop"  # the service's session works
-    finally:
-        for bus in buses:
-            bus.close()
-        for session in flood:
-            session.close()
-        for s in sockets:
-            s.close()
-        hub.terminate()
-        hub.wait(timeout=30)
+    with running_hub(tmp_path, endpoint):
+        try:
+            deadline = time.monotonic() + 30
+            while True:
+                try:
+                    sockets.append(socket.create_connection(("127.0.0.1", port), timeout=1))
+                    break
+                except OSError:
+                    assert time.monotonic() < deadline, (tmp_path / "hub.log").read_text()
+                    time.sleep(0.2)
+            for _ in range(450):
+                flood.append(zenoh.open(client_config(endpoint)))
+            sockets += [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(300)]
+            started = time.monotonic()
+            buses = [open_bus(RUN, threading.Event(), connect=[endpoint], timeout=20) for _ in range(2)]
+            assert time.monotonic() - started < 10
+            inbox = buses[1].subscribe(buses[1].keys.control, "control")
+            time.sleep(0.5)
+            buses[0].send(buses[0].keys.control, "control", command="stop")
+            message = inbox.wait(5)
+            assert message is not None and message["command"] == "stop"  # the service's session works
+        finally:
+            for closable in (*buses, *flood, *sockets):
+                closable.close()

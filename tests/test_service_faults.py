@@ -14,7 +14,7 @@ from common import wire
 from common.bus import Bus, open_bus
 from common.checkpoint import newest_checkpoint
 from recorder.episode_files import read_index
-from tests.helpers import ROOT, free_port, tail, wait_for
+from tests.helpers import ROOT, free_port, running_hub, tail, wait_for
 
 
 def finish(launcher, tmp_path, timeout):
@@ -301,38 +301,32 @@ def test_cached_messages_put_while_the_hub_was_down_are_recovered_after_it_is_ba
 def test_a_subscriber_asking_for_history_again_gets_the_cached_messages_again(tmp_path):
     """``Inbox.ask_history_again`` (the recorder's answer to a gap Zenoh's recovery left open):
     a fresh history query, every cached message again, and live ones still arrive."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    hub = subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
-                           stdout=open(tmp_path / "hub.log", "ab"), stderr=subprocess.STDOUT)
-    source = sink = None
-    try:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with running_hub(tmp_path, endpoint):
         source, sink = (open_bus("again", connect=[endpoint], timeout=30) for _ in range(2))
-        key = source.keys.prefix + "/test/cached"
-        inbox = sink.subscribe(key, "flow", history=100)
-        got: list[int] = []
+        try:
+            key = source.keys.prefix + "/test/cached"
+            inbox = sink.subscribe(key, "flow", history=100)
+            got: list[int] = []
 
-        def collect(count: int, seconds: float) -> None:
-            deadline = time.monotonic() + seconds
-            while len(got) < count and time.monotonic() < deadline:
-                got.extend(m["inserts"] for _, m in inbox.poll())
-                time.sleep(0.05)
+            def collect(count: int, seconds: float) -> None:
+                deadline = time.monotonic() + seconds
+                while len(got) < count and time.monotonic() < deadline:
+                    got.extend(m["inserts"] for _, m in inbox.poll())
+                    time.sleep(0.05)
 
-        for i in range(10):
-            source.send_cached(key, "flow", 200, inserts=i, env_steps=i, credit=1, actors=1)
-        collect(10, 20)
-        assert got == list(range(10))  # live delivery first
-        declared = len(sink._declared)
-        inbox.ask_history_again()
-        collect(20, 20)
-        assert got[10:] == list(range(10)), got  # the whole cache again
-        source.send_cached(key, "flow", 200, inserts=10, env_steps=10, credit=1, actors=1)
-        collect(21, 20)
-        assert got[20:] == [10]  # one live message, once: the old subscription is gone
-        assert len(sink._declared) == declared  # and undeclared, not piling up
-    finally:
-        for bus in (source, sink):
-            if bus is not None:
-                bus.close()
-        hub.terminate()
-        hub.wait(timeout=30)
+            for i in range(10):
+                source.send_cached(key, "flow", 200, inserts=i, env_steps=i, credit=1, actors=1)
+            collect(10, 20)
+            assert got == list(range(10))  # live delivery first
+            declared = len(sink._declared)
+            inbox.ask_history_again()
+            collect(20, 20)
+            assert got[10:] == list(range(10)), got  # the whole cache again
+            source.send_cached(key, "flow", 200, inserts=10, env_steps=10, credit=1, actors=1)
+            collect(21, 20)
+            assert got[20:] == [10]  # one live message, once: the old subscription is gone
+            assert len(sink._declared) == declared  # and undeclared, not piling up
+        finally:
+            source.close()
+            sink.close()
