@@ -436,16 +436,7 @@ class Bus:
         if self._closed:
             return
         self._closed = True
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception:  # already gone with its session: nothing left to release
-                pass
-        for publisher in self._publishers.values():
-            try:
-                publisher.undeclare()
-            except Exception:
-                pass
+        self.undeclare(*reversed(self._declared), *self._publishers.values())
         self.session.close()
 
 
@@ -469,11 +460,11 @@ class Inbox:
         never delivered (recorder/gaps.py is how the recorder notices)."""
         if self._redeclare is None:
             raise ValueError("ask_history_again needs a subscription made with history")
+        self._count_misses()  # the old listener's, before it goes
         old, old_misses = self.subscriber, self.misses
         self.subscriber, self.misses = self._redeclare()
         # The old subscription stops receiving; what already waits in its channel is still read.
         self._retired.append(old.handler)
-        self._count_misses()
         self.bus.undeclare(old_misses, old)
 
     def _count_misses(self) -> None:
