@@ -359,30 +359,27 @@ class Bus:
         itself: Zenoh delivers a local put in the putting thread, so a put into a full inbox
         that the same thread drains waits forever (a flood of junk on ``stats/**`` froze the
         launcher's loop that way, in its own heartbeat's put)."""
-        def make_handler():
-            if latest_only:
-                return zenoh.handlers.RingChannel(1)
-            return zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
+        if latest_only:
+            handler = zenoh.handlers.RingChannel(1)
+        else:
+            handler = zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
 
         if not history:
-            subscriber = self.session.declare_subscriber(key, make_handler())
+            subscriber = self.session.declare_subscriber(key, handler)
             self._declared.append(subscriber)
             return Inbox(subscriber, None, kind, self)
 
-        def declare_with_history():
-            subscriber = zenoh.ext.declare_advanced_subscriber(
-                self.session, key, make_handler(),
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
-                recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
-            # What recovery could not fetch (gone from the publisher's cache) is counted.
-            misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
-            self._declared += [subscriber, misses]  # (the misses undeclared first: the list closes in reverse)
-            return subscriber, misses
-
-        return Inbox(*declare_with_history(), kind, self, redeclare=declare_with_history)
+        subscriber = zenoh.ext.declare_advanced_subscriber(
+            self.session, key, handler,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+        # What recovery could not fetch (gone from the publisher's cache) is counted.
+        misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
+        self._declared += [subscriber, misses]  # (the misses undeclared first: the list closes in reverse)
+        return Inbox(subscriber, misses, kind, self)
 
     def undeclare(self, *entities) -> None:
-        """Undeclare entities this bus declared (a subscription renewed by ``Inbox.ask_history_again``)."""
+        """Undeclare entities this bus declared."""
         for entity in entities:
             self._declared = [e for e in self._declared if e is not entity]
             try:
@@ -447,40 +444,40 @@ class Inbox:
     key names: a payload whose own ``role`` or ``source`` disagrees is dropped and counted
     (``sender_mismatch``), so what a receiver reads in those fields is always the key's."""
 
-    def __init__(self, subscriber, misses, kind, bus: "Bus", redeclare=None):
-        self.subscriber, self.misses, self.kind, self.bus, self._redeclare = subscriber, misses, kind, bus, redeclare
+    def __init__(self, subscriber, misses, kind, bus: "Bus"):
+        self.subscriber, self.misses, self.kind, self.bus = subscriber, misses, kind, bus
         self.dropped = bus.dropped
-        self._retired: list = []  # channels of subscriptions replaced by ask_history_again, read before the new one
+        self._asked: list = []  # reply channels of ask_cached, read before the subscription
 
-    def ask_history_again(self) -> None:
-        """For a subscription with history: ask every cached publisher for its history again,
-        as a fresh subscriber would (what it sends repeats messages seen before). Zenoh asks
-        only when the subscriber starts and when a publisher appears; a reply cut off by a
-        router restart is not asked again, and the publisher's earlier messages are then
-        never delivered (recorder/gaps.py is how the recorder notices)."""
-        if self._redeclare is None:
-            raise ValueError("ask_history_again needs a subscription made with history")
-        self._count_misses()  # the old listener's, before it goes
-        old, old_misses = self.subscriber, self.misses
-        self.subscriber, self.misses = self._redeclare()
-        # The old subscription stops receiving; what already waits in its channel is still read.
-        self._retired.append(old.handler)
-        self.bus.undeclare(old_misses, old)
+    def ask_cached(self, key: str, first: int, last: int, timeout: float = 10.0) -> None:
+        """Ask the cached publishers of ``key`` (``Bus.send_cached``) for their messages
+        number ``first`` to ``last``, inclusive (each publisher numbers what it sends 0, 1,
+        2, ...). What they still hold arrives through ``poll``, checked like any other message
+        (it may repeat messages seen before). For a gap Zenoh's recovery left open: a history
+        reply cut off by a router restart is never asked again (recorder/gaps.py)."""
+        if not 0 <= first <= last:
+            raise ValueError(f"need 0 <= first <= last, got first={first}, last={last}")
+        self._asked.append(self.bus.session.get(
+            f"{key}/@adv/pub/**?_sn={first}..{last}", zenoh.handlers.FifoChannel(min(last - first + 1, 1024)),
+            # Every message of the range, not the newest per key (they all share the key).
+            consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout))
 
     def _count_misses(self) -> None:
         while self.misses is not None and (miss := self.misses.try_recv()) is not None:
             self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held", miss.nb)
 
     def _next_sample(self):
-        """The next waiting sample: those left in retired subscriptions' channels first."""
-        while self._retired:
+        """The next waiting sample: replies to ``ask_cached`` first."""
+        while self._asked:
             try:
-                sample = self._retired[0].try_recv()
-            except zenoh.ZError:  # "empty and closed": all of it read
-                sample = None
-            if sample is not None:
-                return sample
-            self._retired.pop(0)
+                reply = self._asked[0].try_recv()
+            except zenoh.ZError:  # "empty and closed": the query is over and all of it read
+                self._asked.pop(0)
+                continue
+            if reply is None:
+                break  # still under way
+            if reply.ok is not None:
+                return reply.ok
         return self.subscriber.try_recv()
 
     def _decode(self, sample) -> dict | None:

@@ -381,7 +381,8 @@ class Launcher:
     def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:
         """One supervision round; True when the run must stop (a role failed too often)."""
         finished = {"actor"} if budget_done else set()
-        failure = self.supervisor.check(self.alive.poll() if self.bus else set(), seen_at, finished)
+        failure = self.supervisor.check(self.alive.poll() if self.bus else set(), seen_at, finished,
+                                        bus_up=self.bus is None or self.bus.connected())
         if failure:
             self.failed = failure
         return failure is not None

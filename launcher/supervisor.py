@@ -15,7 +15,10 @@ Semantics, per supervised child:
   ``max(hang_timeout, start_grace)``: starting (importing torch and pybullet, opening a
   session) took over 15 s on a loaded 2-core machine, and a short ``--hang-timeout`` then
   killed every service as it started. It is SIGKILLed and counts as a failure. Children without
-  a heartbeat (the hub) are only watched for dying.
+  a heartbeat (the hub) are only watched for dying. Silence while the launcher's own session
+  is cut off (its hub restarting) is the bus's, not the services': nobody is judged hung
+  then, and the count starts again once the launcher is back on the bus (in one CI run a
+  hub restart made the learner, the evaluator and an actor look hung, and they were killed).
 * **Restart** after a backoff of ``backoff_start * 2^(k-1)`` seconds (capped at
   ``backoff_max``) for the k-th failure of that role within ``failure_window``; same command
   line, same log file (appended).
@@ -62,6 +65,7 @@ class Supervisor:
         self.restarts: list[dict] = []
         self.token_losses: list[dict] = []  # every gap in a running child's liveliness token
         self._failures: dict[str, list[float]] = {}
+        self._bus_back = float("-inf")  # when the launcher's session was last seen cut off
 
     def add(self, role: str, name: str, argv: list[str], heartbeat: str | None) -> Child:
         child = Child(role, name, argv, heartbeat)
@@ -76,10 +80,14 @@ class Supervisor:
     def running(self) -> list[Child]:
         return [c for c in self.children if c.proc is not None and c.proc.poll() is None]
 
-    def check(self, alive: set[str], seen_at: dict[str, float], finished: set[str] = frozenset()) -> str | None:
+    def check(self, alive: set[str], seen_at: dict[str, float], finished: set[str] = frozenset(),
+              bus_up: bool = True) -> str | None:
         """One round: notice dead and hung children, restart those whose backoff is over.
+        ``bus_up``: whether the launcher's own session reaches the bus now.
         Returns a message when a role has failed too often (the run should stop)."""
         now = self.clock()
+        if not bus_up:
+            self._bus_back = now
         for child in self.children:
             if child.done or child.restart_at is not None:
                 continue
@@ -112,10 +120,10 @@ class Supervisor:
             return None
         seen = seen_at.get(child.heartbeat, float("-inf"))
         if seen < child.started:  # not heard from since it started: still starting, or hung at start
-            if now - child.started > max(self.hang_timeout, self.start_grace):
+            if now - max(child.started, self._bus_back) > max(self.hang_timeout, self.start_grace):
                 return f"hung: no stats for {now - child.started:.0f} s since it started"
             return None
-        if now - seen > self.hang_timeout:
+        if now - max(seen, self._bus_back) > self.hang_timeout:
             return f"hung: no stats for {now - seen:.0f} s"
         if child.heartbeat in alive:
             if child.missing_since is not None:
@@ -123,7 +131,7 @@ class Supervisor:
             child.missing_since = None
         elif child.missing_since is None:
             child.missing_since = now
-        elif now - max(child.started, child.missing_since) > self.hang_timeout:
+        elif now - max(child.started, child.missing_since, self._bus_back) > self.hang_timeout:
             self._token_lost(child, now)
             return f"hung: no liveliness token for {now - max(child.started, child.missing_since):.0f} s"
         return None

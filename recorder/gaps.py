@@ -2,16 +2,17 @@
 
 Every source process numbers its finished episodes 0, 1, 2, ... (``source_start`` tells a
 restarted process from its predecessor), so a number that arrives before its predecessors
-shows a gap. Most gaps close by themselves within a second or two (history replies, Zenoh's
-own recovery after a missed message). One that stays open longer than ``wait`` seconds is
-*overdue*: the recorder then asks every source for its cached episodes again
-(``Inbox.ask_history_again``), at most once every ``ask_every`` seconds. Why Zenoh's recovery
-is not enough: a restarted recorder asks each source for its history once, when it starts;
-if the router restarts while those replies are under way, the rest never comes, and the
-first episode that arrives afterwards is taken as where that source begins.
+shows a gap. Most gaps close by themselves within a second (history replies, Zenoh's own
+recovery after a missed message). One that stays open longer than ``wait`` seconds is
+*overdue*: the recorder then asks that source's cache for exactly the missing numbers
+(``Inbox.ask_cached``), at most once every ``ask_every`` seconds per source. Why Zenoh's
+recovery is not enough: a restarted recorder asks each source for its history once, when it
+starts; if the router restarts while those replies are under way, the rest never comes, and
+the first episode that arrives afterwards is taken as where that source begins.
 
-A gap still open after ``max_asks`` asks (plus ``ask_every`` for the last answer) is given
-up: its episodes are counted as lost (they are older than the source's cache, or the source
+An answer that fills part of the gap starts its count of asks again (a long gap comes in
+as fast as the recorder takes it, over several asks). A gap still open after ``max_asks``
+asks that brought nothing (plus ``ask_every`` for the last answer) is given up: its episodes are counted as lost (they are older than the source's cache, or the source
 is gone) and never asked for again.
 
 Memory is bounded: per source process, the lowest number not yet seen and the numbers seen
@@ -27,17 +28,31 @@ class _Source:
     next: int  # the lowest episode number not seen yet
     above: set  # numbers seen above ``next``
     open_since: float | None = None  # when the current gap was first seen
-    asks: int = 0  # asks made since it opened
+    asks: int = 0  # asks made since it opened or last moved
+    last_ask: float | None = None
+    asked_at_next: int = -1  # ``next`` when it was last asked for: moved since, the answer brought some
+
+
+@dataclasses.dataclass(frozen=True)
+class Ask:
+    """Episodes ``first``..``last`` (inclusive) of one source process to ask its cache for;
+    some of them may have arrived already (the span covers every hole below the newest)."""
+    source: str
+    start: object  # source_start: which process of that source
+    first: int
+    last: int
+
+    def __str__(self) -> str:
+        return f"{self.source} (process started {self.start}): episodes {self.first}-{self.last}"
 
 
 class EpisodeGaps:
-    def __init__(self, wait: float = 5.0, ask_every: float = 20.0, max_asks: int = 3):
+    def __init__(self, wait: float = 2.0, ask_every: float = 10.0, max_asks: int = 3):
         if wait < 0 or ask_every <= 0 or max_asks < 1:
             raise ValueError(f"need wait >= 0, ask_every > 0, max_asks >= 1; got {wait}, {ask_every}, {max_asks}")
         self.wait, self.ask_every, self.max_asks = wait, ask_every, max_asks
         self.sources: dict[tuple, _Source] = {}
-        self.last_ask: float | None = None
-        self.asks = 0  # how many times every source was asked again
+        self.asks = 0  # asks made, over all sources
         self.lost = 0  # episodes given up
         self.lost_ranges: list[tuple] = []  # (source, source_start, first, last) of each gap given up, newest last
 
@@ -64,7 +79,7 @@ class EpisodeGaps:
         else:
             state.above.add(episode)
         if not state.above:
-            state.open_since, state.asks = None, 0
+            state.open_since, state.asks, state.last_ask = None, 0, None
         elif state.open_since is None:
             state.open_since = now
 
@@ -72,28 +87,26 @@ class EpisodeGaps:
         """Each source process with a gap: (first missing, last missing) of its lowest gap."""
         return {key: (s.next, min(s.above) - 1) for key, s in self.sources.items() if s.above}
 
-    def check(self, now: float) -> list[str]:
-        """Whether to ask every source again now; returns a line per overdue gap when it is
-        time to ask (empty: do not ask). Gives up the gaps that got their last answer."""
+    def check(self, now: float) -> list[Ask]:
+        """What to ask for now: one ``Ask`` per source whose gap is overdue and not asked for
+        within ``ask_every``. Gives up the gaps that got their last answer."""
         self._give_up(now)
-        overdue = [(key, s) for key, s in self.sources.items()
-                   if s.above and s.open_since is not None and now - s.open_since >= self.wait]
-        if not overdue or (self.last_ask is not None and now - self.last_ask < self.ask_every):
-            return []
-        self.last_ask = now
-        self.asks += 1
-        lines = []
-        for (source, start), s in overdue:
-            s.asks += 1
-            lines.append(f"{source} (process started {start}): episodes {s.next}-{min(s.above) - 1}")
-        return lines
+        due = []
+        for (source, start), s in self.sources.items():
+            if s.above and s.next != s.asked_at_next:
+                s.asks = 0  # the last answer filled part of it
+            if (not s.above or s.open_since is None or now - s.open_since < self.wait or s.asks >= self.max_asks
+                    or (s.last_ask is not None and now - s.last_ask < self.ask_every)):
+                continue
+            s.asks, s.last_ask, s.asked_at_next = s.asks + 1, now, s.next
+            due.append(Ask(source, start, s.next, max(s.above) - 1))
+        self.asks += len(due)
+        return due
 
     def _give_up(self, now: float) -> None:
         """Each source's lowest gap, once asked for ``max_asks`` times and answered: lost."""
-        if self.last_ask is None or now - self.last_ask < self.ask_every:
-            return
         for (source, start), s in self.sources.items():
-            if not s.above or s.asks < self.max_asks:
+            if not s.above or s.asks < self.max_asks or now - s.last_ask < self.ask_every or s.next != s.asked_at_next:
                 continue
             first, last = s.next, min(s.above) - 1
             self.lost += last - first + 1
@@ -102,4 +115,5 @@ class EpisodeGaps:
             while s.next in s.above:
                 s.above.discard(s.next)
                 s.next += 1
-            s.open_since, s.asks = (now, 0) if s.above else (None, 0)  # a gap above it gets its own asks
+            # a gap above it gets its own asks
+            s.open_since, s.asks, s.last_ask = (now, 0, None) if s.above else (None, 0, None)

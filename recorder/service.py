@@ -12,16 +12,18 @@ blocking congestion control rather than losing episodes. Files are described in
 
 A restarted recorder loses no episode that finished while it was down, within limits: actors
 and the evaluator publish episode logs through Zenoh advanced publishers that keep their last
-``episode_log_cache`` episodes, and the recorder's subscriber asks each of them for that
-history when it starts (and when a publisher appears). History repeats episodes already
-written before the restart; ``(source, source_start, episode)`` identifies an episode
-(``source_start``: its process's start time, since a restarted actor counts from 0 again),
-and those already in ``index.jsonl`` are skipped. An episode older than the cache's last
-``episode_log_cache`` of its source is lost. Zenoh asks once per start and per new publisher:
-a router restart in the middle of those replies leaves a hole that nothing asks for again,
-so the recorder watches each source's episode numbers for gaps and asks every source again
-when one stays open (``recorder/gaps.py``); what still cannot be had is counted
-(``episodes_lost`` in its stats) and logged.
+``episode_log_cache`` episodes. The recorder's subscriber asks each of them for that history
+when it starts (and when a publisher appears): at once, since a source's cache dies with it.
+It also watches each source's episode numbers (``recorder/gaps.py``): a gap that stays open
+(a hole Zenoh's recovery left, as when the router restarts in the middle of the history
+replies; or history cut short by Zenoh's 10 s query timeout) is asked for by number, from
+that source's cache alone. The publisher's sequence number is the episode number, since every
+finished episode's log goes out once, in order, through one cached publisher per process.
+``(source, source_start, episode)`` identifies an episode (``source_start``: its process's
+start time, since a restarted actor counts from 0 again), and those already in
+``index.jsonl`` are skipped as repeats. An episode older than its source's last
+``episode_log_cache`` when asked for is lost, counted (``episodes_lost`` in its stats) and
+logged.
 
 Who sent an episode is the key it came on, ``episode_logs/<role>/<source>`` (in a secure run,
 what the hub let that sender publish under): an episode whose payload names another role or
@@ -53,7 +55,7 @@ MAX_OPEN_FILES = 64
 EPISODES_PER_FILE = 10_000  # then a new MCAP file: a writer's in-memory index grows with its file
 EPISODES_PER_RRD = 500  # then a new Rerun recording: each file stays small enough to open at once (~10 MB)
 RRD_FLUSH_SECONDS = 1.0  # buffered episodes go to the Rerun file at least this often (a SIGKILL loses at most this)
-GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS = 5.0, 20.0, 3  # a gap open this long is asked for, at most this often, this many times
+GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS = 2.0, 10.0, 3  # a gap open this long is asked for, at most this often, this many times
 MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: up to episode_log_cache of each source) from new ones
 
 
@@ -188,13 +190,20 @@ class Recorder:
                 "repeats_skipped": self.repeats, "history_asks": self.gaps.asks, "episodes_lost": self.gaps.lost}
 
     def check_gaps(self, now: float) -> None:
-        """Ask every source for its cached episodes again when a gap in one's episode numbers
-        stays open; log the episodes given up as lost."""
-        overdue = self.gaps.check(now)
-        if overdue:
-            log.warning("episodes missing for %.0f s or more; asking every source for its cached episodes again: %s",
-                        GAP_WAIT_S, "; ".join(overdue[:5]) + (f"; and {len(overdue) - 5} more" if len(overdue) > 5 else ""))
-            self.inbox.ask_history_again()
+        """Ask a source's cache for the episodes missing from its numbers when the gap stays
+        open; log the episodes given up as lost. Not while this process is cut off from the
+        bus: nobody could answer, and a gap is not given up for that."""
+        if not self.bus.connected():
+            return
+        asks = self.gaps.check(now)
+        if asks:
+            log.warning("episodes missing for %.0f s or more; asking their sources' caches for them: %s",
+                        GAP_WAIT_S, "; ".join(map(str, asks[:5])) + (f"; and {len(asks) - 5} more" if len(asks) > 5 else ""))
+        for ask in asks:
+            # The source's current process answers: for a gap of a process that is gone, that
+            # is another process's episodes (written under their own source_start, or skipped
+            # as repeats), and the gap is given up.
+            self.inbox.ask_cached(self.bus.keys.episode_logs_of("*", ask.source), ask.first, ask.last)
         if self.gaps.lost > self._lost_logged:
             ranges = ", ".join(f"{source} {first}-{last}" for source, _, first, last in self.gaps.lost_ranges[-5:])
             log.warning("%d episode(s) lost: no source held them any more after %d asks (latest: %s)",

@@ -1,4 +1,4 @@
-from recorder.gaps import EpisodeGaps
+from recorder.gaps import Ask, EpisodeGaps
 
 def test_in_order_no_gap():
     g = EpisodeGaps(wait=5, ask_every=20, max_asks=2)
@@ -17,15 +17,37 @@ def test_gap_closes_by_itself_before_wait():
 def test_overdue_gap_is_asked_for_rate_limited_then_given_up():
     g = EpisodeGaps(wait=5, ask_every=20, max_asks=2)
     g.seen("a", 1, 0, 0); g.seen("a", 1, 5, 0)
-    lines = g.check(5)
-    assert len(lines) == 1 and "episodes 1-4" in lines[0] and g.asks == 1
+    asks = g.check(5)
+    assert asks == [Ask("a", 1, 1, 4)] and "episodes 1-4" in str(asks[0]) and g.asks == 1
     assert g.check(10) == []  # rate limit
-    assert len(g.check(25)) == 1 and g.asks == 2
+    assert g.check(25) == [Ask("a", 1, 1, 4)] and g.asks == 2
     assert g.check(30) == [] and g.lost == 0  # the second answer not yet due
-    g.check(45)
+    assert g.check(45) == []
     assert g.lost == 4 and g.lost_ranges == [("a", 1, 1, 4)] and g.gaps() == {}
     g.seen("a", 1, 6, 46)
     assert g.gaps() == {} and g.sources[("a", 1)].next == 7
+
+def test_an_answer_that_fills_part_of_a_gap_starts_the_count_of_asks_again():
+    g = EpisodeGaps(wait=0, ask_every=10, max_asks=1)
+    g.seen("a", 1, 100, 0)
+    assert g.check(0) == [Ask("a", 1, 0, 99)]
+    for e in range(40):  # the first answer brought 0-39 (the rest cut off)
+        g.seen("a", 1, e, 5)
+    assert g.check(10) == [Ask("a", 1, 40, 99)] and g.lost == 0
+    assert g.check(15) == [] and g.lost == 0  # the second answer is not yet due
+    assert g.check(20) == []  # due: nothing came
+    assert g.lost == 60 and g.lost_ranges == [("a", 1, 40, 99)]
+
+
+def test_asks_are_per_source_and_span_every_hole():
+    g = EpisodeGaps(wait=1, ask_every=10, max_asks=3)
+    g.seen("a", 1, 0, 0); g.seen("a", 1, 3, 0); g.seen("a", 1, 7, 0)  # holes 1-2 and 4-6
+    assert g.check(1) == [Ask("a", 1, 1, 6)]
+    g.seen("b", 2, 2, 2)  # another source's gap is not held back by a's rate limit
+    assert g.check(3) == [Ask("b", 2, 0, 1)] and g.asks == 2
+    for e in (1, 2, 4, 5, 6):  # a's answer
+        g.seen("a", 1, e, 4)
+    assert ("a", 1) not in g.gaps() and g.sources[("a", 1)].asks == 0
 
 def test_first_episode_seen_late_is_a_gap_from_zero_but_known_ones_are_not():
     g = EpisodeGaps(wait=0, ask_every=1, max_asks=1)

@@ -297,6 +297,21 @@ def test_a_service_still_starting_gets_the_start_grace_then_the_hang_timeout():
     assert second.killed and "hung: no stats for 11 s" in lines[-1]
 
 
+def test_silence_while_the_launchers_own_bus_is_down_hangs_nobody():
+    supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
+    learner = supervisor.add("learner", "learner", ["learner"], "learner/0")
+    seen = {"learner/0": clock.now}
+    for _ in range(30):  # the hub restarting for 30 s: no stats, no token, yet not hung
+        clock.now += 1
+        assert supervisor.check(set(), seen, bus_up=False) is None
+    clock.now += 5  # back on the bus: the count starts again
+    assert supervisor.check({"learner/0"}, seen) is None and not learner.proc.killed
+    clock.now += 6  # 11 s since the bus came back, still silent: hung now
+    first = learner.proc
+    supervisor.check({"learner/0"}, seen)
+    assert first.killed and "hung: no stats for 41 s" in lines[-1]
+
+
 def test_supervisor_kills_and_restarts_a_hung_service_and_lets_actors_finish():
     supervisor, clock, spawned, lines = make_supervisor(hang_timeout=10, backoff_start=0)
     actor = supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")

@@ -7,6 +7,7 @@ import sys
 import time
 
 import msgpack
+import pytest
 import numpy as np
 
 from bench.recovery import KILLED_IN_TURN, kill_and_wait, start_launcher, wait_for_first_epoch
@@ -298,35 +299,39 @@ def test_cached_messages_put_while_the_hub_was_down_are_recovered_after_it_is_ba
                 proc.wait(timeout=30)
 
 
-def test_a_subscriber_asking_for_history_again_gets_the_cached_messages_again(tmp_path):
-    """``Inbox.ask_history_again`` (the recorder's answer to a gap Zenoh's recovery left open):
-    a fresh history query, every cached message again, and live ones still arrive."""
+def test_a_subscriber_asking_a_cache_for_a_range_gets_exactly_that_range(tmp_path):
+    """``Inbox.ask_cached`` (the recorder's answer to a gap Zenoh's recovery left open): the
+    cached messages numbered first..last of that key's publisher, not the rest of its cache
+    nor another key's, and live messages still arrive once."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with running_hub(tmp_path, endpoint):
         source, sink = (open_bus("again", connect=[endpoint], timeout=30) for _ in range(2))
         try:
-            key = source.keys.prefix + "/test/cached"
-            inbox = sink.subscribe(key, "flow", history=100)
-            got: list[int] = []
+            key, other = source.keys.prefix + "/test/cached/a", source.keys.prefix + "/test/cached/b"
+            inbox = sink.subscribe(source.keys.prefix + "/test/cached/*", "flow", history=100)
+            got: list[tuple[str, int]] = []
 
             def collect(count: int, seconds: float) -> None:
                 deadline = time.monotonic() + seconds
                 while len(got) < count and time.monotonic() < deadline:
-                    got.extend(m["inserts"] for _, m in inbox.poll())
+                    got.extend((k.rsplit("/", 1)[1], m["inserts"]) for k, m in inbox.poll())
                     time.sleep(0.05)
 
             for i in range(10):
                 source.send_cached(key, "flow", 200, inserts=i, env_steps=i, credit=1, actors=1)
-            collect(10, 20)
-            assert got == list(range(10))  # live delivery first
-            declared = len(sink._declared)
-            inbox.ask_history_again()
+                source.send_cached(other, "flow", 200, inserts=100 + i, env_steps=i, credit=1, actors=1)
             collect(20, 20)
-            assert got[10:] == list(range(10)), got  # the whole cache again
+            assert sorted(n for k, n in got if k == "a") == list(range(10)) and len(got) == 20  # live delivery first
+            inbox.ask_cached(source.keys.prefix + "/test/cached/a", 3, 6)
+            collect(24, 20)
+            assert got[20:] == [("a", 3), ("a", 4), ("a", 5), ("a", 6)], got[20:]  # that range of that key, in order
             source.send_cached(key, "flow", 200, inserts=10, env_steps=10, credit=1, actors=1)
-            collect(21, 20)
-            assert got[20:] == [10]  # one live message, once: the old subscription is gone
-            assert len(sink._declared) == declared  # and undeclared, not piling up
+            collect(25, 20)
+            time.sleep(0.5)
+            got.extend((k.rsplit("/", 1)[1], m["inserts"]) for k, m in inbox.poll())
+            assert got[24:] == [("a", 10)], got[24:]  # one live message, once
+            with pytest.raises(ValueError, match="first=5, last=2"):
+                inbox.ask_cached(key, 5, 2)
         finally:
             source.close()
             sink.close()
