@@ -31,6 +31,7 @@ class _Source:
     asks: int = 0  # asks made since it opened or last moved
     last_ask: float | None = None
     asked_at_next: int = -1  # ``next`` when it was last asked for: moved since, the answer brought some
+    role: str | None = None  # the role whose key it sends on (an ask names it: access rules match keys)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,7 @@ class Ask:
     start: object  # source_start: which process of that source
     first: int
     last: int
+    role: str | None = None
 
     def __str__(self) -> str:
         return f"{self.source} (process started {self.start}): episodes {self.first}-{self.last}"
@@ -66,9 +68,10 @@ class EpisodeGaps:
         else:
             self.seen(source, start, episode, now=None)
 
-    def seen(self, source: str, start, episode: int, now: float | None) -> None:
-        """An episode arrived (or was already written)."""
+    def seen(self, source: str, start, episode: int, now: float | None, role: str | None = None) -> None:
+        """An episode arrived (or was already written); ``role``: the role in its key."""
         state = self.sources.setdefault((source, start), _Source(0, set()))
+        state.role = role or state.role
         if episode < state.next or episode in state.above:
             return
         if episode == state.next:
@@ -99,7 +102,7 @@ class EpisodeGaps:
                     or (s.last_ask is not None and now - s.last_ask < self.ask_every)):
                 continue
             s.asks, s.last_ask, s.asked_at_next = s.asks + 1, now, s.next
-            due.append(Ask(source, start, s.next, max(s.above) - 1))
+            due.append(Ask(source, start, s.next, max(s.above) - 1, s.role))
         self.asks += len(due)
         return due
 

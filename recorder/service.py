@@ -141,7 +141,7 @@ class Recorder:
         f = message["fields"]
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
         key = (source, start, message["episode"])
-        self.gaps.seen(source, start, message["episode"], time.monotonic())
+        self.gaps.seen(source, start, message["episode"], time.monotonic(), message["role"])
         if key in self.written:
             self.repeats += 1  # history a restarted recorder asked for: written before
             return
@@ -202,8 +202,9 @@ class Recorder:
         for ask in asks:
             # The source's current process answers: for a gap of a process that is gone, that
             # is another process's episodes (written under their own source_start, or skipped
-            # as repeats), and the gap is given up.
-            self.inbox.ask_cached(self.bus.keys.episode_logs_of("*", ask.source), ask.first, ask.last)
+            # as repeats), and the gap is given up. The key names the role, not a wildcard: the
+            # secure profile's rules let a query through only on a key its source may answer on.
+            self.inbox.ask_cached(self.bus.keys.episode_logs_of(ask.role, ask.source), ask.first, ask.last)
         if self.gaps.lost > self._lost_logged:
             ranges = ", ".join(f"{source} {first}-{last}" for source, _, first, last in self.gaps.lost_ranges[-5:])
             log.warning("%d episode(s) lost: no source held them any more after %d asks (latest: %s)",

@@ -43,8 +43,8 @@ def test_asks_are_per_source_and_span_every_hole():
     g = EpisodeGaps(wait=1, ask_every=10, max_asks=3)
     g.seen("a", 1, 0, 0); g.seen("a", 1, 3, 0); g.seen("a", 1, 7, 0)  # holes 1-2 and 4-6
     assert g.check(1) == [Ask("a", 1, 1, 6)]
-    g.seen("b", 2, 2, 2)  # another source's gap is not held back by a's rate limit
-    assert g.check(3) == [Ask("b", 2, 0, 1)] and g.asks == 2
+    g.seen("b", 2, 2, 2, "evaluator")  # another source's gap is not held back by a's rate limit
+    assert g.check(3) == [Ask("b", 2, 0, 1, "evaluator")] and g.asks == 2  # its role names the key to ask on
     for e in (1, 2, 4, 5, 6):  # a's answer
         g.seen("a", 1, e, 4)
     assert ("a", 1) not in g.gaps() and g.sources[("a", 1)].asks == 0

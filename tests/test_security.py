@@ -200,6 +200,33 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
             bus.close()
 
 
+def test_the_recorder_may_ask_an_actors_cache_by_number_and_an_actor_may_not(secure_hub):
+    """The recorder's repair of a gap (``Inbox.ask_cached``) under the secure profile's rules:
+    its query reaches the actor's cache; the same query from another actor is not answered."""
+    secrets, _ = secure_hub
+    buses = {role: session(secrets, role) for role in ("recorder", "actor-0", "actor-1")}
+    try:
+        keys = buses["recorder"].keys
+        key = keys.episode_logs_of("actor", "actor-0")
+        for i in range(5):
+            buses["actor-0"].send_cached(key, "flow", 16, inserts=i, env_steps=i, credit=1, actors=1)
+        inboxes = {role: buses[role].subscribe(keys.episode_logs + "/**", "flow", history=16) for role in ("recorder", "actor-1")}
+        time.sleep(1.0)
+        for inbox in inboxes.values():
+            list(inbox.poll())  # the history each was given, if any
+        got = {}
+        for role, inbox in inboxes.items():
+            inbox.ask_cached(keys.episode_logs_of("actor", "actor-0"), 1, 3)
+        time.sleep(1.5)
+        for role, inbox in inboxes.items():
+            got[role] = [m["inserts"] for _, m in inbox.poll()]
+        assert got["recorder"] == [1, 2, 3]  # the positive control
+        assert got["actor-1"] == [], got
+    finally:
+        for bus in buses.values():
+            bus.close()
+
+
 def test_an_actor_with_an_identity_of_its_own_publishes_under_its_own_id_only(secure_hub):
     """actor-0's credentials: its own keys arrive (the positive control, key by key); the same
     messages under actor-1's keys, or under another role's, never do, and it cannot hold
