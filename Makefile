@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool compose-test compose-secrets wheelhouse clean
+.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool compose-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements-test.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,7 +25,14 @@ compose-tool:
 	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq docker-compose >/dev/null 2>&1; }; }) || \
 	  echo "note: docker-compose could not be installed; the compose validation test will be skipped"
 
-test: $(STAMP) compose-tool
+# Headless Chromium, for the live view's screenshot test (tests/test_web.py).
+web-tool:
+	@command -v chromium >/dev/null 2>&1 || \
+	  (command -v apt-get >/dev/null 2>&1 && { apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null 2>&1 || \
+	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null 2>&1; }; }) || \
+	  echo "note: chromium could not be installed; the live view's screenshot test will be skipped"
+
+test: $(STAMP) compose-tool web-tool
 	$(PY) -m pytest -q tests $(ARGS)
 
 # `docker compose up` for real: an offline-built image, three compose runs (tests/compose/run.py).

@@ -68,9 +68,22 @@ from launcher.monitor import Monitor
 from launcher.supervisor import Supervisor
 
 STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
+# The live view outlasts the services: their last stats are drawn, then the curves close.
+LAST_TO_STOP = ("web",)
 # The roles a launcher can supervise (--roles): every role on the bus but the launcher's own, in
 # the order they start. The hub is none of them: the launcher without --connect starts it.
 ROLES = tuple(role for role in BUS_ROLES if role != "launcher")
+
+
+def _port(text: str) -> int:
+    """--web: a TCP port for the page, with room for the proxy's on the next one."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 1 <= port <= 65534:
+        raise argparse.ArgumentTypeError(f"a port from 1 to 65534 (the proxy takes the next one), got {port}")
+    return port
 
 
 def _roles(text: str) -> tuple[str, ...]:
@@ -109,6 +122,9 @@ def parse(argv):
     parser.add_argument("--no-episode-logs", action="store_true", help="no MCAP/Rerun episode logs (no recorder)")
     parser.add_argument("--rrd-every", type=int, default=1, help="a Rerun .rrd for every K-th episode of each actor (MCAP gets every one)")
     parser.add_argument("--rerun-connect", default=None, help="stream training curves to a Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
+    parser.add_argument("--web", type=_port, nargs="?", const=9090, default=None, metavar="PORT",
+                        help="a live view in the browser: Rerun's web viewer on http://127.0.0.1:PORT (default 9090; "
+                             "its gRPC proxy on PORT+1) with the curves and the newest test episode while the run trains")
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
     parser.add_argument("--connect-timeout", type=float, default=60.0,
                         help="seconds to wait for the router (--connect) before giving up")
@@ -420,13 +436,34 @@ class Launcher:
             self.stop_heard |= any(m["command"] == "stop" for _, m in self.control.poll())
         return self.stop_heard
 
-    def stop_all(self, bus: Bus | None) -> None:
+    def start_web(self) -> str:
+        """The live view (launcher/web.py) as a supervised child: restarted if it dies, stopped
+        with the run. Returns the URL the curves stream to."""
+        from launcher.web import grpc_url, page_url
+
+        port = self.args.web
+        for p in (port, port + 1):
+            with socket.socket() as probe:
+                try:
+                    probe.bind(("127.0.0.1", p))
+                except OSError as error:
+                    raise SystemExit(f"error: --web {port}: port {p} on 127.0.0.1 is taken ({error.strerror}); "
+                                     f"give another, e.g. --web {port + 10}") from None
+        self.supervisor.add("web", "web", ["launcher.web", "--web-port", str(port), "--grpc-port", str(port + 1),
+                                           "--state-dir", os.path.join(self.run_dir, "web")], None)
+        print(f"live view:      {page_url(port, port + 1)} (open it in a browser on this machine; logs/web.log)",
+              flush=True)
+        return grpc_url(port + 1)
+
+    def stop_all(self, bus: Bus | None, order: tuple[str, ...] = STOP_ORDER) -> None:
+        """Stop the children of the roles in ``order``, in turn (with ``bus``: after a control
+        stop to the whole run, where this launcher is the run's home)."""
         if bus is not None and self.stops_run:
             try:
                 bus.send(bus.keys.control, "control", command="stop")
             except Exception:
                 pass
-        for role in STOP_ORDER:
+        for role in order:
             group = [c for c in self.supervisor.running() if c.role == role]
             for child in group:
                 child.proc.send_signal(signal.SIGINT)
@@ -477,6 +514,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, interrupt)
     curves = monitor = bar = None
     try:
+        live_url = launcher.start_web() if args.web and launcher.home else None
         bus = launcher.start()
         if bus is not None:
             c = launcher.config
@@ -486,7 +524,10 @@ def main(argv=None) -> int:
             # early test epoch goes by unseen. The run's curves are its home's; a launcher that
             # joins writes only its logs and summary.
             monitor = Monitor(bus, c.total_steps)
-            curves = monitor.curves = TrainingCurves(launcher.run_dir, launcher.run, args.rerun_connect) if launcher.home else None
+            if live_url:
+                monitor.watch_test_episodes()
+            curves = monitor.curves = TrainingCurves(launcher.run_dir, launcher.run, live_url or args.rerun_connect,
+                                                     live_episodes=bool(live_url)) if launcher.home else None
             heartbeat = Heartbeat(bus, "launcher", launcher.stats_id)
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.
@@ -531,6 +572,7 @@ def main(argv=None) -> int:
             monitor.poll()
         if curves is not None:
             curves.close()
+        launcher.stop_all(None, LAST_TO_STOP)
         if launcher.bus is not None:
             launcher.bus.close()
         launcher.remove_endpoint()

@@ -1,10 +1,15 @@
 """The run-level Rerun recording: training curves against environment steps.
 
 One recording (id ``<run>-training``) saved to ``<run-dir>/training.rrd`` and, with
-``--rerun-connect URL``, streamed live to a Rerun viewer. Timeline ``env_steps``. Curves:
+``--rerun-connect URL`` or ``--web``, streamed live to a Rerun viewer. Timeline ``env_steps``. Curves:
 test-epoch SR (strict and the paper's), OR, the best SR so far and the held-out set's SR and OR
 where the run has one, learner loss and mean Q, actors' epsilon, replay
 size, weight version, training-episode success. A blueprint lays them out as a grid of plots.
+
+Live only (``live_episodes``, the launcher's ``--web``): the newest test episode, logged into
+the same recording by a second stream that goes to the viewer and not to the file (so
+``training.rrd`` stays small): its goal and its frames at the ``env_steps`` the run had
+reached when it arrived, step by step on a ``step`` timeline (scrub ``step`` to play it).
 
 The same scalars, under the same names, also go to TensorBoard event files in
 ``<run-dir>/tensorboard`` (tensorboardX; ``tensorboard --logdir runs/`` compares runs), with
@@ -32,10 +37,15 @@ PLOTS = (
 )
 
 
+TEST_EPISODE = "test_episode"  # where the live view shows the newest test episode
+
+
 class TrainingCurves:
-    def __init__(self, run_dir: str, run: str, connect_url: str | None = None):
+    def __init__(self, run_dir: str, run: str, connect_url: str | None = None, live_episodes: bool = False):
         from tensorboardX import SummaryWriter
 
+        if live_episodes and not connect_url:
+            raise ValueError("live_episodes needs a viewer to stream to (connect_url)")
         self.path = os.path.join(run_dir, "training.rrd")
         self.tensorboard = SummaryWriter(logdir=os.path.join(run_dir, TENSORBOARD_DIR), flush_secs=10)
         self.rec = rr.RecordingStream("target-stacking", recording_id=f"{run}-training")
@@ -43,7 +53,15 @@ class TrainingCurves:
         if connect_url:
             sinks.append(rr.GrpcSink(connect_url))
         self.rec.set_sinks(*sinks)
-        self.rec.send_blueprint(rrb.Blueprint(rrb.Grid(*[rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS])))
+        views = [rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS]
+        self.live = None
+        if live_episodes:
+            self.live = rr.RecordingStream("target-stacking", recording_id=f"{run}-training")
+            self.live.set_sinks(rr.GrpcSink(connect_url))
+            views += [rrb.Spatial2DView(origin=f"{TEST_EPISODE}/scene", name="Newest test episode"),
+                      rrb.Vertical(rrb.Spatial2DView(origin=f"{TEST_EPISODE}/goal", name="Its goal"),
+                                   rrb.TextDocumentView(origin=f"{TEST_EPISODE}/about", name="About it"))]
+        self.rec.send_blueprint(rrb.Blueprint(rrb.Grid(*views)))
         self.steps = self._step = 0
         self._successes: list[float] = []  # the last 100 training episodes
         self._episodes = 0
@@ -93,7 +111,28 @@ class TrainingCurves:
             self._at(step if isinstance(step, int) and not isinstance(step, bool) else self.steps)
             self._scalar("train/success", sum(self._successes) / len(self._successes))
 
+    def test_episode(self, message: dict) -> None:
+        """An evaluator's ``episode_log`` (decoded and checked): into the live view only."""
+        if self.live is None:
+            return
+        f = message["fields"]
+        self.live.set_time("env_steps", sequence=self.steps)
+        self.live.set_time("step", sequence=0)
+        self.live.log(f"{TEST_EPISODE}/goal", rr.Image(message["goal"]))
+        self.live.log(f"{TEST_EPISODE}/about", rr.TextDocument(
+            f"epoch {f.get('epoch')}, target {f.get('target')}: {'success' if f.get('success') else 'failure'} "
+            f"({f.get('reason', '')}), OR {f.get('OR')}, {len(message['actions'])} steps"))
+        for step, frame in enumerate(message["frames"]):
+            self.live.set_time("step", sequence=step)
+            self.live.log(f"{TEST_EPISODE}/scene", rr.Image(frame))
+
     def close(self) -> None:
         self.tensorboard.close()
-        self.rec.flush()
-        self.rec.disconnect()
+        for stream in (self.rec, self.live):
+            if stream is None:
+                continue
+            try:
+                stream.flush()
+            except RuntimeError as error:  # a viewer that is gone; the file has what was logged
+                print(f"note: the live view did not take the last curves: {error}", flush=True)
+            stream.disconnect()

@@ -36,13 +36,24 @@ class Monitor:
         self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=8192, drop_oldest=True)
         self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation", drop_oldest=True)
         self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096, drop_oldest=True)
+        self.test_episode_inbox = None  # watch_test_episodes
         self.stats: dict[str, dict] = {}
         self.seen_at: dict[str, float] = {}
         self.evaluations: list[dict] = []
         self.recent = collections.deque(maxlen=100)  # recent training episodes
         self.training_episodes = 0
 
+    def watch_test_episodes(self) -> None:
+        """Also take the evaluator's episode logs, for the curves' live view. The newest few
+        are kept (frames: up to ~160 KB each); older ones are dropped, never waited for."""
+        self.test_episode_inbox = self.bus.subscribe(self.bus.keys.episode_logs + "/evaluator/*", "episode_log",
+                                                     capacity=4, drop_oldest=True)
+
     def poll(self) -> None:
+        if self.test_episode_inbox is not None:
+            for _, m in self.test_episode_inbox.poll():
+                if self.curves is not None:
+                    self._guarded("bad_episode_log", self.curves.test_episode, m)
         for key, m in self.stats_inbox.poll():
             self._guarded("bad_stats", self._stats, key, m)
         for _, m in self.eval_inbox.poll():

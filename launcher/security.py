@@ -50,7 +50,8 @@ from common.wire import ROLES  # launcher, replay, learner, evaluator, recorder,
 PERMISSIONS: dict[str, dict[str, list[str]]] = {
     "launcher": {  # the operator: starts and stops the run, watches it
         "publish": ["control", "stats/launcher/*"],
-        "subscribe": ["control", "stats/**", "evaluation", "episodes/**", "flow"],
+        "subscribe": ["control", "stats/**", "evaluation", "episodes/**", "flow",
+                      "episode_logs/evaluator/*"],  # the test episodes, for --web
         "ask": ["config"],
         "watch": ["alive/**"],
     },
