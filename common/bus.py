@@ -412,10 +412,11 @@ class Bus:
         self._declared.append(token)
         return token
 
-    def watch_alive(self) -> "AliveWatcher":
-        """Who holds a liveliness token, kept up to date from the token events."""
+    def watch_alive(self, which: str = "**") -> "AliveWatcher":
+        """Who holds a liveliness token, kept up to date from the token events (``which``: a
+        key expression under alive/, as in ``alive``)."""
         subscriber = self.session.liveliness().declare_subscriber(
-            self.keys.alive + "/**", zenoh.handlers.FifoChannel(1024), history=True)
+            f"{self.keys.alive}/{which}", zenoh.handlers.FifoChannel(1024), history=True)
         self._declared.append(subscriber)
         return AliveWatcher(subscriber, self.keys.alive + "/")
 

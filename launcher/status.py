@@ -6,8 +6,8 @@ RUN is a run's name (its directory under runs/) or its directory. A run of this 
 started by the launcher is found through <run-dir>/endpoint (its private Unix socket);
 --connect (or $TGS_CONNECT) names another hub.
 
-Lists the liveliness tokens (every service declares one), then listens to the services'
-stats for a couple of seconds: replay size and rates, learner updates and weight version,
+Lists the liveliness tokens (every service declares one; those seen while it listens),
+then the services' stats of those seconds: replay size and rates, learner updates and weight version,
 the weight version each actor holds, dropped-message counters, and the last test epoch.
 """
 from __future__ import annotations
@@ -131,16 +131,21 @@ def main(argv=None) -> int:
     if args.alive:
         try:
             deadline = time.monotonic() + args.seconds
+            watcher = bus.watch_alive(args.alive)  # (a role may watch and ask for its own only)
             while time.monotonic() < deadline:
-                if args.alive in bus.alive(timeout=0.5, which=args.alive):  # (a role may ask for its own only)
+                if args.alive in watcher.poll() or args.alive in bus.alive(timeout=0.5, which=args.alive):
                     return 0
         finally:
             bus.close()
         print(f"{args.alive} holds no liveliness token in run {args.run}", file=sys.stderr)
         return 2
     try:
+        # Who is alive: the tokens seen over the whole listening window (a liveliness
+        # subscriber with history) and one query at its end. One query alone has missed a
+        # token whose holder ran throughout, under load (the suite's hostile-messages test).
+        watcher = bus.watch_alive()
         stats = collect(bus, args.seconds)  # also gives the session time to reach the hub
-        alive = bus.alive()
+        alive = sorted(set(bus.alive()) | watcher.poll())
     finally:
         bus.close()
     print(json.dumps({"alive": alive, "stats": stats}, indent=1) if args.json else report(alive, stats))

@@ -59,6 +59,11 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         assert status.returncode == 0, status.stderr
         for expected in ("alive (4)", "replay:", "learner:", "actor/actor-0:", "garbage"):
             assert expected in status.stdout, status.stdout
+        # The containers' healthcheck: 0 for a service that holds its token, 2 for one that does not.
+        for who, code in (("actor/actor-1", 0), ("actor/actor-7", 2)):
+            health = subprocess.run([sys.executable, "-m", "launcher.status", "--run", run, "--connect", endpoint,
+                                     "--seconds", "3", "--alive", who], capture_output=True, text=True, timeout=60, cwd=ROOT)
+            assert health.returncode == code, (who, health.returncode, health.stderr)
     finally:
         bus.close()
         codes = stop(joiner), stop(actor), stop(server)
