@@ -37,7 +37,7 @@ from bench.common import machine
 from common.config import TrainConfig
 from common.networks import build_network, pool_frames, q_function
 from envs.builder import builder_action
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 
 
 def acting_seconds_per_step(config: TrainConfig, seconds: float, seed: int = 0) -> float:
@@ -71,7 +71,7 @@ def learning_seconds_per_step(config: TrainConfig, seconds: float, seed: int = 0
     batch = {"obs": frames, "next_obs": np.roll(frames, 1, axis=2), "goals": frames[:5], "goal_index": rng.integers(0, 5, n),
              "actions": rng.integers(0, 3, n).astype(np.uint8), "rewards": rng.normal(size=n).astype(np.float32),
              "discounts": np.full(n, config.gamma, np.float32), "ids": np.arange(n), "weights": np.ones(n, np.float32)}
-    learner = GDQNLearner(build_network(config, (size, size), 3), config, torch.device("cpu"))
+    learner = QLearner(build_network(config, (size, size), 3), config, torch.device("cpu"))
     for _ in range(20):
         learner.update(batch)
     updates, start = 0, time.perf_counter()

@@ -4,7 +4,7 @@
 
 Same GDQN MLP 2x64, pool 4, batch 128 of stacking-like 16x16 frames (a structure, a moving
 block at a random column, a goal), one torch thread, rounds interleaved. The learner figure
-is a whole double-DQN update (``GDQNLearner.update``); the acting figure is one
+is a whole double-DQN update (``QLearner.update``); the acting figure is one
 ``q_function`` call on a 64x64 observation, with the goal fixed for the episode as it is.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ import torch
 from bench.common import calls_per_second, machine
 from common.config import TrainConfig
 from common.networks import QNetwork, q_function
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 
 
 def frames(rng, n: int) -> np.ndarray:
@@ -43,7 +43,7 @@ def main(argv=None) -> None:
              "goal_index": rng.integers(0, 4, 128), "actions": rng.integers(0, 3, 128).astype(np.uint8),
              "rewards": rng.normal(size=128).astype(np.float32), "discounts": np.full(128, 0.95, np.float32), "ids": np.arange(128), "weights": np.ones(128, np.float32)}
     config = TrainConfig(batch_size=128).resolve()
-    learners = {ego: GDQNLearner(QNetwork((64, 64), 3, True, pool=4, egocentric=ego), config, torch.device("cpu"))
+    learners = {ego: QLearner(QNetwork((64, 64), 3, True, pool=4, egocentric=ego), config, torch.device("cpu"))
                 for ego in (False, True)}
     acting_obs = [np.kron(o, np.ones((4, 4), np.uint8)) for o in frames(rng, 64)]
     goal = np.kron(batch["goals"][0], np.ones((4, 4), np.uint8))

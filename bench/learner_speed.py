@@ -3,7 +3,7 @@ latency of a weight broadcast from the learner's publish to an actor's load.
 
     python -m bench.learner_speed [--seconds 8] [--repeats 3] [--batch-size N] [--batches-per-request 1,2,4]
 
-bare     the learner's own update (GDQNLearner.update: GDQN MLP of make run's size, goal as
+bare     the learner's own update (QLearner.update: GDQN MLP of make run's size, goal as
          a second input, Huber TD loss, fused Adam) on one batch already in memory (make run's batch size
          unless --batch-size), at the resolution replay serves (16x16, pooled by the actors).
 service  the real LearnerService pulling batches from a real replay server process (filled
@@ -31,7 +31,7 @@ from bench.common import free_port, machine, realistic_chunks
 from common.bus import open_bus
 from common.config import TrainConfig
 from common.networks import QNetwork
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 from learner.service import LearnerService
 
 LISTENER = r"""
@@ -64,9 +64,9 @@ def bench_config(batch_size: int | None = None, per_request: int | None = None) 
 
 
 def bare_updates_per_second(seconds: float, config: TrainConfig) -> float:
-    """The service's own update (GDQNLearner.update) on one batch already in memory."""
+    """The service's own update (QLearner.update) on one batch already in memory."""
     torch.manual_seed(0)
-    learner = GDQNLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
+    learner = QLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
     rng = np.random.default_rng(0)
     n = config.batch_size
     obs = rng.integers(0, 2, (n, 16, 16), dtype=np.uint8) * 255  # what replay serves: pooled frames

@@ -33,7 +33,7 @@ from torch.nn import functional as F
 from bench.common import calls_per_second, machine
 from common.config import TrainConfig
 from common.networks import QNetwork, pool_frames
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 
 
 def per_call_loss(self, b):
@@ -78,15 +78,15 @@ def main(argv=None) -> None:
             "actions": rng.integers(0, 3, 32).astype(np.uint8), "rewards": rng.normal(size=32).astype(np.float32),
             "discounts": np.full(32, 0.97, np.float32), "ids": np.arange(32), "weights": np.ones(32, np.float32)}
     pooled = dict(full, **{k: pool_frames(full[k], 4) for k in ("obs", "next_obs", "goals")})
-    learner = GDQNLearner(QNetwork((64, 64), 3, True, pool=4), TrainConfig(double_dqn=True).resolve(), torch.device("cpu"))
+    learner = QLearner(QNetwork((64, 64), 3, True, pool=4), TrainConfig(double_dqn=True).resolve(), torch.device("cpu"))
     fused, stock, numpy_gradients = learner.optimizer, torch.optim.Adam(learner.online.parameters(), lr=learner.config.lr), learner.gradients
     variants = {  # name: (loss, optimizer, numpy gradients, batch)
         "per call, 64x64": (per_call_loss, stock, None, full),
         "prepared once": (three_call_loss, stock, None, full),
         "pooled on the wire": (three_call_loss, stock, None, pooled),
-        "fused Adam": (GDQNLearner.loss, fused, None, pooled),
+        "fused Adam": (QLearner.loss, fused, None, pooled),
         "one online call": (one_call_loss, fused, None, pooled),
-        "numpy gradients (now)": (GDQNLearner.loss, fused, numpy_gradients, pooled),
+        "numpy gradients (now)": (QLearner.loss, fused, numpy_gradients, pooled),
     }
     results = {name: [] for name in variants}
     print(machine())
@@ -110,7 +110,7 @@ def presets(args, pooled: dict) -> None:
         n = config.batch_size
         pick = rng.integers(0, len(pooled["obs"]), n)
         batch = {k: (v[pick] if k not in ("goals",) else v) for k, v in pooled.items()}
-        learner = GDQNLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
+        learner = QLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
         steps_per_update = config.batch_size / config.samples_per_insert
         rows[preset] = (learner, learner.gradients, batch, steps_per_update, config)
     results = {(p, way): [] for p in rows for way in ("autograd", "numpy gradients")}

@@ -65,7 +65,10 @@ def mirror_transitions(b: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, 
             "action": np.where(mask, swapped, action)}
 
 
-class GDQNLearner:
+class QLearner:
+    """The Q-learning update of GDQN and of DQN alike (DQN's network ignores the goal): online
+    and target networks, the optimizer, and ``update`` on one sampled batch."""
+
     def __init__(self, online: QNetwork, config, device: torch.device):
         self.config, self.device = config, device
         self.online = online.to(device)

@@ -4,7 +4,7 @@ For the networks this project trains on a CPU (an MLP of 2 x 64 or 2 x 128 ReLU 
 16 x 16 frames, batches of 32-128) torch spends most of an update dispatching ~100 small
 operations through autograd, not computing: an update of the paper preset costs ~1.2 ms in
 torch and ~0.45 ms with the forward and backward pass written out here (``bench.learner_update``,
-docs/BENCHMARKS.md). The arithmetic is the one of ``GDQNLearner.loss`` in learner/gdqn.py,
+docs/BENCHMARKS.md). The arithmetic is the one of ``QLearner.loss`` in learner/gdqn.py,
 which stays the reference (and the path for the CNN, the egocentric view, the remaining goal
 and CUDA); tests/test_learner.py checks that both give the same loss, TD errors and gradients.
 
@@ -132,7 +132,7 @@ class MLPGradients:
 
 def fused_adam_step(optimizer: torch.optim.Adam) -> None:
     """``optimizer.step()`` of a fused Adam (one parameter group, no AMSGrad, no weight decay,
-    as GDQNLearner makes it), as the two kernels that step runs and without the Python around
+    as QLearner makes it), as the two kernels that step runs and without the Python around
     them (hooks, grouping by device, argument checks: over half of its cost for this MLP).
     The optimizer's own state is what it updates, so its state_dict and checkpoints stay as
     they are. The first step goes through ``optimizer.step()``, which creates that state."""

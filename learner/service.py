@@ -46,7 +46,7 @@ from common.contract import DataContract
 from common.networks import build_network, export_weights
 from common import checkpoint
 from common.service import Heartbeat, refuse_configuration
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 
 log = logging.getLogger(__name__)
 PRIORITY_FLUSH_EVERY = 4  # updates per priorities message
@@ -66,7 +66,7 @@ class LearnerService:
         self.config, self.bus, self.run_dir = config, bus, run_dir
         self.contract = DataContract.from_config(config)
         net = build_network(config, self.contract.observation_shape, self.contract.n_actions)
-        self.learner = GDQNLearner(net, config, device)
+        self.learner = QLearner(net, config, device)
         self.version = 0
         self.incarnation = time.time_ns()
         self.checkpoint_dir = os.path.join(run_dir, "checkpoints")

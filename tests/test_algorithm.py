@@ -14,7 +14,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.networks import QNetwork, export_weights, pool_frames
-from learner.gdqn import GDQNLearner
+from learner.gdqn import QLearner
 from replay.buffer import ReplayBuffer
 
 
@@ -33,9 +33,9 @@ def linear_body(q_per_state: list[list[float]]) -> nn.Linear:
     return layer
 
 
-def tiny_learner(double_dqn: bool) -> GDQNLearner:
+def tiny_learner(double_dqn: bool) -> QLearner:
     config = TrainConfig(double_dqn=double_dqn, target_update_every=10**6, lr=0.1, grad_clip=1e9)
-    learner = GDQNLearner(QNetwork((1, 2), 3, goal_conditioned=False, hidden=(4,)), config, torch.device("cpu"))
+    learner = QLearner(QNetwork((1, 2), 3, goal_conditioned=False, hidden=(4,)), config, torch.device("cpu"))
     # Two next states (one-hot inputs). Online and target disagree on purpose:
     #   state 0: online [1, 5, 2] -> argmax 1;  target [3, 0, 4] -> max 4, target at 1 = 0
     #   state 1: online [9, 0, 0] -> argmax 0;  target [2, 7, 1] -> max 7, target at 0 = 2

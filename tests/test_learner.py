@@ -10,7 +10,7 @@ from common import checkpoint, wire
 from common.config import TrainConfig
 from actors.adder import NStepAdder
 from common.networks import QNetwork, export_weights, load_weights, pool_frames, q_function
-from learner.gdqn import GDQNLearner, batch_arrays, batch_to_tensors, mirror_transitions
+from learner.gdqn import QLearner, batch_arrays, batch_to_tensors, mirror_transitions
 
 
 def fixed_batch(rng, n=32, size=16):
@@ -28,7 +28,7 @@ def test_learner_step_lowers_the_loss_on_a_fixed_batch(double_dqn, kind):
     size = 40 if kind == "cnn" else 16
     config = TrainConfig(double_dqn=double_dqn, target_update_every=10_000, lr=3e-3)
     net = QNetwork((size, size), 3, goal_conditioned=True, kind=kind, pool=1 if kind == "cnn" else 4)
-    learner = GDQNLearner(net, config, torch.device("cpu"))
+    learner = QLearner(net, config, torch.device("cpu"))
     batch = fixed_batch(np.random.default_rng(0), size=size)
     first = learner.update(batch)["loss"]
     for _ in range(200):
@@ -48,7 +48,7 @@ def test_mirror_flips_the_images_and_swaps_left_and_right_where_asked():
     for key in ("reward", "discount", "weight"):
         assert np.array_equal(m[key], b[key])
     # A learner with mirror on trains on about half of each batch mirrored.
-    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), TrainConfig(mirror=True).resolve(), torch.device("cpu"))
+    learner = QLearner(QNetwork((16, 16), 3, True, pool=4), TrainConfig(mirror=True).resolve(), torch.device("cpu"))
     batch = fixed_batch(np.random.default_rng(6), n=256)
     batch["actions"][:] = 0  # left: a mirrored row is one whose action became right
     seen = []
@@ -68,7 +68,7 @@ def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
     learners = []
     for backend in ("numpy", "torch"):
         torch.manual_seed(0)
-        learner = GDQNLearner(QNetwork((16, 16), 3, goal_conditioned, hidden=(64, 32), pool=4), config,
+        learner = QLearner(QNetwork((16, 16), 3, goal_conditioned, hidden=(64, 32), pool=4), config,
                               torch.device("cpu"))
         if backend == "torch":
             learner.gradients = None
@@ -99,7 +99,7 @@ def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
 
 def test_target_network_syncs_every_k_updates():
     config = TrainConfig(target_update_every=5)
-    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    learner = QLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
     batch = fixed_batch(np.random.default_rng(1))
     for i in range(1, 6):
         learner.update(batch)
@@ -121,13 +121,13 @@ def test_dqn_ignores_the_goal_and_gdqn_uses_it():
 
 def test_checkpoint_round_trip_is_weights_only(tmp_path):
     config = TrainConfig().resolve()
-    learner = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    learner = QLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
     learner.update(fixed_batch(np.random.default_rng(2)))
     state = learner.state()
     state.update(version=4, arch=learner.online.arch, config=config.to_json())
     path = checkpoint.save_checkpoint(str(tmp_path), learner.updates, state)
     loaded = checkpoint.load(path)  # weights_only=True inside
-    other = GDQNLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
+    other = QLearner(QNetwork((16, 16), 3, True, pool=4), config, torch.device("cpu"))
     other.load_state(loaded)
     assert other.updates == 1 and loaded["version"] == 4
     for a, b in zip(other.online.parameters(), learner.online.parameters()):
