@@ -31,7 +31,7 @@ from common.contract import DataContract, frame_pool
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
-from common.service import Heartbeat
+from common.service import StatsPublisher
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ class ActorService:
         self.flow: dict | None = None
         self.steps_since_flow = 0
         self.throttled_s = 0.0
-        self.heartbeat = Heartbeat(bus, role, self.source)
+        self.heartbeat = StatsPublisher(bus, role, self.source)
 
     # -- flow control ---------------------------------------------------------------------------
     def _take_flow(self) -> None:

@@ -75,7 +75,7 @@ class Service(Protocol):
         control messages, sets ``stop`` on a stop command and says whether it is set), or
         until the service's own work is done (an actor's budget, the evaluator's final test).
         Call both from every loop that can last, waiting loops included, and beat the
-        service's ``Heartbeat`` there too: a loop that does not is taken for hung and
+        service's ``StatsPublisher`` there too: a loop that does not is taken for hung and
         restarted. On its way out it saves and closes what it must (the learner's checkpoint,
         replay's snapshot, the recorder's files); the bus is its caller's to close.
         ``check_control`` defaults to one that never stops."""

@@ -204,9 +204,9 @@ def refuse_configuration(message: str) -> None:
     sys.exit(CONFIG_ERROR_EXIT_CODE)
 
 
-# When this process last called ``Heartbeat.beat`` (time.monotonic()), for the watchdog. One
-# for the process, not one per Heartbeat: the watchdog watches the process (it starts before
-# the service has made its Heartbeat) and a beat from any of its loops is progress.
+# When this process last called ``StatsPublisher.beat`` (time.monotonic()), for the watchdog. One
+# for the process, not one per StatsPublisher: the watchdog watches the process (it starts before
+# the service has made its StatsPublisher) and a beat from any of its loops is progress.
 _last_beat = 0.0
 
 
@@ -231,7 +231,7 @@ def start_watchdog(timeout: float, stop: threading.Event) -> None:
     threading.Thread(target=watch, name="watchdog", daemon=True).start()
 
 
-class Heartbeat:
+class StatsPublisher:
     """A service's ``stats``, published at most every ``every`` seconds.
 
     Stats are also the service's heartbeat: the launcher restarts a service whose stats stop

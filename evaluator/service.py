@@ -44,7 +44,7 @@ from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.files import atomic_write
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, describe_test_epoch, final_test_done, rank, read_evaluations, trained
-from common.service import Heartbeat
+from common.service import StatsPublisher
 from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,7 @@ class Evaluator:
         self.best: dict | None = None
         self.last: dict | None = None
         self.done_epochs: set[int] = set()
-        self.heartbeat = Heartbeat(bus, "evaluator", "0")
+        self.heartbeat = StatsPublisher(bus, "evaluator", "0")
         self._resume()
 
     def _resume(self) -> None:

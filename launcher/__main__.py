@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
 from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
-from common.service import PARENT_ENV, Heartbeat, add_zenoh_config_argument, config_from_bus, container_id, make_run_dir
+from common.service import PARENT_ENV, StatsPublisher, add_zenoh_config_argument, config_from_bus, container_id, make_run_dir
 from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
                             read_evaluations, read_final_test, test_table)
 from common.wire import ROLES as BUS_ROLES, WireError, check_name
@@ -528,7 +528,7 @@ def main(argv=None) -> int:
                 monitor.watch_test_episodes()
             curves = monitor.curves = TrainingCurves(launcher.run_dir, launcher.run, live_url or args.rerun_connect,
                                                      live_episodes=bool(live_url)) if launcher.home else None
-            heartbeat = Heartbeat(bus, "launcher", launcher.stats_id)
+            heartbeat = StatsPublisher(bus, "launcher", launcher.stats_id)
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.
             deadline = time.monotonic() + 10

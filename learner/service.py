@@ -45,7 +45,7 @@ from common.config import TrainConfig
 from common.contract import DataContract
 from common.networks import build_network, export_weights
 from common import checkpoint
-from common.service import Heartbeat, refuse_configuration
+from common.service import StatsPublisher, refuse_configuration
 from learner.gdqn import QLearner
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,7 @@ class LearnerService:
         self._latest = b""
         self.metrics = collections.deque(maxlen=200)
         self.wait_seconds = 0.0
-        self.heartbeat = Heartbeat(bus, "learner", "0")
+        self.heartbeat = StatsPublisher(bus, "learner", "0")
         self._rate = _Rate()
         self._priorities: list[tuple] = []  # (ids, |δ|) not yet sent
         self._request_rows = config.batch_size * config.batches_per_request

@@ -45,7 +45,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import Heartbeat
+from common.service import StatsPublisher
 from recorder.gaps import EpisodeGaps
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
                                     save_blueprint, unused_path)
@@ -83,7 +83,7 @@ class Recorder:
         self._last_rrd_flush = time.monotonic()
         self.contract = DataContract.from_config(config)
         self.action_names = self.contract.action_names
-        self.heartbeat = Heartbeat(bus, "recorder", "0")
+        self.heartbeat = StatsPublisher(bus, "recorder", "0")
         save_blueprint(os.path.join(self.root, "episode.rbl"), self.action_names)
         self.episodes = 0
         self.steps = 0

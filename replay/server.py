@@ -28,7 +28,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import Heartbeat, refuse_configuration
+from common.service import StatsPublisher, refuse_configuration
 from replay import snapshot
 from replay.buffer import OrphanChunk, ReplayBuffer
 from replay.rate_limiter import SampleToInsertRatio
@@ -64,7 +64,7 @@ class ReplayServer:
         self._last_flow = None
         self._last_flow_time = 0.0
         self._rates = _Rates()
-        self.heartbeat = Heartbeat(bus, "replay", source, every=0.5)
+        self.heartbeat = StatsPublisher(bus, "replay", source, every=0.5)
 
     # -- snapshots ------------------------------------------------------------------------------
     def _restore(self) -> None:

@@ -358,23 +358,23 @@ def test_a_service_whose_loop_stops_beating_exits_for_a_restart():
     from common.service import HUNG_EXIT_CODE
     from tests.helpers import ROOT
 
-    program = ("import threading, time\nfrom common.service import Heartbeat, start_watchdog\n"
+    program = ("import threading, time\nfrom common.service import StatsPublisher, start_watchdog\n"
                "start_watchdog(1.0, threading.Event())\ntime.sleep(30)\n")
     result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == HUNG_EXIT_CODE and "no progress" in result.stderr
 
 
 def test_a_service_whose_loop_beats_is_left_running_by_the_watchdog():
-    """The other half: beats from a Heartbeat made after the watchdog started reach it."""
+    """The other half: beats from a StatsPublisher made after the watchdog started reach it."""
     import subprocess
     import sys
 
     from tests.helpers import ROOT
 
-    program = ("import threading, time, types\nfrom common.service import Heartbeat, start_watchdog\n"
+    program = ("import threading, time, types\nfrom common.service import StatsPublisher, start_watchdog\n"
                "bus = types.SimpleNamespace(keys=types.SimpleNamespace(stats_of=lambda role, source: 'stats'),\n"
                "                            dropped={}, send=lambda *args, **fields: None)\n"
-               "start_watchdog(1.0, threading.Event())\nheartbeat = Heartbeat(bus, 'test', '0')\n"
+               "start_watchdog(1.0, threading.Event())\nheartbeat = StatsPublisher(bus, 'test', '0')\n"
                "for _ in range(15):\n    heartbeat.beat(dict)\n    time.sleep(0.2)\n")
     result = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "no progress" not in result.stderr, result.stderr
