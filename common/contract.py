@@ -20,7 +20,7 @@ import functools
 
 import numpy as np
 
-from common.wire import WireError, check_name
+from common.wire import BATCH_ROWS, WireError, check_name
 from envs.spec import GRID_WORLD_ACTIONS, STACKING_ACTIONS, STEP_REWARD_BOUNDS  # noqa: F401  (re-exported)
 
 MAX_CHUNK_TRANSITIONS = 65_536  # far above send_every; bounds the work one message can cause
@@ -155,7 +155,7 @@ class DataContract:
     def check_batch(self, batch: dict) -> None:
         """A decoded ``batch`` reply, before the learner trains on it."""
         n = len(batch["actions"])
-        for name in ("obs", "next_obs", "goal_index", "rewards", "discounts", "ids", "weights"):
+        for name in BATCH_ROWS:
             if len(batch[name]) != n:
                 raise WireError("bad_batch", f"{name} has {len(batch[name])} rows, actions {n}")
         for name in ("obs", "next_obs", "goals"):

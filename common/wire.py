@@ -145,6 +145,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "control": {"command": str},
     "config": {"json": str},
 }
+# The batch's fields with one entry per sampled transition (``goals`` is a table they index).
+BATCH_ROWS = ("obs", "next_obs", "goal_index", "actions", "rewards", "discounts", "ids", "weights")
 
 
 def _pack_array(array: np.ndarray) -> dict:

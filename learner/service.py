@@ -204,16 +204,13 @@ class LearnerService:
             self.save()
 
 
-ROW_FIELDS = ("obs", "next_obs", "goal_index", "actions", "rewards", "discounts", "ids", "weights")
-
-
 def split_batches(answer: dict, k: int) -> list[dict]:
     """A batch reply of k x batch_size rows as k batches: rows i, i+k, i+2k, ... make batch i
     (a prioritized draw is stratified over the tree in row order, so a slice of consecutive
     rows would see only part of the buffer); every batch keeps the reply's goals table."""
     if k == 1:
         return [answer]
-    return [dict(answer, **{name: answer[name][i::k] for name in ROW_FIELDS}) for i in range(k)]
+    return [dict(answer, **{name: answer[name][i::k] for name in wire.BATCH_ROWS}) for i in range(k)]
 
 
 class _Rate:

@@ -155,3 +155,7 @@ def test_a_holding_inbox_does_hold_a_local_put_when_full():
         assert putter.is_alive()  # held: nobody drains the inbox
     finally:
         pass  # the held daemon thread keeps the session; the process ends it
+
+
+def test_batch_rows_are_the_batch_fields_but_its_goals_table():
+    assert set(wire.BATCH_ROWS) == set(wire.SCHEMAS["batch"]) - {"goals"}
