@@ -17,8 +17,8 @@ Semantics, per supervised child:
   killed every service as it started. It is SIGKILLed and counts as a failure. Children without
   a heartbeat (the hub) are only watched for dying. Silence while the launcher's own session
   is cut off (its hub restarting) is the bus's, not the services': nobody is judged hung
-  then, and the count starts again once the launcher is back on the bus (in one CI run a
-  hub restart made the learner, the evaluator and an actor look hung, and they were killed).
+  then, and the count starts again once the launcher is back on the bus (else a launcher cut
+  off for longer than the hang timeout would kill every service as it came back).
 * **Restart** after a backoff of ``backoff_start * 2^(k-1)`` seconds (capped at
   ``backoff_max``) for the k-th failure of that role within ``failure_window``; same command
   line, same log file (appended).
