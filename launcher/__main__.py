@@ -75,6 +75,21 @@ LAST_TO_STOP = ("web",)
 ROLES = tuple(role for role in BUS_ROLES if role != "launcher")
 
 
+def _check_web(args) -> None:
+    """--web, before anything is written: a viewer of its own, and both its ports free."""
+    if args.web is None:
+        return
+    if args.rerun_connect:
+        raise SystemExit("error: --web and --rerun-connect each stream the curves to a viewer of their own; give one")
+    for port in (args.web, args.web + 1):
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError as error:
+                raise SystemExit(f"error: --web {args.web}: port {port} on 127.0.0.1 is taken ({error.strerror}); "
+                                 f"give another, e.g. --web {args.web + 10}") from None
+
+
 def _port(text: str) -> int:
     """--web: a TCP port for the page, with room for the proxy's on the next one."""
     try:
@@ -442,13 +457,6 @@ class Launcher:
         from launcher.web import grpc_url, page_url
 
         port = self.args.web
-        for p in (port, port + 1):
-            with socket.socket() as probe:
-                try:
-                    probe.bind(("127.0.0.1", p))
-                except OSError as error:
-                    raise SystemExit(f"error: --web {port}: port {p} on 127.0.0.1 is taken ({error.strerror}); "
-                                     f"give another, e.g. --web {port + 10}") from None
         self.supervisor.add("web", "web", ["launcher.web", "--web-port", str(port), "--grpc-port", str(port + 1),
                                            "--state-dir", os.path.join(self.run_dir, "web")], None)
         print(f"live view:      {page_url(port, port + 1)} (open it in a browser on this machine; logs/web.log)",
@@ -500,6 +508,7 @@ def _check_initial_weights(config) -> None:
 
 def main(argv=None) -> int:
     args = parse(argv)
+    _check_web(args)
     launcher = Launcher(args)
     if launcher.home:  # elsewhere, once the configuration has come from the bus
         _print_header(launcher)

@@ -4,6 +4,8 @@ import io
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 import urllib.request
 
@@ -14,7 +16,7 @@ from PIL import Image
 
 from bench.recovery import start_launcher, wait_for_first_epoch
 from launcher.web import page_url
-from tests.helpers import free_port, tail
+from tests.helpers import ROOT, free_port, tail
 from tools.browser import HeadlessChromium, find_chromium
 
 
@@ -91,3 +93,21 @@ def test_the_live_view_shows_the_curves_and_a_test_episode_while_the_run_trains(
 
 def listening_on(*ports) -> set:
     return {c.laddr for c in psutil.net_connections("tcp") if c.status == psutil.CONN_LISTEN and c.laddr.port in ports}
+
+
+def test_a_taken_port_or_a_second_viewer_is_refused_before_anything_is_written(tmp_path):
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    try:
+        port = taken.getsockname()[1]
+        for flags, message in ((["--web", str(port)], f"port {port} on 127.0.0.1 is taken"),
+                               (["--web", str(free_port_pair()), "--rerun-connect", "rerun+http://127.0.0.1:9/proxy"],
+                                "--web and --rerun-connect")):
+            run_dir = tmp_path / f"run{len(flags)}"
+            result = subprocess.run([sys.executable, "-m", "launcher", "--run-dir", str(run_dir), *flags],
+                                    capture_output=True, text=True, timeout=120, cwd=ROOT)
+            assert result.returncode != 0 and message in result.stderr, result.stderr
+            assert not run_dir.exists()  # no run directory a later run would take for one to continue
+    finally:
+        taken.close()
