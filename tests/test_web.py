@@ -65,7 +65,9 @@ def test_the_live_view_shows_the_curves_and_a_test_episode_while_the_run_trains(
         viewer_ports = listening_on(web, web + 1)
         assert {a.ip for a in viewer_ports} == {"127.0.0.1"} and len(viewer_ports) == 2, viewer_ports
         browser = HeadlessChromium(page_url(web, web + 1), str(tmp_path / "chromium"))
-        deadline, seen = time.monotonic() + 150, {}
+        # Software WebGL redraws on the CPU beside the run: under other load (two training runs
+        # beside it) the page once showed nothing yet after 150 s.
+        deadline, seen = time.monotonic() + 240, {}
         while time.monotonic() < deadline:  # the page loads, then takes in what the proxy kept
             time.sleep(5)
             shot = Image.open(io.BytesIO(browser.screenshot())).convert("RGB")
