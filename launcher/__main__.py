@@ -113,7 +113,9 @@ def _roles(text: str) -> tuple[str, ...]:
 
 
 def parse(argv):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    # "usage: python -m launcher" rather than argparse's "__main__.py"; a console script keeps its name.
+    prog = "python -m launcher" if os.path.basename(sys.argv[0]) == "__main__.py" else None
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run-dir", default=None,
                         help="run directory (default runs/<time>-<task>-<agent>, or runs/<run> with --run)")
     parser.add_argument("--run", default=None, metavar="NAME",
