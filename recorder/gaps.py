@@ -34,6 +34,14 @@ class _Source:
     role: str | None = None  # the role whose key it sends on (an ask names it: access rules match keys)
 
 
+def _advance(state: _Source, to: int) -> None:
+    """Numbers below ``to`` are done with: ``next`` moves there and on past those seen above."""
+    state.next = to
+    while state.next in state.above:
+        state.above.discard(state.next)
+        state.next += 1
+
+
 @dataclasses.dataclass(frozen=True)
 class Ask:
     """Episodes ``first``..``last`` (inclusive) of one source process to ask its cache for;
@@ -75,10 +83,7 @@ class EpisodeGaps:
         if episode < state.next or episode in state.above:
             return
         if episode == state.next:
-            state.next += 1
-            while state.next in state.above:
-                state.above.discard(state.next)
-                state.next += 1
+            _advance(state, episode + 1)
         else:
             state.above.add(episode)
         if not state.above:
@@ -114,9 +119,6 @@ class EpisodeGaps:
             first, last = s.next, min(s.above) - 1
             self.lost += last - first + 1
             self.lost_ranges = (self.lost_ranges + [(source, start, first, last)])[-20:]
-            s.next = last + 1
-            while s.next in s.above:
-                s.above.discard(s.next)
-                s.next += 1
+            _advance(s, last + 1)
             # a gap above it gets its own asks
             s.open_since, s.asks, s.last_ask = (now, 0, None) if s.above else (None, 0, None)
