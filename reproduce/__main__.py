@@ -100,6 +100,12 @@ ABLATIONS = {  # in the order they run: those run first were thought the likelie
     "pool-2": ("network input 32 x 32 (pool 2; pinned 16 x 16, one input per grid cell)", ["--pool", "2"]),
     "lr-2.5e-4": ("learning rate 2.5e-4, Nature DQN's (pinned 5e-4)", ["--lr", "2.5e-4", "--lr-final", "2.5e-4"]),
     "sync-40k": ("target sync every 40,000 environment steps, Nature DQN's 10,000 updates", ["--target-update-every", "10000"]),
+    # Not one change: the largest single gains together, to choose the profile from (2 blocks).
+    "steps-512+batch-128": ("step limit 512 per block and batch 128 together",
+                            ["--steps-per-block", "512", "--batch-size", "128", "--target-update-every", "500"]),
+    "steps-512+batch-128+gamma-0.9": ("step limit 512 per block, batch 128 and discount 0.9 together",
+                                      ["--steps-per-block", "512", "--batch-size", "128", "--target-update-every", "500",
+                                       "--gamma", "0.9"]),
 }
 ABLATION_CELLS = ("stacking-2-gdqn", "stacking-3-gdqn")
 
