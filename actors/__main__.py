@@ -19,7 +19,7 @@ import torch
 from actors.service import ActorService
 from common.bus import ZenohConfigError, check_sender, config_user
 from common.config import config_given
-from common.service import base_parser, container_id, refuse_configuration, serve, setup
+from common.service import base_parser, container_id, exit_when_done, refuse_configuration, serve, setup
 from common.wire import WireError
 
 
@@ -69,4 +69,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

@@ -8,6 +8,7 @@ token, runs, and always closes the bus.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import re
@@ -22,12 +23,13 @@ import threadpoolctl
 
 from common import bus as bus_module
 from common.bus import Bus, ZenohConfigError, endpoints
+from common.cli import program_name
 from common.config import TrainConfig, add_config_arguments, config_from_args
 from common.interfaces import Service
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=description)
+    parser = argparse.ArgumentParser(prog=program_name(), description=description)
     net = parser.add_argument_group("bus")
     net.add_argument("--connect", default=None,
                      help="Zenoh endpoint(s) of the hub, comma-separated (default $TGS_CONNECT or tcp/127.0.0.1:7447)")
@@ -110,9 +112,30 @@ def container_id() -> str:
 PARENT_ENV = "TGS_PARENT_PID"
 
 
+# On this signal a service writes the stacks of all its threads to stderr (its log) and runs on:
+# a supervisor sends it before it kills one that hung or would not stop, so that the log says
+# where it was stuck (kill_showing_stacks).
+STACKS_SIGNAL = signal.SIGUSR1
+
+
+def kill_showing_stacks(proc, grace: float = 0.5) -> None:
+    """SIGKILL ``proc`` (a ``subprocess.Popen``) and reap it, first asking it for its threads'
+    stacks (``STACKS_SIGNAL``); ``grace`` seconds for them to be written."""
+    if proc.poll() is None:
+        proc.send_signal(STACKS_SIGNAL)
+        try:
+            proc.wait(timeout=grace)
+        except Exception:  # subprocess.TimeoutExpired: still running, as expected
+            pass
+    proc.kill()
+    proc.wait()
+
+
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT/SIGTERM, or when the launcher that started us is gone."""
+    """An event set by SIGINT/SIGTERM, or when the launcher that started us is gone. Also
+    makes ``STACKS_SIGNAL`` write every thread's stack to stderr."""
     stop = threading.Event()
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
 
     def handler(signum, frame):
         stop.set()
@@ -152,6 +175,27 @@ def serve(args, run: str, role: str, source: str, build: Callable[[Bus, TrainCon
             heartbeat.beat(stats, force=True)
     finally:
         bus.close()
+
+
+def exit_when_done(main: Callable[[], None]) -> None:
+    """Run a service's ``main``, then end the process at once with its exit code, skipping
+    the interpreter's teardown. By then the service has closed its files and its bus; what
+    is left is the native libraries' teardown (Zenoh's runtime, torch, pybullet), which took
+    1-3 s per service on a 2-core machine, was the slowest part of every stop, and is where
+    Zenoh has known wedges at exit. An exception other than ``SystemExit`` ends the process
+    the usual way, its traceback printed."""
+    try:
+        main()
+        code = 0
+    except SystemExit as exit:
+        code = exit.code
+    if code is not None and not isinstance(code, int):
+        print(code, file=sys.stderr)  # what SystemExit("message") prints
+        code = 1
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code or 0)
 
 
 def watch_control(bus: Bus, stop: threading.Event):
@@ -224,8 +268,10 @@ def start_watchdog(timeout: float, stop: threading.Event) -> None:
         while not stop.wait(1.0):
             silent = time.monotonic() - _last_beat
             if silent > timeout:
-                logging.getLogger("watchdog").error("no progress for %.0f s: exiting for a restart", silent)
+                logging.getLogger("watchdog").error("no progress for %.0f s: exiting for a restart; where each "
+                                                    "thread was:", silent)
                 logging.shutdown()
+                faulthandler.dump_traceback(all_threads=True)
                 os._exit(HUNG_EXIT_CODE)
 
     threading.Thread(target=watch, name="watchdog", daemon=True).start()

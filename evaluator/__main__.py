@@ -1,7 +1,7 @@
 """python -m evaluator: test epochs and the best agent (see evaluator/service.py)."""
 import torch
 
-from common.service import base_parser, serve, setup
+from common.service import base_parser, exit_when_done, serve, setup
 from evaluator.service import Evaluator
 
 
@@ -15,4 +15,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

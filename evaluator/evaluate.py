@@ -30,6 +30,8 @@ import sys
 
 import numpy as np
 
+from common.cli import program_name
+
 
 def agent_paths(arguments: list[str]) -> list[str]:
     """Saved-agent files from the command line: run directories become their best.pt and final.pt."""
@@ -104,9 +106,7 @@ def ensemble_of(agents):
 
 
 def parse(argv):
-    # Run as a module it would show as evaluate.py; `tgs evaluate` names itself in argv[0].
-    prog = None if sys.argv[0].startswith("tgs ") else "python -m evaluator.evaluate"
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog=program_name(), description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("agents", nargs="+", metavar="AGENT", help="best.pt, final.pt, a checkpoint, or a run directory")
     parser.add_argument("--targets", nargs="+", default=None, metavar="SET",
                         help="target sets to test on (default: the training set and random-N-heldout)")

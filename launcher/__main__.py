@@ -58,7 +58,9 @@ from tqdm import tqdm
 
 from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
 from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
-from common.service import PARENT_ENV, StatsPublisher, add_zenoh_config_argument, config_from_bus, container_id, make_run_dir
+from common.service import (PARENT_ENV, StatsPublisher, add_zenoh_config_argument, config_from_bus, container_id,
+                            kill_showing_stacks, make_run_dir)
+from common.cli import program_name
 from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
                             read_evaluations, read_final_test, test_table)
 from common.wire import ROLES as BUS_ROLES, WireError, check_name
@@ -113,9 +115,7 @@ def _roles(text: str) -> tuple[str, ...]:
 
 
 def parse(argv):
-    # "usage: python -m launcher" rather than argparse's "__main__.py"; a console script keeps its name.
-    prog = "python -m launcher" if os.path.basename(sys.argv[0]) == "__main__.py" else None
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog=program_name(), description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run-dir", default=None,
                         help="run directory (default runs/<time>-<task>-<agent>, or runs/<run> with --run)")
     parser.add_argument("--run", default=None, metavar="NAME",
@@ -460,7 +460,8 @@ class Launcher:
 
         port = self.args.web
         self.supervisor.add("web", "web", ["launcher.web", "--web-port", str(port), "--grpc-port", str(port + 1),
-                                           "--state-dir", os.path.join(self.run_dir, "web")], None)
+                                           "--state-dir", os.path.join(self.run_dir, "web")], None,
+                            essential=False)
         print(f"live view:      {page_url(port, port + 1)} (open it in a browser on this machine; logs/web.log)",
               flush=True)
         return grpc_url(port + 1)
@@ -482,9 +483,9 @@ class Launcher:
                 try:
                     child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    print(f"{child.name} did not stop within {self.args.stop_timeout:.0f} s: killed", file=sys.stderr)
-                    child.proc.kill()
-                    child.proc.wait()
+                    print(f"{child.name} did not stop within {self.args.stop_timeout:.0f} s: killed (where its "
+                          f"threads were: the end of logs/{child.name}.log)", file=sys.stderr)
+                    kill_showing_stacks(child.proc)
 
     def tail(self, name: str, lines: int = 15) -> str:
         path = os.path.join(self.run_dir, "logs", f"{name}.log")

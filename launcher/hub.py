@@ -13,7 +13,7 @@ import os
 import zenoh
 
 from common.bus import ZenohConfigError, make_config
-from common.service import add_zenoh_config_argument, stop_on_signals
+from common.service import add_zenoh_config_argument, exit_when_done, stop_on_signals
 
 
 def main(argv=None) -> None:
@@ -44,4 +44,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 
+from common.service import kill_showing_stacks
 from launcher.supervisor import Supervisor
 
 
@@ -61,9 +62,9 @@ def main(argv=None) -> int:
         try:
             return child.proc.wait(timeout=args.stop_timeout)
         except subprocess.TimeoutExpired:
-            say(f"{role} did not stop within {args.stop_timeout:.0f} s: killed")
-            child.proc.kill()
-            return child.proc.wait()
+            say(f"{role} did not stop within {args.stop_timeout:.0f} s: killed (where its threads were: above)")
+            kill_showing_stacks(child.proc)
+            return child.proc.returncode
     return 0
 
 

@@ -8,13 +8,16 @@ Semantics, per supervised child:
 
 * **Dead**: the process exited while the run still needs it. Any non-zero exit is a failure;
   exit 0 is a failure too unless the child's role is in ``finished`` (actors end by
-  themselves at the step budget; everyone ends once the run is over).
+  themselves at the step budget; everyone ends once the run is over) within
+  ``finish_grace`` seconds of the exit: an actor learns that the budget is spent from
+  replay's ``flow``, the launcher from replay's stats, which may come a moment later.
 * **Hung**: the process runs but its heartbeat (``stats``, at least once a second from every
   service) or its liveliness token has been missing for ``hang_timeout`` seconds, counted
   from its start at the earliest; before its first stats since it started, for
   ``max(hang_timeout, start_grace)``: starting (importing torch and pybullet, opening a
   session) took over 15 s on a loaded 2-core machine, and a short ``--hang-timeout`` then
-  killed every service as it started. It is SIGKILLed and counts as a failure. Children without
+  killed every service as it started. It is SIGKILLed (after it is asked to write its threads'
+  stacks to its log: ``common.service.kill_showing_stacks``) and counts as a failure. Children without
   a heartbeat (the hub) are only watched for dying. Silence while the launcher's own session
   is cut off (its hub restarting) is the bus's, not the services': nobody is judged hung
   then, and the count starts again once the launcher is back on the bus (else a launcher cut
@@ -24,7 +27,8 @@ Semantics, per supervised child:
   line, same log file (appended).
 * **Give up** when a role fails ``max_failures`` times within ``failure_window`` seconds:
   ``check`` then returns a message that names the role and its log, and the launcher stops
-  the run.
+  the run; for a child the run can do without (``essential=False``: the live view), the
+  message is only reported and that child stays down.
 
 Every restart is recorded (time, role, name, reason, and once its heartbeat is back, how many
 seconds the role was away) in ``restarts``.
@@ -35,7 +39,7 @@ import dataclasses
 import time
 from typing import Callable
 
-from common.service import CONFIG_ERROR_EXIT_CODE
+from common.service import CONFIG_ERROR_EXIT_CODE, kill_showing_stacks
 
 
 @dataclasses.dataclass
@@ -48,34 +52,42 @@ class Child:
     started: float = 0.0
     restart_at: float | None = None  # waiting to be restarted
     missing_since: float | None = None  # liveliness token not seen since
+    exited_at: float | None = None  # when it was first seen to have exited with code 0
+    essential: bool = True  # False: when it fails too often, it is given up alone, not the run
     done: bool = False  # ended as expected; not restarted
 
 
 class Supervisor:
     def __init__(self, spawn: Callable[[str, list[str]], object], *, hang_timeout: float = 60.0,
                  max_failures: int = 5, failure_window: float = 300.0, backoff_start: float = 1.0,
-                 backoff_max: float = 30.0, start_grace: float = 120.0, clock: Callable[[], float] = time.monotonic,
+                 backoff_max: float = 30.0, start_grace: float = 120.0, finish_grace: float = 5.0, clock: Callable[[], float] = time.monotonic,
                  report: Callable[[str], None] = print, log_hint: str = "see logs/{name}.log"):
         if hang_timeout <= 0 or max_failures < 1 or failure_window <= 0 or backoff_start < 0:
             raise ValueError("hang_timeout and failure_window must be > 0, max_failures >= 1, backoff_start >= 0")
         self.spawn, self.clock, self.report, self.log_hint = spawn, clock, report, log_hint
         self.hang_timeout, self.max_failures, self.failure_window = hang_timeout, max_failures, failure_window
         self.backoff_start, self.backoff_max, self.start_grace = backoff_start, backoff_max, start_grace
+        self.finish_grace = finish_grace
         self.children: list[Child] = []
         self.restarts: list[dict] = []
         self.token_losses: list[dict] = []  # every gap in a running child's liveliness token
         self._failures: dict[str, list[float]] = {}
         self._bus_back = float("-inf")  # when the launcher's session was last seen cut off
 
-    def add(self, role: str, name: str, argv: list[str], heartbeat: str | None) -> Child:
-        child = Child(role, name, argv, heartbeat)
+    def add(self, role: str, name: str, argv: list[str], heartbeat: str | None, essential: bool = True) -> Child:
+        child = Child(role, name, argv, heartbeat, essential=essential)
         self._start(child)
         self.children.append(child)
         return child
 
     def _start(self, child: Child) -> None:
         child.proc = self.spawn(child.name, child.argv)
-        child.started, child.restart_at, child.missing_since = self.clock(), None, None
+        child.started, child.restart_at, child.missing_since, child.exited_at = self.clock(), None, None, None
+
+    def _may_have_finished(self, child: Child, now: float) -> bool:
+        if child.exited_at is None:
+            child.exited_at = now
+        return now - child.exited_at < self.finish_grace
 
     def running(self) -> list[Child]:
         return [c for c in self.children if c.proc is not None and c.proc.poll() is None]
@@ -96,11 +108,12 @@ class Supervisor:
                 reason = self._hung(child, alive, seen_at, now)
                 if reason is None:
                     continue
-                child.proc.kill()
-                child.proc.wait()
+                kill_showing_stacks(child.proc)
             elif code == 0 and (child.role in finished or "*" in finished):
                 child.done = True
                 continue
+            elif code == 0 and self._may_have_finished(child, now):
+                continue  # the news that its work is over may still be on its way
             elif code == CONFIG_ERROR_EXIT_CODE:
                 return (f"{child.name} refused its configuration (exit code {code}); not restarting it; "
                         f"{self.log_hint.format(name=child.name)}")
@@ -147,8 +160,13 @@ class Supervisor:
         recent = [t for t in self._failures.get(child.role, []) if now - t <= self.failure_window] + [now]
         self._failures[child.role] = recent
         if len(recent) >= self.max_failures:
-            return (f"{child.name} failed {len(recent)} times within {self.failure_window:.0f} s (last: {reason}); "
-                    f"giving up; {self.log_hint.format(name=child.name)}")
+            message = (f"{child.name} failed {len(recent)} times within {self.failure_window:.0f} s (last: {reason}); "
+                       f"giving up; {self.log_hint.format(name=child.name)}")
+            if child.essential:
+                return message
+            child.done = True
+            self.report(f"{message}; the run goes on without it")
+            return None
         delay = min(self.backoff_max, self.backoff_start * 2 ** (len(recent) - 1))
         child.restart_at = now + delay
         self.restarts.append({"time": time.time(), "role": child.role, "name": child.name, "reason": reason,

@@ -1,7 +1,7 @@
 """python -m learner: the GDQN learner service (see learner/service.py)."""
 import torch
 
-from common.service import base_parser, refuse_configuration, serve, setup
+from common.service import base_parser, exit_when_done, refuse_configuration, serve, setup
 from learner.service import LearnerService, pick_device
 
 
@@ -25,4 +25,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

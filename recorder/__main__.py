@@ -1,5 +1,5 @@
 """python -m recorder: writes every published episode to MCAP and Rerun (see recorder/service.py)."""
-from common.service import base_parser, serve, setup
+from common.service import base_parser, exit_when_done, serve, setup
 from recorder.service import Recorder
 
 
@@ -12,4 +12,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

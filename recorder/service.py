@@ -57,6 +57,7 @@ EPISODES_PER_RRD = 500  # then a new Rerun recording: each file stays small enou
 RRD_FLUSH_SECONDS = 1.0  # buffered episodes go to the Rerun file at least this often (a SIGKILL loses at most this)
 GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS = 2.0, 10.0, 3  # a gap open this long is asked for, at most this often, this many times
 MAX_REMEMBERED = 20_000  # episode ids kept for telling repeats (history: up to episode_log_cache of each source) from new ones
+EPISODE_INBOX = 256  # episode logs waiting to be written; a full inbox holds their senders back
 
 
 class Recorder:
@@ -75,7 +76,7 @@ class Recorder:
                 self.gaps.known(source, start, episode)
         self._lost_logged = 0
         self._next_gap_check = 0.0
-        self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=256,
+        self.inbox = bus.subscribe(bus.keys.episode_logs + "/**", "episode_log", capacity=EPISODE_INBOX,
                                    history=config.episode_log_cache)
         self.repeats = 0
         self.writers: collections.OrderedDict[str, McapEpisodeWriter] = collections.OrderedDict()
@@ -227,7 +228,7 @@ class Recorder:
                 self.heartbeat.beat(self.stats)
                 if not busy:
                     stop.wait(0.005)
-            for _, message in self.inbox.poll():  # what already arrived is written, not lost
+            for _, message in self.inbox.poll(EPISODE_INBOX):  # what had arrived is written, not lost
                 self.write_or_drop(message)
         finally:
             self.close()

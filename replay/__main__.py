@@ -1,5 +1,5 @@
 """python -m replay: the replay server (see replay/server.py)."""
-from common.service import base_parser, serve, setup
+from common.service import base_parser, exit_when_done, serve, setup
 from replay.server import ReplayServer
 
 
@@ -12,4 +12,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    exit_when_done(main)

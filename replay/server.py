@@ -37,6 +37,10 @@ log = logging.getLogger(__name__)
 MAX_TRACKED_ACTORS = 1024
 
 
+# Chunks of transitions waiting to be inserted; a full inbox holds the actors back.
+TRANSITIONS_INBOX = 512
+
+
 class ReplayServer:
     def __init__(self, config: TrainConfig, bus: Bus, source: str = "0", run_dir: str | None = None):
         self.config, self.bus, self.source = config, bus, source
@@ -52,7 +56,7 @@ class ReplayServer:
         self._restore()
         # transitions/<source>: the source is the key's (a chunk whose payload names another is
         # dropped by the inbox, sender_mismatch), and so is the per-source episode tracking.
-        self.inbox = bus.subscribe(bus.keys.transitions + "/*", "transitions", capacity=512)
+        self.inbox = bus.subscribe(bus.keys.transitions + "/*", "transitions", capacity=TRANSITIONS_INBOX)
         self.priority_inbox = bus.subscribe(bus.keys.priorities, "priorities", capacity=256)
         self.queries = bus.queryable(bus.keys.sample)
         self.config_queries = bus.queryable(bus.keys.config, capacity=16)
@@ -199,6 +203,8 @@ class ReplayServer:
                     last_snapshot = time.monotonic()
                 if not busy:
                     time.sleep(0.0005)
+            for _, message in self.inbox.poll(TRANSITIONS_INBOX):  # what had arrived goes into the snapshot
+                self.insert(message)
         finally:
             self.save_snapshot()
 

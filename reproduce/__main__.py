@@ -44,6 +44,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from tqdm import tqdm
 
 from bench.common import cpu_model
+from common.cli import program_name
 from reproduce.report import write_report
 
 PAPER_GRID = {"grid-5": {"dqn": 0.67, "gdqn": 0.97}, "grid-7": {"dqn": 0.67, "gdqn": 0.95}}
@@ -299,7 +300,7 @@ def run_cell(cell: Cell, seed: int, root: str, profile: str, actors: int, extra:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog=program_name(), description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=("quick", "paper"), default="quick")
     parser.add_argument("--out", default=None, help="sweep directory (default runs/reproduce-PROFILE)")
     parser.add_argument("--seeds", default="0,1", help="comma-separated seeds (at least two for stacking)")

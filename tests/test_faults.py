@@ -1,5 +1,8 @@
 """Fault tolerance, piece by piece: the data contract at ingest, replay snapshots, weight
 versions across learner restarts, the supervisor's rules, bounded per-sender state."""
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -11,10 +14,11 @@ from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
 from common.networks import build_network, export_weights
-from common.service import CONFIG_ERROR_EXIT_CODE
+from common.service import CONFIG_ERROR_EXIT_CODE, STACKS_SIGNAL, kill_showing_stacks
 from launcher.supervisor import Supervisor
 from replay.buffer import ReplayBuffer
 from replay.server import ReplayServer
+from tests.helpers import wait_for
 from tests.test_replay import episode_chunks
 
 
@@ -208,9 +212,13 @@ class FakeProc:
     def __init__(self):
         self.code = None
         self.killed = False
+        self.signals = []
 
     def poll(self):
         return self.code
+
+    def send_signal(self, signum):
+        self.signals.append(signum)
 
     def kill(self):
         self.killed, self.code = True, -9
@@ -287,6 +295,7 @@ def test_a_service_still_starting_gets_the_start_grace_then_the_hang_timeout():
     first = learner.proc
     supervisor.check(set(), {})
     assert first.killed and "no stats for 121 s since it started" in lines[-1]
+    assert first.signals == [STACKS_SIGNAL]  # asked where its threads were before it was killed
     supervisor.check(set(), {})  # restarted; once heard from, the hang timeout counts
     seen = {"learner/0": clock.now + 1}
     clock.now += 5
@@ -408,3 +417,51 @@ def test_supervisor_records_every_liveliness_token_gap_even_a_short_one():
         assert supervisor.check(alive, seen) is None
     assert [(loss["name"], loss["missing_s"]) for loss in supervisor.token_losses] == [("actor-0", 2.0)]
     assert spawned == ["actor-0"]  # short of the hang timeout: recorded, not restarted
+
+
+def test_a_service_killed_for_hanging_first_writes_where_each_thread_was(tmp_path):
+    script = ("import sys, time; from common.service import stop_on_signals; stop = stop_on_signals(); "
+              "print('ready', flush=True); time.sleep(60)")
+    with open(tmp_path / "service.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: "ready" in (tmp_path / "service.log").read_text(), 30, what="the service to start")
+        kill_showing_stacks(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    text = (tmp_path / "service.log").read_text()
+    assert "Current thread" in text and 'File "<string>", line 1' in text, text
+
+
+def test_an_actor_that_ends_a_moment_before_the_launcher_learns_the_budget_is_spent_is_finished_not_failed():
+    # Seen once the services stopped exiting slowly: an actor reads the spent budget in replay's
+    # flow and exits 0 before replay's stats have told the launcher.
+    supervisor, clock, spawned, lines = make_supervisor(finish_grace=5.0)
+    early = supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")
+    stray = supervisor.add("actor", "actor-1", ["actors"], "actor/actor-1")
+    early.proc.code = 0
+    assert supervisor.check(set(), {}) is None and not early.done and supervisor.restarts == []
+    clock.now += 2
+    assert supervisor.check(set(), {}, finished={"actor"}) is None
+    assert early.done and supervisor.restarts == [] and spawned == ["actor-0", "actor-1"]
+    # An exit 0 that the run's end never follows (a stray control stop) is a failure, once the grace is over.
+    stray.proc.code = 0
+    for _ in range(6):
+        clock.now += 1
+        supervisor.check(set(), {})
+    assert [r["name"] for r in supervisor.restarts] == ["actor-1"] and "exited with code 0" in lines[-1]
+
+
+def test_a_child_the_run_can_do_without_is_given_up_alone():
+    supervisor, clock, spawned, lines = make_supervisor(max_failures=2, backoff_start=1)
+    web = supervisor.add("web", "web", ["launcher.web"], None, essential=False)
+    for _ in range(2):
+        web.proc.code = 1
+        assert supervisor.check(set(), {}) is None  # the run goes on
+        clock.now += 2
+        supervisor.check(set(), {})
+    assert web.done and spawned == ["web", "web"] and "giving up" in lines[-1] and "the run goes on without it" in lines[-1]
+    clock.now += 60
+    assert supervisor.check(set(), {}) is None and spawned == ["web", "web"]  # not started again
