@@ -62,14 +62,30 @@ SPARSE_VARIANTS = {"GDQN+PER": ["--prioritized", "true"], "GDQN+HER": ["--her", 
 # table's commands recreate it at any later commit whatever the presets' defaults have become.
 # The paper states the budget, the epochs, the exploration schedule and the replay size; the
 # rest (marked) it leaves unstated, and these are our picks (docs/RESULTS.md, sensitivity).
+#
+# The stacking values the ablation started from (ABLATIONS change one at a time; its runs are in
+# results/paper). The profile's own values were then picked from that table: PROFILE_PICKS.
+ABLATION_BASE = ["--preset", "paper", "--hidden", "64,64", "--n-step", "1", "--double-dqn", "false",
+                 "--epsilon-start", "1.0", "--epsilon-end", "0.1", "--epsilon-anneal-fraction", "0.2",
+                 # unstated by the paper:
+                 "--gamma", "0.95", "--lr", "5e-4", "--lr-final", "5e-4", "--batch-size", "32",
+                 "--samples-per-insert", "8", "--target-update-every", "2000", "--steps-per-block", "32",
+                 "--pool", "4", "--image-size", "64", "--eval-epsilon", "0.05"]
+PROFILE_PICKS = {"--steps-per-block": "512", "--batch-size": "128",
+                 "--target-update-every": "500"}  # in updates: every 8,000 environment steps, as before
+
+
+def with_values(flags: list[str], values: dict[str, str]) -> list[str]:
+    """``flags`` with the values of the flags named in ``values`` replaced (each must be there)."""
+    out = list(flags)
+    for flag, value in values.items():
+        out[out.index(flag) + 1] = value
+    return out
+
+
 PINNED = {
     "paper": {
-        "stacking": ["--preset", "paper", "--hidden", "64,64", "--n-step", "1", "--double-dqn", "false",
-                     "--epsilon-start", "1.0", "--epsilon-end", "0.1", "--epsilon-anneal-fraction", "0.2",
-                     # unstated by the paper:
-                     "--gamma", "0.95", "--lr", "5e-4", "--lr-final", "5e-4", "--batch-size", "32",
-                     "--samples-per-insert", "8", "--target-update-every", "2000", "--steps-per-block", "32",
-                     "--pool", "4", "--image-size", "64", "--eval-epsilon", "0.05"],
+        "stacking": with_values(ABLATION_BASE, PROFILE_PICKS),
         "grid": ["--preset", "paper", "--hidden", "64,64", "--n-step", "1", "--double-dqn", "false",
                  "--epsilon-start", "1.0", "--epsilon-end", "0.1", "--epsilon-anneal-fraction", "0.2",
                  # unstated by the paper:
@@ -83,7 +99,7 @@ PINNED = {
 }
 
 # The sensitivity of sparse GDQN at the paper profile to each choice the paper leaves unstated:
-# one change at a time from PINNED["paper"], on ABLATION_CELLS (``--ablation``). Name:
+# one change at a time from ABLATION_BASE, on ABLATION_CELLS (``--ablation``). Name:
 # (what changes, the flags that change it; later flags win over the pinned ones).
 ABLATIONS = {  # in the order they run: those run first were thought the likeliest levers
     "gamma-0.99": ("discount 0.99 (pinned 0.95)", ["--gamma", "0.99"]),
@@ -136,7 +152,10 @@ class Cell:
         return os.path.join(root, f"{self.name}-s{seed}")
 
 
-def cells(profile: str) -> list[Cell]:
+def cells(profile: str, ablation: bool = False) -> list[Cell]:
+    """The profile's cells; ``ablation``: its stacking cells as the ablation ran them (from
+    ABLATION_BASE), for the ablation's own sweep directory."""
+    stacking = ABLATION_BASE if ablation and profile == "paper" else PINNED[profile]["stacking"]
     out = []
     for size, epoch in (("grid-5", 1000), ("grid-7", 3000)):
         epochs = 100 if profile == "paper" else 20
@@ -145,7 +164,7 @@ def cells(profile: str) -> list[Cell]:
             out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
     for n in (2, 3, 4):
         epochs = 100 if profile == "paper" else (15 if n == 2 else 25)
-        flags = PINNED[profile]["stacking"] + ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
+        flags = stacking + ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
         for column, (agent, reward) in VARIANTS.items():
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             out.append(Cell(name, "stacking", f"stacking-{n}", agent, reward, column, flags))
@@ -157,7 +176,8 @@ def cells(profile: str) -> list[Cell]:
         for variant, (description, extra) in ABLATIONS.items():  # both cells of a variant in turn
             for base in ABLATION_CELLS:
                 c = bases[base]
-                out.append(dataclasses.replace(c, name=f"{base}~{variant}", table="ablation", flags=c.flags + extra,
+                flags = ABLATION_BASE + c.flags[len(stacking):]  # the ablation's base, whatever the profile picked
+                out.append(dataclasses.replace(c, name=f"{base}~{variant}", table="ablation", flags=flags + extra,
                                                optional=True, variant=variant, base=base, description=description))
     return out
 
@@ -325,7 +345,7 @@ def main(argv=None) -> int:
         seeds = [int(s) for s in args.seeds.split(",") if s != ""]
     except ValueError:
         raise SystemExit(f"error: --seeds must be integers like 0,1, got {args.seeds!r}") from None
-    all_cells = cells(args.profile)
+    all_cells = cells(args.profile, ablation=args.ablation)
     if args.ablation:
         if args.profile != "paper":
             raise SystemExit("error: --ablation is for --profile paper")
@@ -369,7 +389,7 @@ def main(argv=None) -> int:
         pool.shutdown(wait=True, cancel_futures=True)
         return 130
     pool.shutdown()
-    write_report(root, cells(args.profile), seeds, args.profile, PAPER_GRID, PAPER_STACKING, args.publish,
+    write_report(root, cells(args.profile, ablation=args.ablation), seeds, args.profile, PAPER_GRID, PAPER_STACKING, args.publish,
                  command=" ".join(["python -m reproduce", *(argv if argv is not None else sys.argv[1:])]))
     print(f"wrote {os.path.join(root, 'results.md')}")
     return 1 if failed else 0
