@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -128,3 +129,11 @@ def tensorboard_scalars(logdir) -> dict[str, list[tuple[int, float]]]:
             for value in event.summary.value:
                 scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
     return scalars
+
+
+def none_killed_at_stop(launcher_log: str, run_dir) -> str:
+    """``""`` when every service stopped by itself; else which did not, each with the end of its
+    log (where its threads were when it was killed: the launcher asks for their stacks first)."""
+    names = re.findall(r"^(\S+) did not stop within", launcher_log, re.M)
+    return "".join(f"{name} did not stop; the end of its log:\n{tail(os.path.join(str(run_dir), 'logs', name + '.log'), 60)}\n"
+                   for name in names)

@@ -7,7 +7,8 @@ import psutil
 import pytest
 import torch
 
-from tests.helpers import check_run_dir, launch, tail, tensorboard_scalars, wait_for, wait_for_launcher
+from tests.helpers import (check_run_dir, launch, none_killed_at_stop, tail, tensorboard_scalars, wait_for,
+                           wait_for_launcher)
 
 
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
@@ -17,7 +18,8 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
                                          "--test-steps", "200", "--min-replay", "300", "--no-episode-logs",
                                          "--rate-error-buffer", "640", "--lr-final", "1e-4"), tmp_path, 240)
     assert code == 0, log
-    assert "final test epoch 3" in log and "best epoch" in log and "did not stop within" not in log
+    assert "final test epoch 3" in log and "best epoch" in log
+    assert not none_killed_at_stop(log, tmp_path / "run"), none_killed_at_stop(log, tmp_path / "run")
     evaluations = check_run_dir(tmp_path / "run")
     epochs = [e["epoch"] for e in evaluations]
     # Every boundary gets a test epoch unless training outruns the evaluator (the grid world
@@ -65,7 +67,8 @@ def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
         if proc.poll() is None:
             proc.kill()
     assert code == 130, tail(str(tmp_path / "launcher.log"))
-    assert "did not stop within" not in (tmp_path / "launcher.log").read_text()  # each stopped by itself, none killed
+    log = (tmp_path / "launcher.log").read_text()
+    assert not none_killed_at_stop(log, tmp_path / "run"), none_killed_at_stop(log, tmp_path / "run")  # each stopped by itself
     time.sleep(0.5)
     assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     check_run_dir(tmp_path / "run")  # the learner checkpointed on the way out
