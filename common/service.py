@@ -14,6 +14,7 @@ import os
 import re
 import socket
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -125,7 +126,7 @@ def kill_showing_stacks(proc, grace: float = 0.5) -> None:
         proc.send_signal(STACKS_SIGNAL)
         try:
             proc.wait(timeout=grace)
-        except Exception:  # subprocess.TimeoutExpired: still running, as expected
+        except subprocess.TimeoutExpired:  # still running, as expected
             pass
     proc.kill()
     proc.wait()

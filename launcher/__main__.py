@@ -57,10 +57,10 @@ import time
 from tqdm import tqdm
 
 from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
+from common.cli import program_name
 from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
 from common.service import (PARENT_ENV, StatsPublisher, add_zenoh_config_argument, config_from_bus, container_id,
                             kill_showing_stacks, make_run_dir)
-from common.cli import program_name
 from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
                             read_evaluations, read_final_test, test_table)
 from common.wire import ROLES as BUS_ROLES, WireError, check_name

@@ -60,7 +60,8 @@ class Child:
 class Supervisor:
     def __init__(self, spawn: Callable[[str, list[str]], object], *, hang_timeout: float = 60.0,
                  max_failures: int = 5, failure_window: float = 300.0, backoff_start: float = 1.0,
-                 backoff_max: float = 30.0, start_grace: float = 120.0, finish_grace: float = 5.0, clock: Callable[[], float] = time.monotonic,
+                 backoff_max: float = 30.0, start_grace: float = 120.0, finish_grace: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic,
                  report: Callable[[str], None] = print, log_hint: str = "see logs/{name}.log"):
         if hang_timeout <= 0 or max_failures < 1 or failure_window <= 0 or backoff_start < 0:
             raise ValueError("hang_timeout and failure_window must be > 0, max_failures >= 1, backoff_start >= 0")
