@@ -152,6 +152,11 @@ class Cell:
         return os.path.join(root, f"{self.name}-s{seed}")
 
 
+def _stacking_budget(profile: str, blocks: int) -> list[str]:
+    epochs = 100 if profile == "paper" else (15 if blocks == 2 else 25)
+    return ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
+
+
 def cells(profile: str, ablation: bool = False) -> list[Cell]:
     """The profile's cells; ``ablation``: its stacking cells as the ablation ran them (from
     ABLATION_BASE), for the ablation's own sweep directory."""
@@ -163,8 +168,7 @@ def cells(profile: str, ablation: bool = False) -> list[Cell]:
             flags = PINNED[profile]["grid"] + ["--epoch-steps", str(epoch), "--total-steps", str(epochs * epoch)]
             out.append(Cell(f"{size}-{agent}", "grid", size, agent, "sparse", agent.upper(), flags))
     for n in (2, 3, 4):
-        epochs = 100 if profile == "paper" else (15 if n == 2 else 25)
-        flags = stacking + ["--epoch-steps", "10000", "--total-steps", str(epochs * 10000)]
+        flags = stacking + _stacking_budget(profile, n)
         for column, (agent, reward) in VARIANTS.items():
             name = f"stacking-{n}-{column.lower().replace('+', '-')}"
             out.append(Cell(name, "stacking", f"stacking-{n}", agent, reward, column, flags))
@@ -176,8 +180,8 @@ def cells(profile: str, ablation: bool = False) -> list[Cell]:
         for variant, (description, extra) in ABLATIONS.items():  # both cells of a variant in turn
             for base in ABLATION_CELLS:
                 c = bases[base]
-                flags = ABLATION_BASE + c.flags[len(stacking):]  # the ablation's base, whatever the profile picked
-                out.append(dataclasses.replace(c, name=f"{base}~{variant}", table="ablation", flags=flags + extra,
+                flags = ABLATION_BASE + _stacking_budget(profile, int(c.task.split("-")[1])) + extra
+                out.append(dataclasses.replace(c, name=f"{base}~{variant}", table="ablation", flags=flags,
                                                optional=True, variant=variant, base=base, description=description))
     return out
 
