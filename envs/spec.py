@@ -57,7 +57,8 @@ PAPER_BLOCK_COUNTS = (2, 3, 4)
 
 RANDOM_BLOCK_COUNTS = (2, 3, 4, 5, 6)
 """Block counts N of the random target sets ``random-N``, ``random-N-heldout`` (the fixed
-held-out split of the same pool) and ``random-N-more`` (a larger training set)."""
+held-out split of the same pool), ``random-N-more`` (a larger training set) and ``random-N-novel``
+(a test set of shapes no training set has)."""
 
 
 def target_set_names() -> list[str]:
@@ -65,7 +66,7 @@ def target_set_names() -> list[str]:
     built, with a physics check per target, only by ``envs.targets.get_target_set``)."""
     names = [f"paper-{n}" for n in PAPER_BLOCK_COUNTS]
     for n in RANDOM_BLOCK_COUNTS:
-        names += [f"random-{n}", f"random-{n}-heldout", f"random-{n}-more"]
+        names += [f"random-{n}", f"random-{n}-heldout", f"random-{n}-more", f"random-{n}-novel"]
     return names
 
 

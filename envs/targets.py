@@ -23,6 +23,15 @@ and ``random-N-heldout`` come from a fixed pool (seed 0) so that every process a
 second pool of ``MORE_POOL_ATTEMPTS`` attempts (4-5x the targets of ``random-N``; it shares
 no target with any held-out set, since the split is by structure). Building it runs the
 physics check on each (about 2 s for 2 blocks, 5-10 s for 3, once per process).
+
+New shapes. The held-out split is by occupancy, so a held-out target may be a training target
+moved sideways (``translations_of``), which the egocentric view meets as an input it trained on.
+``random-N-novel`` holds only shapes that no training set of that size has: drawn (after every
+choice of the project's recipes was frozen) from a third pool of ``NOVEL_POOL_ATTEMPTS``
+attempts, kept when its shape (``shape``: the structure with its leftmost column moved to 0)
+is in neither ``random-N`` nor any attempt of the ``random-N-more`` pool, one target per shape,
+at most ``NOVEL_SET_SIZE``. The 2-block scene has only ~100 shapes and the training sets
+hold nearly all of them, so ``random-2-novel`` is small (a handful of targets).
 """
 from __future__ import annotations
 
@@ -150,6 +159,9 @@ assert tuple(PAPER_TARGETS) == PAPER_BLOCK_COUNTS, "envs.spec names the paper's 
 RANDOM_POOL_SEED = 0
 RANDOM_POOL_ATTEMPTS = 400
 MORE_POOL_ATTEMPTS = 2000
+NOVEL_POOL_SEED = 200  # plus N; a pool no set drew from before the recipes were frozen
+NOVEL_POOL_ATTEMPTS = 4000
+NOVEL_SET_SIZE = 40
 
 
 def is_held_out(target: Target, width: int = GRID_WIDTH, height: int = GRID_HEIGHT) -> bool:
@@ -236,8 +248,30 @@ def _more_pool(n_blocks: int) -> tuple[Target, ...]:
     return tuple(dataclasses.replace(t, name=f"r{n_blocks}m-{i:04d}") for i, t in enumerate(found) if not is_held_out(t))
 
 
+@functools.lru_cache(maxsize=None)
+def _novel_pool(n_blocks: int) -> tuple[Target, ...]:
+    # Every attempt of the larger training pool counts, stable or not (a superset of its shapes,
+    # so no shape of a training set slips in), and only new shapes get the physics check.
+    trained = {shape(t) for t in _random_pool(n_blocks)}
+    trained |= {shape(t) for t in random_targets(n_blocks, MORE_POOL_ATTEMPTS, RANDOM_POOL_SEED + 100 + n_blocks, verify=False)}
+    from envs.physics import PhysicsWorld  # here, not at the top: naming a set needs no simulator
+
+    world, found = PhysicsWorld(), []
+    try:
+        for t in random_targets(n_blocks, NOVEL_POOL_ATTEMPTS, NOVEL_POOL_SEED + n_blocks, verify=False):
+            if shape(t) not in trained and world.builds_stably(t.blocks):
+                trained.add(shape(t))  # one target per shape
+                found.append(dataclasses.replace(t, name=f"r{n_blocks}n-{len(found):02d}"))
+                if len(found) == NOVEL_SET_SIZE:
+                    break
+    finally:
+        world.close()
+    return tuple(found)
+
+
 def get_target_set(name: str) -> tuple[Target, ...]:
-    """Targets of a named set: ``paper-2|3|4``, ``random-N``, ``random-N-heldout`` or ``random-N-more``."""
+    """Targets of a named set: ``paper-2|3|4``, ``random-N``, ``random-N-heldout``,
+    ``random-N-more`` or ``random-N-novel``."""
     if name.startswith("paper-") and name[6:].isdigit() and int(name[6:]) in PAPER_TARGETS:
         return PAPER_TARGETS[int(name[6:])]
     parts = name.split("-")
@@ -246,10 +280,12 @@ def get_target_set(name: str) -> tuple[Target, ...]:
         and parts[0] == "random"
         and parts[1].isdigit()
         and int(parts[1]) in RANDOM_BLOCK_COUNTS
-        and (len(parts) == 2 or parts[2] in ("heldout", "more"))
+        and (len(parts) == 2 or parts[2] in ("heldout", "more", "novel"))
     ):
         if len(parts) == 3 and parts[2] == "more":
             return _more_pool(int(parts[1]))
+        if len(parts) == 3 and parts[2] == "novel":
+            return _novel_pool(int(parts[1]))
         held_out = len(parts) == 3
         return tuple(t for t in _random_pool(int(parts[1])) if is_held_out(t) == held_out)
     raise ValueError(f"unknown target set {name!r}; allowed: {', '.join(target_set_names())}")

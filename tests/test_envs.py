@@ -16,6 +16,8 @@ from envs.targets import (
     get_target_set,
     is_held_out,
     random_targets,
+    shape,
+    translations_of,
 )
 
 envs.register()  # the Gymnasium ids used below
@@ -315,6 +317,14 @@ def test_random_targets_are_seeded_stable_and_split():
     held_2 = {t.occupancy().tobytes() for t in get_target_set("random-2-heldout")}
     assert len(more) > 1.5 * len(get_target_set("random-2")) and len({t.name for t in more}) == len(more)
     assert not any(is_held_out(t) or t.occupancy().tobytes() in held_2 for t in more)
+    # The new-shapes test set: no target is a training target moved sideways, one target per
+    # shape, and the scripted builder builds each.
+    novel = get_target_set("random-2-novel")
+    assert novel and not translations_of(novel, get_target_set("random-2") + more)
+    assert len({shape(t) for t in novel}) == len(novel)
+    env = make(target_set="random-2-novel")
+    for i in range(len(novel)):
+        assert build(env, seed=i, target=i)[0]["success"]
 
 
 def _walk_to_goal(env):
