@@ -43,7 +43,7 @@ compose-test: $(STAMP) compose-tool
 # user (tgs; as root they are given to the id the built image gives it: build the image first).
 compose-secrets: $(STAMP)
 	$(PY) -m launcher.security --out secrets --run $(or $(TGS_RUN),compose) --host zenoh --listen tls/0.0.0.0:7447 \
-	  --connect tls/zenoh:7447 --mount /secrets $(if $(filter 0,$(shell id -u)),--owner-of-image $(or $(TGS_IMAGE),target-stacking:latest))
+	  --connect tls/zenoh:7447 --mount /secrets --actors $(or $(ACTORS),2) $(if $(filter 0,$(shell id -u)),--owner-of-image $(or $(TGS_IMAGE),target-stacking:latest))
 
 # Every pinned wheel into wheels/, for an image built without a registry (see Dockerfile).
 wheelhouse: $(STAMP)

@@ -32,6 +32,42 @@ services:
     environment: {TGS_CONNECT: "${TGS_SECURE_CONNECT:-tls/zenoh:7447}", TGS_ZENOH_CONFIG: /secrets/launcher.json5}
     volumes: ["${TGS_SECRETS:-./secrets}/launcher.json5:/secrets/launcher.json5:ro"]
 
+  # Each actor has an identity of its own (user actor-K, allowed to publish only under its own
+  # id), so actors here are services, not replicas of one: compose gives every replica the same
+  # mounts, and a shared credential would let any actor speak for another. The base file's
+  # scaled `actor` is left out (profile "shared-actor"). For more actors: generate their
+  # identities (`make compose-secrets ACTORS=4`) and add services actor-2, actor-3 like these.
+  # (Written out in full: docker-compose 1.29 cannot `extends` a service with depends_on.)
   actor:
-    environment: {TGS_CONNECT: "${TGS_SECURE_CONNECT:-tls/zenoh:7447}", TGS_ZENOH_CONFIG: /secrets/actor.json5}
-    volumes: ["${TGS_SECRETS:-./secrets}/actor.json5:/secrets/actor.json5:ro"]
+    profiles: ["shared-actor"]
+
+  actor-0: &secure-actor
+    image: ${TGS_IMAGE:-target-stacking:latest}
+    depends_on: [zenoh]
+    command: sh -c 'exec python -m launcher.keep -- actors --run "$$TGS_RUN" --run-dir "runs/$$TGS_RUN" --id "$$TGS_ACTOR" --stay $$TGS_ARGS'
+    environment: &secure-actor-environment
+      TGS_ACTOR: actor-0
+      TGS_ALIVE: actor/actor-0
+      TGS_CONNECT: "${TGS_SECURE_CONNECT:-tls/zenoh:7447}"
+      TGS_ZENOH_CONFIG: /secrets/actor.json5
+      TGS_RUN: ${TGS_RUN:-compose}
+      TGS_ARGS: ${TGS_ARGS:-}
+    volumes:
+      - ${TGS_RUNS:-./runs}:/app/runs
+      - ${TGS_SECRETS:-./secrets}/actor-0.json5:/secrets/actor.json5:ro
+    stop_signal: SIGINT
+    stop_grace_period: 40s
+    restart: "no"
+    healthcheck:
+      test: ["CMD-SHELL", "python -m launcher.status --run \"$$TGS_RUN\" --alive \"$$TGS_ALIVE\" --seconds 5"]
+      interval: 30s
+      timeout: 20s
+      retries: 3
+      start_period: 60s
+
+  actor-1:
+    <<: *secure-actor
+    environment: {<<: *secure-actor-environment, TGS_ACTOR: actor-1, TGS_ALIVE: actor/actor-1}
+    volumes:
+      - ${TGS_RUNS:-./runs}:/app/runs
+      - ${TGS_SECRETS:-./secrets}/actor-1.json5:/secrets/actor.json5:ro

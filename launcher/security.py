@@ -18,8 +18,9 @@ Writes, into a directory only its owner can read (files 0600):
   needs, here or on another machine (``--zenoh-config``);
 - ``<id>.json5`` for each actor id given: that one actor's own identity, which the router
   lets publish under its own id only (``transitions/<id>``, ``stats/actor/<id>``, ...). The
-  shared ``actor.json5`` (any actor id: for compose replicas, whose ids are their container
-  ids) is written when no actor id is given, or with ``--shared-actor``.
+  shared ``actor.json5`` (any actor id: for replicas whose ids are known only once they start,
+  such as ``--scale``d compose containers) is written when no actor id is given, or with
+  ``--shared-actor``.
 
 Nothing secret is printed. Sessions in client mode send everything through the router,
 so the router's access control sees every message: a role can only publish, subscribe,

@@ -32,7 +32,15 @@ def test_compose_file_is_valid():
         assert result.returncode == 0, (files, result.stderr)
         resolved = subprocess.run(["docker-compose", *flags, "config", "--services"], capture_output=True, text=True,
                                   timeout=60, env=env)
-        assert set(resolved.stdout.split()) == {"zenoh", "replay", "learner", "evaluator", "recorder", "monitor", "actor"}
+        roles = {"zenoh", "replay", "learner", "evaluator", "recorder", "monitor", "actor"}
+        if SECURE in files:  # one actor service per identity; the scaled `actor` only under a profile
+            roles |= {"actor-0", "actor-1"}
+            text = subprocess.run(["docker-compose", *flags, "config"], capture_output=True, text=True, timeout=60,
+                                  env=env).stdout
+            assert re.search(r"\n  actor:\n(    .*\n)*    profiles:\n    - shared-actor\n", text), text
+            for k in (0, 1):
+                assert f"/actor-{k}.json5:/secrets/actor.json5:ro" in text and f"TGS_ACTOR: actor-{k}" in text
+        assert set(resolved.stdout.split()) == roles
     # The router's port is published on loopback only, unless TGS_BIND says otherwise; no REST API.
     published = subprocess.run(["docker-compose", "-f", COMPOSE, "-f", OVERRIDE, "config"], capture_output=True,
                                text=True, timeout=60).stdout

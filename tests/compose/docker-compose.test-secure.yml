@@ -3,3 +3,5 @@
 services:
   zenoh:
     command: ["python", "-m", "launcher.hub", "--zenoh-config", "/secrets/router.json5", "--listen", "tls/127.0.0.1:${TGS_PORT}"]
+  actor-0: {network_mode: host}
+  actor-1: {network_mode: host}

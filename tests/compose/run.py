@@ -18,7 +18,8 @@
    c. a new run with `--scale actor=4`, stopped halfway with `docker-compose stop` (what
       Ctrl-C does): four actors with distinct ids, and a final learner checkpoint;
    d. the secure variant (docker-compose.secure.yml with its secrets): trains and ends by
-      itself with exit 0 over TLS, passwords and access control.
+      itself with exit 0 over TLS, passwords and access control, each actor service under
+      an identity of its own (actor-0, actor-1).
 4. Removes the containers, networks, volumes and images it created, the wheelhouse if it
    made it, and stops the engine if it started it.
 
@@ -275,7 +276,7 @@ def main(argv=None) -> int:
 
         secrets = os.path.join(runs, "secrets")
         generate(secrets, "third", connect=f"tls/127.0.0.1:{port}", listen=f"tls/127.0.0.1:{port}", mount="/secrets",
-                 owner=image_user_id(image) if os.geteuid() == 0 else None)
+                 owner=image_user_id(image) if os.geteuid() == 0 else None, actors=["actor-0", "actor-1"])
         secure = [*compose[:-2], "-f", "docker-compose.secure.yml", "-f", TEST_FILE, "-f", TEST_SECURE_FILE]
         env_d = dict(env, TGS_RUN="third", TGS_ARGS=run_args(6000, 2000),
                      TGS_SECRETS=secrets, TGS_SECURE_CONNECT=f"tls/127.0.0.1:{port}")
@@ -284,7 +285,8 @@ def main(argv=None) -> int:
         output = result.stdout + result.stderr
         assert result.returncode == 0, f"run d: `up` returned {result.returncode}:\n{output[-4000:]}"
         found = check_run_dir(os.path.join(runs, "third"), final_epoch=3)
-        assert len(actor_sources(os.path.join(runs, "third"))) == 2
+        # One identity per actor service: each logged under its own credential's id.
+        assert actor_sources(os.path.join(runs, "third")) == {"actor-0", "actor-1"}
         passwords = open(os.path.join(secrets, "passwords.txt")).read().split()
         assert not any(p.split(":", 1)[1] in output for p in passwords), "a password was printed"
         say(f"run d ended by itself, exit 0, over TLS with access control: {found}")
