@@ -15,6 +15,7 @@ from actors.adder import NStepAdder
 from common import wire
 from common.config import TrainConfig
 from common.contract import DataContract, frame_pool
+from tools.net import free_port  # noqa: F401  (the benchmarks take it from here)
 
 
 def cpu_model() -> str:
@@ -38,14 +39,6 @@ def calls_per_second(call, n: int, warmup: int = 0) -> float:
     for i in range(n):
         call(i)
     return n / (time.perf_counter() - start)
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

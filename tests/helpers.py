@@ -6,22 +6,15 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 from common import checkpoint
 from common.results import best_evaluation
+from tools.net import free_port  # noqa: F401  (the tests take it from here)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def free_port() -> int:
-    """A TCP port on loopback that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start(module_args: list[str], log_path: str, env_extra: dict | None = None) -> subprocess.Popen:

@@ -22,16 +22,11 @@ import time
 import urllib.parse
 import urllib.request
 
+from tools.net import free_port
+
 
 def find_chromium() -> str | None:
     return next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None)
-
-
-def free_port() -> int:
-    # Ask the kernel for an unused port; the tiny race until the server binds it is acceptable.
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_http(url: str, timeout: float) -> bytes:

@@ -26,7 +26,8 @@ import time
 import urllib.parse
 
 from recorder.episode_files import write_rrd
-from tools.browser import HeadlessChromium, find_chromium, free_port, stop, wait_http
+from tools.browser import HeadlessChromium, find_chromium, stop, wait_http
+from tools.net import free_port
 from tools.view import episode_arrays, find_episode
 
 

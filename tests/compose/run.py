@@ -33,7 +33,6 @@ import glob
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+from tools.net import free_port  # noqa: E402  (after the path is set)
 TEST_FILE = os.path.join("tests", "compose", "docker-compose.test.yml")
 TEST_SECURE_FILE = os.path.join("tests", "compose", "docker-compose.test-secure.yml")
 MIRROR = "http://deb.debian.org/debian"
@@ -60,12 +60,6 @@ def sh(*argv, timeout=600, check=True, env=None, quiet=False, **kw) -> subproces
     if check and result.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed ({result.returncode}):\n{(result.stdout + result.stderr)[-4000:]}")
     return result
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def apt_install(*packages) -> bool:
