@@ -297,3 +297,34 @@ def test_targets_solved_counts_the_final_agents_targets_at_or_above_half(tmp_pat
     results, markdown = write(tmp_path, [STACK_GDQN], monkeypatch=monkeypatch)
     assert results["cells"]["stacking-2-gdqn"]["targets_solved"] == 2
     assert "2 of 4" in row(markdown, "| `stacking-2-gdqn` | 0 |")
+
+
+# --- the generalisation table (tools/generalisation.py) -----------------------------------------
+
+
+def test_the_generalisation_table_splits_held_out_targets_into_shifts_and_new_shapes(tmp_path, capsys):
+    from envs.targets import get_target_set, translations_of
+    from tools import generalisation
+
+    held = get_target_set("random-2-heldout")
+    shifts = {t.name for t in translations_of(held, get_target_set("random-2"))}
+    assert shifts and len(shifts) < len(held)  # both kinds are there to tell apart
+    novel = get_target_set("random-2-novel")
+
+    def test_of(set_name, by_target):
+        return {"agent": f"{tmp_path}/recipe-s{seed}/final.pt", "targets": set_name, "epsilon": 0.05,
+                "break_loops": False, "episodes_per_target": 10, "episodes": 10 * len(by_target),
+                "SR": sum(by_target.values()) / len(by_target), "SR_by_target": by_target}
+
+    for seed, novel_sr in ((0, 0.5), (1, 0.25)):
+        # Every shift solved, every new held-out shape failed: the split must show 1 and 0.
+        results = [test_of("random-2-heldout", {t.name: float(t.name in shifts) for t in held}),
+                   test_of("random-2-novel", {t.name: novel_sr for t in novel})]
+        (tmp_path / f"recipe-s{seed}").mkdir()
+        (tmp_path / f"recipe-s{seed}" / "novel.json").write_text(json.dumps(results))
+    generalisation.main([str(tmp_path)])
+    out = capsys.readouterr().out
+    n_shift, n_new = 10 * len(shifts), 10 * (len(held) - len(shifts))
+    assert f"| recipe | 0 | ε 0.05 | {len(shifts) / len(held):.2f} " in out
+    assert f"| 1.00 (" in out and f"), {n_shift} | 0.00 (0.00-" in out and f"), {n_new} | 0.50 (" in out
+    assert "| recipe | ε 0.05 | 2 | " in out and "| 0.38 [0.25, 0.50] |" in out  # novel: mean of 0.5 and 0.25
