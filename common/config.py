@@ -333,125 +333,15 @@ class TrainConfig:
 
     # -- resolution and validation --------------------------------------------------------------
     def resolve(self) -> "TrainConfig":
-        """A copy with every ``None`` filled in and every value checked."""
+        """A copy with every ``None`` filled in and every value checked, in that order of steps:
+        the task and its target sets, the named choices, the options that only some tasks
+        take, the preset's defaults, then every range and the limits of the wire and grid."""
         c = dataclasses.replace(self)
-        spec.check_task_name(c.task)
-        if c.is_grid and c.grid_size < 2:
-            raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
-        if c.heldout_targets is None:
-            c.heldout_targets = (None if c.is_grid else spec.heldout_set_of(c.target_set)) or "none"
-        if c.is_grid:
-            for field, given in (("heldout_targets", c.heldout_targets != "none"),
-                                 ("practice_targets", bool(c.practice_sets))):
-                if given:
-                    raise ValueError(f"{field} is for stacking tasks; the grid world has no target sets, "
-                                     f"got {getattr(c, field)!r}")
-        else:
-            known = spec.target_set_names()  # by name: building a random set runs physics
-            if c.target_set not in known:
-                raise ValueError(f"unknown target set {c.target_set!r} (task {c.task!r}); allowed: {', '.join(known)}")
-            if c.heldout_targets != "none":
-                if c.heldout_targets not in known:
-                    raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, {', '.join(known)}")
-                if c.heldout_targets == c.target_set:
-                    raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
-                                     "needs targets the agent does not train on")
-            for name in c.practice_sets:
-                if name not in known:
-                    raise ValueError(f"unknown set {name!r} in practice_targets {c.practice_targets!r}; allowed: "
-                                     f"none or a comma-separated list of {', '.join(known)}")
-                if name in (c.target_set, c.heldout_targets):
-                    role = "the training set" if name == c.target_set else "the held-out set"
-                    raise ValueError(f"practice_targets {c.practice_targets!r} names {role} {name!r}")
-        for name in ("agent", "preset", "network", "device"):
-            _choice(name, getattr(c, name), CHOICES[name])
-        if c.reward is None:
-            c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
-        _choice("reward", c.reward, CHOICES["reward"])
-        if c.egocentric and (c.is_grid or c.network != "mlp"):
-            raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
-                             f"got task {c.task!r} with network {c.network!r}")
-        if c.remaining_goal and (c.is_grid or c.network != "mlp" or not c.goal_conditioned):
-            raise ValueError(f"remaining_goal is for GDQN's MLP on stacking tasks (it shows the goal's unbuilt cells), "
-                             f"got task {c.task!r}, agent {c.agent!r}, network {c.network!r}")
-        if c.is_grid and c.final_test_greedy:
-            raise ValueError("final_test_greedy is for stacking tasks: the grid world's tests are greedy already")
-        if c.is_grid and c.mirror:
-            raise ValueError("mirror is for stacking tasks: the grid world's goals are not mirrored with its actions")
-        if c.is_grid and c.her:
-            raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
-        if c.is_grid and c.reward != "sparse":
-            raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
-        fast = c.preset == "fast"
-        if c.gamma is None:
-            c.gamma = 0.9 if c.is_grid else 0.95
-        if c.batch_size is None:
-            c.batch_size = 128 if fast and not c.is_grid else 32
-        if c.hidden is None:
-            c.hidden = (128, 128) if fast and not c.is_grid else (64, 64)
-        if c.target_update_every is None:
-            sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
-            c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
-        if c.lr_final is None:
-            c.lr_final = c.lr / 10 if fast and not c.is_grid else c.lr
-        if c.eval_epsilon is None:
-            c.eval_epsilon = 0.0 if c.is_grid else 0.05
-        if c.n_step is None:
-            c.n_step = 3 if fast else 1
-        if c.double_dqn is None:
-            c.double_dqn = fast
-        if c.pool is None:
-            c.pool = 1 if c.is_grid else 4
-        if c.epoch_steps is None:
-            c.epoch_steps = (1000 if c.grid_size <= 5 else 3000) if c.is_grid else 10_000
-        if c.test_steps is None:
-            c.test_steps = 100 if c.is_grid else 1000
-        if c.total_steps is None:
-            # the paper's 100 epochs; the fast preset's 40 (about 10 minutes for 2 blocks here)
-            c.total_steps = (40 if fast else 100) * c.epoch_steps
-        if c.replay_capacity is None:
-            c.replay_capacity = max(c.anneal_steps, 10 * c.batch_size, c.min_replay)
-        if c.rate_error_buffer is None:
-            c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
-        for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
-                     "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
-                     "send_every", "publish_every", "batches_per_request", "checkpoint_every", "pool", "episode_log_cache", "her_goals",
-                     "steps_per_block"):
-            if getattr(c, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
-        for name in ("test_episodes", "final_test_episodes"):
-            if getattr(c, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
-        if c.batch_size * c.batches_per_request > wire.MAX_BATCH:
-            raise ValueError(f"batch_size x batches_per_request must be <= {wire.MAX_BATCH} rows a request, "
-                             f"got {c.batch_size} x {c.batches_per_request}")
-        if not c.hidden or any(h < 1 for h in c.hidden):
-            raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
-        for name in ("priority_exponent", "importance_exponent"):
-            if not 0 <= getattr(c, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
-        if c.replay_snapshot_every < 0:
-            raise ValueError(f"replay_snapshot_every must be >= 0, got {c.replay_snapshot_every}")
-        for name in ("lr", "lr_final", "samples_per_insert", "grad_clip", "rate_error_buffer"):
-            if getattr(c, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
-        if not 0 <= c.gamma <= 1:
-            raise ValueError(f"gamma must be in [0, 1], got {c.gamma}")
-        for name in ("epsilon_start", "epsilon_end", "epsilon_anneal_fraction", "eval_epsilon"):
-            if not 0 <= getattr(c, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
-        if c.min_replay > c.replay_capacity:
-            raise ValueError(
-                f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
-            )
-        if not c.is_grid and c.network == "mlp":
-            # Actors pool frames before the wire; that is exact (the same input the network
-            # would compute itself) only when every pool x pool square lies in one grid cell.
-            cells = spec.GRID_WIDTH * c.pool
-            if spec.GRID_WIDTH != spec.GRID_HEIGHT or c.image_size % cells:
-                raise ValueError(f"image_size {c.image_size} with pool {c.pool}: pooling is exact only when each "
-                                 f"{c.pool}x{c.pool} square lies in one of the {spec.GRID_WIDTH} grid cells across, i.e. "
-                                 f"image_size a multiple of {cells}")
+        _resolve_task(c)
+        _resolve_choices(c)
+        _check_options_fit_the_task(c)
+        _fill_preset_defaults(c)
+        _check_ranges(c)
         return c
 
     # -- (de)serialisation ---------------------------------------------------------------------
@@ -483,6 +373,145 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config fields {unknown}")
         return cls(**{name: _typed(fields[name], value) for name, value in data.items()})
+
+
+
+# -- the steps of TrainConfig.resolve, in order; each changes or checks ``c`` in place -----------
+def _resolve_task(c: TrainConfig) -> None:
+    """The task name, the grid size, and the target sets (training, held-out, practice)."""
+    spec.check_task_name(c.task)
+    if c.is_grid and c.grid_size < 2:
+        raise ValueError(f"grid world size must be >= 2, got {c.task!r}")
+    if c.heldout_targets is None:
+        c.heldout_targets = (None if c.is_grid else spec.heldout_set_of(c.target_set)) or "none"
+    if c.is_grid:
+        for field, given in (("heldout_targets", c.heldout_targets != "none"),
+                             ("practice_targets", bool(c.practice_sets))):
+            if given:
+                raise ValueError(f"{field} is for stacking tasks; the grid world has no target sets, "
+                                 f"got {getattr(c, field)!r}")
+    else:
+        known = spec.target_set_names()  # by name: building a random set runs physics
+        if c.target_set not in known:
+            raise ValueError(f"unknown target set {c.target_set!r} (task {c.task!r}); allowed: {', '.join(known)}")
+        if c.heldout_targets != "none":
+            if c.heldout_targets not in known:
+                raise ValueError(f"unknown heldout_targets {c.heldout_targets!r}; allowed: none, {', '.join(known)}")
+            if c.heldout_targets == c.target_set:
+                raise ValueError(f"heldout_targets {c.heldout_targets!r} is the training set: a held-out test "
+                                 "needs targets the agent does not train on")
+        for name in c.practice_sets:
+            if name not in known:
+                raise ValueError(f"unknown set {name!r} in practice_targets {c.practice_targets!r}; allowed: "
+                                 f"none or a comma-separated list of {', '.join(known)}")
+            if name in (c.target_set, c.heldout_targets):
+                role = "the training set" if name == c.target_set else "the held-out set"
+                raise ValueError(f"practice_targets {c.practice_targets!r} names {role} {name!r}")
+
+
+def _resolve_choices(c: TrainConfig) -> None:
+    """The fields with a fixed set of values; the reward's default depends on preset and task."""
+    for name in ("agent", "preset", "network", "device"):
+        _choice(name, getattr(c, name), CHOICES[name])
+    if c.reward is None:
+        c.reward = "overlap" if c.preset == "fast" and not c.is_grid else "sparse"
+    _choice("reward", c.reward, CHOICES["reward"])
+
+
+def _check_options_fit_the_task(c: TrainConfig) -> None:
+    """Options that only some tasks, agents or networks take."""
+    if c.egocentric and (c.is_grid or c.network != "mlp"):
+        raise ValueError(f"egocentric is for the MLP on stacking tasks (it centres the view on the moving block), "
+                         f"got task {c.task!r} with network {c.network!r}")
+    if c.remaining_goal and (c.is_grid or c.network != "mlp" or not c.goal_conditioned):
+        raise ValueError(f"remaining_goal is for GDQN's MLP on stacking tasks (it shows the goal's unbuilt cells), "
+                         f"got task {c.task!r}, agent {c.agent!r}, network {c.network!r}")
+    if c.is_grid and c.final_test_greedy:
+        raise ValueError("final_test_greedy is for stacking tasks: the grid world's tests are greedy already")
+    if c.is_grid and c.mirror:
+        raise ValueError("mirror is for stacking tasks: the grid world's goals are not mirrored with its actions")
+    if c.is_grid and c.her:
+        raise ValueError("her (hindsight relabelling) is for stacking tasks, not the grid world")
+    if c.is_grid and c.reward != "sparse":
+        raise ValueError(f"the grid world has only the sparse reward, got reward={c.reward!r}")
+
+
+def _fill_preset_defaults(c: TrainConfig) -> None:
+    """Every field left ``None``, from the preset (fast or paper) and the task."""
+    fast = c.preset == "fast"
+    if c.gamma is None:
+        c.gamma = 0.9 if c.is_grid else 0.95
+    if c.batch_size is None:
+        c.batch_size = 128 if fast and not c.is_grid else 32
+    if c.hidden is None:
+        c.hidden = (128, 128) if fast and not c.is_grid else (64, 64)
+    if c.target_update_every is None:
+        sync_steps = 2000 if c.is_grid else 8000  # environment steps between syncs
+        c.target_update_every = max(1, round(sync_steps * c.samples_per_insert / max(1, c.batch_size)))
+    if c.lr_final is None:
+        c.lr_final = c.lr / 10 if fast and not c.is_grid else c.lr
+    if c.eval_epsilon is None:
+        c.eval_epsilon = 0.0 if c.is_grid else 0.05
+    if c.n_step is None:
+        c.n_step = 3 if fast else 1
+    if c.double_dqn is None:
+        c.double_dqn = fast
+    if c.pool is None:
+        c.pool = 1 if c.is_grid else 4
+    if c.epoch_steps is None:
+        c.epoch_steps = (1000 if c.grid_size <= 5 else 3000) if c.is_grid else 10_000
+    if c.test_steps is None:
+        c.test_steps = 100 if c.is_grid else 1000
+    if c.total_steps is None:
+        # the paper's 100 epochs; the fast preset's 40 (about 10 minutes for 2 blocks here)
+        c.total_steps = (40 if fast else 100) * c.epoch_steps
+    if c.replay_capacity is None:
+        c.replay_capacity = max(c.anneal_steps, 10 * c.batch_size, c.min_replay)
+    if c.rate_error_buffer is None:
+        c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
+
+
+def _check_ranges(c: TrainConfig) -> None:
+    """Every number in its range, and the limits of the wire and of exact pooling."""
+    for name in ("image_size", "n_step", "batch_size", "target_update_every", "min_replay",
+                 "replay_capacity", "total_steps", "epoch_steps", "test_steps", "actors",
+                 "send_every", "publish_every", "batches_per_request", "checkpoint_every", "pool", "episode_log_cache", "her_goals",
+                 "steps_per_block"):
+        if getattr(c, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
+    for name in ("test_episodes", "final_test_episodes"):
+        if getattr(c, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(c, name)}")
+    if c.batch_size * c.batches_per_request > wire.MAX_BATCH:
+        raise ValueError(f"batch_size x batches_per_request must be <= {wire.MAX_BATCH} rows a request, "
+                         f"got {c.batch_size} x {c.batches_per_request}")
+    if not c.hidden or any(h < 1 for h in c.hidden):
+        raise ValueError(f"hidden sizes must be positive integers, got {c.hidden}")
+    for name in ("priority_exponent", "importance_exponent"):
+        if not 0 <= getattr(c, name) <= 1:
+            raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
+    if c.replay_snapshot_every < 0:
+        raise ValueError(f"replay_snapshot_every must be >= 0, got {c.replay_snapshot_every}")
+    for name in ("lr", "lr_final", "samples_per_insert", "grad_clip", "rate_error_buffer"):
+        if getattr(c, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
+    if not 0 <= c.gamma <= 1:
+        raise ValueError(f"gamma must be in [0, 1], got {c.gamma}")
+    for name in ("epsilon_start", "epsilon_end", "epsilon_anneal_fraction", "eval_epsilon"):
+        if not 0 <= getattr(c, name) <= 1:
+            raise ValueError(f"{name} must be in [0, 1], got {getattr(c, name)}")
+    if c.min_replay > c.replay_capacity:
+        raise ValueError(
+            f"min_replay ({c.min_replay}) must not exceed replay_capacity ({c.replay_capacity})"
+        )
+    if not c.is_grid and c.network == "mlp":
+        # Actors pool frames before the wire; that is exact (the same input the network
+        # would compute itself) only when every pool x pool square lies in one grid cell.
+        cells = spec.GRID_WIDTH * c.pool
+        if spec.GRID_WIDTH != spec.GRID_HEIGHT or c.image_size % cells:
+            raise ValueError(f"image_size {c.image_size} with pool {c.pool}: pooling is exact only when each "
+                             f"{c.pool}x{c.pool} square lies in one of the {spec.GRID_WIDTH} grid cells across, i.e. "
+                             f"image_size a multiple of {cells}")
 
 
 def _choice(name: str, value: str, allowed) -> None:
