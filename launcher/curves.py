@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 
+import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -122,9 +123,16 @@ class TrainingCurves:
         self.live.log(f"{TEST_EPISODE}/about", rr.TextDocument(
             f"epoch {f.get('epoch')}, target {f.get('target')}: {'success' if f.get('success') else 'failure'} "
             f"({f.get('reason', '')}), OR {f.get('OR')}, {len(message['actions'])} steps"))
-        for step, frame in enumerate(message["frames"]):
-            self.live.set_time("step", sequence=step)
-            self.live.log(f"{TEST_EPISODE}/scene", rr.Image(frame))
+        # The frames in one message (a column per timeline), not one log call each: an episode
+        # of a few hundred steps is one send, at the cost of one.
+        frames = np.asarray(message["frames"], dtype=np.uint8)
+        n, height, width = frames.shape[:3]
+        image_format = rr.components.ImageFormat(width=width, height=height, color_model="L", channel_datatype="U8")
+        self.live.log(f"{TEST_EPISODE}/scene", rr.Image.from_fields(format=image_format), static=True)
+        self.live.send_columns(f"{TEST_EPISODE}/scene",
+                               indexes=[rr.TimeColumn("env_steps", sequence=np.full(n, self.steps, np.int64)),
+                                        rr.TimeColumn("step", sequence=np.arange(n))],
+                               columns=rr.Image.columns(buffer=frames.reshape(n, -1)))
 
     def close(self) -> None:
         self.tensorboard.close()

@@ -113,3 +113,31 @@ def test_a_taken_port_or_a_second_viewer_is_refused_before_anything_is_written(t
             assert not run_dir.exists()  # no run directory a later run would take for one to continue
     finally:
         taken.close()
+
+
+def test_a_test_episode_goes_to_the_live_view_as_one_column_of_frames_on_both_timelines(tmp_path):
+    """The live view's newest test episode (launcher/curves.py), written to a file instead of a
+    viewer: every frame once, at the run's env_steps and at its own step, pixels unchanged."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from launcher.curves import TEST_EPISODE, TrainingCurves
+
+    curves = TrainingCurves(str(tmp_path), "live", connect_url="rerun+http://127.0.0.1:9/proxy", live_episodes=True)
+    path = str(tmp_path / "live.rrd")
+    curves.live.set_sinks(rr.FileSink(path))
+    curves.steps = 12_345
+    frames = np.random.default_rng(0).integers(0, 256, size=(7, 16, 16), dtype=np.uint8)
+    curves.test_episode({"fields": {"epoch": 3, "target": "2-tee", "success": True, "reason": "success", "OR": 1.0},
+                         "goal": frames[-1], "frames": frames, "actions": np.zeros(7, np.int64)})
+    curves.close()
+    got = {}
+    for chunk in RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == f"/{TEST_EPISODE}/scene" and "Image:buffer" in batch.schema.names and "step" in batch.schema.names:
+            for env_steps, step, buffer in zip(batch.column("env_steps").to_pylist(), batch.column("step").to_pylist(),
+                                               batch.column("Image:buffer").to_pylist()):
+                assert env_steps == 12_345
+                got[step] = np.frombuffer(bytes(buffer[0]), np.uint8).reshape(16, 16)
+    assert sorted(got) == list(range(7))
+    assert all((got[i] == frames[i]).all() for i in range(7))
