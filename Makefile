@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool compose-test compose-secrets wheelhouse clean
+.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool compose-test mesh-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements-test.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -38,6 +38,10 @@ test: $(STAMP) compose-tool web-tool
 # `docker compose up` for real: an offline-built image, three compose runs (tests/compose/run.py).
 compose-test: $(STAMP) compose-tool
 	$(PY) tests/compose/run.py $(ARGS)
+
+# One run over three network namespaces joined by a mesh of routers (tests/mesh/run.py; root).
+mesh-test: $(STAMP)
+	$(PY) tests/mesh/run.py
 
 # The secure compose variant's secrets (docker-compose.secure.yml), owner-only, for the image's
 # user (tgs; as root they are given to the id the built image gives it: build the image first).

@@ -33,6 +33,12 @@ on the bus (the evaluator's, after its final test, or the one a launcher sends a
 run). Ctrl-C on a host stops the whole run, unless that host runs only actors: actors join and
 leave a run freely.
 
+--router-link ENDPOINT: a launcher that joins starts a hub of its own, linked to the router at
+ENDPOINT (a router mesh: docs/ARCHITECTURE.md), and its services attach to that local hub
+instead of crossing the network one session each. While the run's home (its replay server) is
+not heard on this host for RUN_UNREACHABLE_S seconds (a cut link), the progress line says
+`run=unreachable` and the outage goes into summary.json (`run_unreachable`) when it ends.
+
 --secure: the bus takes TLS only, a password per role and per actor, and access rules that
 let each role do only its own part, and each actor publish under its own id only
 (docs/SECURITY.md). Its certificates, passwords and Zenoh configs are
@@ -66,7 +72,7 @@ from common.results import (best_evaluation, describe_best, describe_test_epoch,
 from common.wire import ROLES as BUS_ROLES, WireError, check_name
 from launcher.curves import TrainingCurves
 from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
-from launcher.monitor import Monitor
+from launcher.monitor import Monitor, RunReach
 from launcher.supervisor import Supervisor
 
 STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
@@ -131,6 +137,9 @@ def parse(argv):
                         help="endpoint of the embedded hub (default: a Unix socket only this user can reach; "
                              "tcp/0.0.0.0:7447 lets other machines join, with --secure best)")
     parser.add_argument("--connect", default=None, help="join the router at this endpoint instead of starting a hub")
+    parser.add_argument("--router-link", default=None, metavar="ENDPOINT",
+                        help="a launcher that joins a run: start a hub of its own linked to the router at ENDPOINT "
+                             "(a router mesh) and attach this host's services to it")
     parser.add_argument("--secure", action="store_true",
                         help="TLS, a password per role and access control on the bus (secrets in <run-dir>/secrets)")
     parser.add_argument("--secrets", default=None, metavar="DIR",
@@ -166,6 +175,17 @@ def parse(argv):
             check_name(args.run, "run name")  # a chunk of every key of the run
         except WireError as error:
             parser.error(f"--run: {error}")
+    if args.router_link is not None:
+        if args.connect:
+            parser.error("--router-link starts a hub of this host's own; --connect joins a router without one: give one of them")
+        if "replay" in args.roles:
+            parser.error("--router-link is for a launcher that joins a run (without replay); the run's home runs the main "
+                         "router (--listen) that the others link to")
+        if args.secure:
+            parser.error("--router-link with --secure is not supported yet: the secure profile has no identity for a "
+                         "router; join a secure run with --connect (actors: docs/SECURITY.md)")
+        if not args.router_link.startswith(("tcp/", "tls/")):
+            parser.error(f"--router-link {args.router_link!r}: a router on another host is reached at tcp/HOST:PORT")
     if "replay" not in args.roles:  # joining a run: its configuration is the bus's
         if args.run is None and args.run_dir is None:
             parser.error("a launcher without replay joins a run: name it with --run NAME")
@@ -267,7 +287,8 @@ class Launcher:
         self.stats_id = "0" if self.home else container_id()
         # Stopping this launcher stops the run for every host, unless all it runs are actors:
         # those join and leave a run freely, as `python -m actors` on another machine does.
-        self.stops_run = self.roles != ("actor",) or not args.connect
+        self.joined = bool(args.connect or args.router_link)  # the run's main router is elsewhere
+        self.stops_run = self.roles != ("actor",) or not self.joined
         self.control = None  # without the evaluator: where the run's stop is heard (start)
         self.stop_heard = False
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
@@ -364,6 +385,8 @@ class Launcher:
             if listen is None:
                 listen, self.socket_dir = private_endpoint()
             hub_argv = ["launcher.hub", "--listen", listen]
+            if self.args.router_link:
+                hub_argv += ["--connect", self.args.router_link]
             if self.zenoh_config("router"):
                 hub_argv += ["--zenoh-config", self.zenoh_config("router")]
             hub = self.supervisor.add("hub", "hub", hub_argv, None)
@@ -524,7 +547,7 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
-    curves = monitor = bar = None
+    curves = monitor = bar = reach = None
     try:
         live_url = launcher.start_web() if args.web and launcher.home else None
         bus = launcher.start()
@@ -541,6 +564,7 @@ def main(argv=None) -> int:
             curves = monitor.curves = TrainingCurves(launcher.run_dir, launcher.run, live_url or args.rerun_connect,
                                                      live_episodes=bool(live_url)) if launcher.home else None
             heartbeat = StatsPublisher(bus, "launcher", launcher.stats_id)
+            reach = RunReach(launcher.say) if launcher.joined and not launcher.home else None
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.
             deadline = time.monotonic() + 10
@@ -567,6 +591,8 @@ def main(argv=None) -> int:
                     postfix["restarts"] = len(restarts)
                 if not bus.connected():
                     postfix["bus"] = "down"
+                if reach is not None and reach.update(monitor.seen_at):
+                    postfix["run"] = "unreachable"
                 bar.set_postfix(postfix, refresh=False)
                 bar.update(0)
                 time.sleep(0.25)
@@ -575,6 +601,8 @@ def main(argv=None) -> int:
             bar.set_postfix(monitor.postfix(), refresh=False)
             bar.refresh()
     finally:
+        if reach is not None:
+            reach.close()
         if bar is not None:
             bar.close()
         if launcher.interrupted:
@@ -597,7 +625,8 @@ def main(argv=None) -> int:
     restarts = launcher.supervisor.summary()
     summary = {
         "run": launcher.run, "run_dir": launcher.run_dir, "interrupted": launcher.interrupted,
-        "roles": list(launcher.roles), "hub": not args.connect,
+        "roles": list(launcher.roles), "hub": not args.connect, "router_link": args.router_link,
+        "run_unreachable": reach.outages if reach else [],
         "actors": launcher.actor_ids() if c is not None and "actor" in launcher.roles else [],  # this launcher's own
         "failed": launcher.failed, "run_stopped_before_its_end": ended_early, "env_steps": monitor.env_steps if monitor else 0,
         "config": json.loads(c.to_json()) if c else None, "final_evaluation": evaluations[-1] if evaluations else None,
@@ -669,7 +698,8 @@ def _print_header(launcher: Launcher) -> None:
           f"{c.total_steps:,} steps\nrun directory {launcher.run_dir}", flush=True)
     if launcher.roles != ROLES:
         actors = f" ({', '.join(launcher.actor_ids())})" if "actor" in launcher.roles else ""
-        hub = f", joined at {launcher.args.connect}" if launcher.args.connect else ", and the hub"
+        hub = (f", joined at {launcher.args.connect}" if launcher.args.connect
+               else f", and a hub linked to {launcher.args.router_link}" if launcher.args.router_link else ", and the hub")
         print(f"this launcher: {', '.join(launcher.roles)}{actors}{hub}", flush=True)
 
 

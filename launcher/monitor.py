@@ -23,6 +23,48 @@ from common.bus import Bus
 from common.results import paper_sr
 
 MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
+RUN_UNREACHABLE_S = 5.0  # the run's home unheard this long (its stats come every second): unreachable
+
+
+class RunReach:
+    """Whether this host still hears the run's home, for a launcher that joined a run.
+
+    Its own session may be up (its local router answers) while the link to the run is cut: the
+    replay server's stats (``replay/0``, one a second) stop arriving. ``update`` says whether
+    they are overdue by ``after`` seconds, and keeps each outage once it ends, as seconds from
+    the last message before it to the first one after (``outages``: ``from_s`` counts from this
+    launcher's start); ``close`` keeps one still open at the end, with ``ongoing``."""
+
+    def __init__(self, say, home: str = "replay/0", after: float = RUN_UNREACHABLE_S):
+        self.say, self.home, self.after = say, home, after
+        self.started = time.monotonic()
+        self.outages: list[dict] = []
+        self._since: float | None = None  # the last message before the current outage
+
+    def update(self, seen_at: dict[str, float], now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        last = seen_at.get(self.home)
+        if last is None:
+            return False  # not heard yet: the run is still coming up, which start() waits for
+        if now - last > self.after:
+            if self._since is None:
+                self._since = last
+                self.say(f"the run's {self.home} has not been heard for {now - last:.0f} s: the run is unreachable "
+                         "from this host (its link cut?); this host's services keep going and catch up when it is back")
+            return True
+        if self._since is not None:
+            seconds = last - self._since
+            self.outages.append({"from_s": round(self._since - self.started, 1), "seconds": round(seconds, 1)})
+            self.say(f"the run is reachable again, after {seconds:.0f} s")
+            self._since = None
+        return False
+
+    def close(self, now: float | None = None) -> None:
+        if self._since is not None:
+            now = time.monotonic() if now is None else now
+            self.outages.append({"from_s": round(self._since - self.started, 1),
+                                 "seconds": round(now - self._since, 1), "ongoing": True})
+            self._since = None
 
 
 class Monitor:

@@ -465,3 +465,22 @@ def test_a_child_the_run_can_do_without_is_given_up_alone():
     assert web.done and spawned == ["web", "web"] and "giving up" in lines[-1] and "the run goes on without it" in lines[-1]
     clock.now += 60
     assert supervisor.check(set(), {}) is None and spawned == ["web", "web"]  # not started again
+
+
+def test_a_joined_host_notes_each_stretch_the_runs_home_went_unheard():
+    from launcher.monitor import RunReach
+
+    said = []
+    reach = RunReach(said.append, after=5.0)
+    t0 = reach.started
+    assert not reach.update({}, now=t0 + 30)  # the home not heard yet: still starting, not an outage
+    seen = {"replay/0": t0 + 1}
+    assert not reach.update(seen, now=t0 + 5.5)  # 4.5 s: within the allowance
+    assert reach.update(seen, now=t0 + 7) and "unreachable" in said[-1]
+    assert reach.update(seen, now=t0 + 30) and len(said) == 1  # said once per outage
+    seen["replay/0"] = t0 + 31  # heard again
+    assert not reach.update(seen, now=t0 + 31.2) and "reachable again, after 30 s" in said[-1]
+    assert reach.outages == [{"from_s": 1.0, "seconds": 30.0}]
+    assert reach.update(seen, now=t0 + 40)
+    reach.close(now=t0 + 45)
+    assert reach.outages[-1] == {"from_s": 31.0, "seconds": 14.0, "ongoing": True}

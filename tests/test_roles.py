@@ -48,14 +48,17 @@ TINY = ["--task", "stacking-2", "--total-steps", "24000", "--epoch-steps", "8000
         "--min-replay", "300", "--final-test-episodes", "20"]
 
 
-def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port):
+@pytest.mark.parametrize("join", ["--connect", "--router-link"])
+def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port, join):
     """The run's home (hub, replay, learner, evaluator, recorder) and a second launcher with its
-    one actor, joined over TCP on loopback: the run reaches its end, both exit 0 on their own."""
+    one actor, joined over TCP on loopback, either straight to the home's router (--connect) or
+    through a router of its own linked to it (--router-link, a router mesh): the run reaches its
+    end, both exit 0 on their own."""
     endpoint = f"tcp/127.0.0.1:{port}"
     home_log, joiner_log = str(tmp_path / "home.log"), str(tmp_path / "joiner.log")
     home = start(["launcher", "--listen", endpoint, "--run-dir", str(tmp_path / "run"),
                   "--roles", "replay,learner,evaluator,recorder", *TINY], home_log)
-    joiner = start(["launcher", "--connect", endpoint, "--roles", "actor", "--actors", "1", "--run", "run",
+    joiner = start(["launcher", join, endpoint, "--roles", "actor", "--actors", "1", "--run", "run",
                     "--run-dir", str(tmp_path / "actors")], joiner_log)
     ended = {}
     try:
@@ -83,7 +86,8 @@ def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port)
     assert home_summary["actors"] == [] and home_summary["hub"] and home_summary["failed"] is None
     assert home_summary["final_evaluation"]["epoch"] == 3 and (tmp_path / "run" / "final_test.json").exists()
     assert not list((tmp_path / "run" / "logs").glob("actor-*.log"))
-    assert joiner_summary["actors"] == ["actor-0"] and joiner_summary["roles"] == ["actor"] and not joiner_summary["hub"]
+    assert joiner_summary["actors"] == ["actor-0"] and joiner_summary["roles"] == ["actor"]
+    assert joiner_summary["hub"] == (join == "--router-link") and joiner_summary["run_unreachable"] == []
     assert joiner_summary["failed"] is None and not joiner_summary["run_stopped_before_its_end"]
     assert joiner_summary["config"] == home_summary["config"]  # the run's, from the bus
     assert joiner_summary["restarts"] == [] and joiner_summary["final_stats"]["actor/actor-0"]["steps"] > 0

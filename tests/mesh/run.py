@@ -1,0 +1,233 @@
+"""The mesh test: one run over three network hosts joined by a mesh of Zenoh routers (`make mesh-test`).
+
+    python tests/mesh/run.py
+
+Three network namespaces stand for three hosts, made here and removed at the end (also when a
+check fails), joined by veth pairs whose addresses are assigned only inside them, from
+198.18.0.0/15 (the range set aside for network test beds; nothing is routed out):
+
+    host A  198.18.1.1 --- 198.18.1.2  host B      A: the run's home: its router (hub) on
+            198.18.2.1 --- 198.18.2.2  host C         tcp/0.0.0.0:7447, replay, learner,
+                                                      evaluator, recorder
+    B and C: a launcher each with two actors (actor-0, actor-1 on B; actor-2, actor-3 on C) and
+    a router of their own linked to A's (`--router-link`); their actors attach to it.
+
+C's link is capped at 10 Mbit/s (`tc ... tbf`: this kernel has no netem). Mid-run B's link is
+taken down for 30 s and brought back; later C's router process is SIGKILLed (its launcher's
+supervisor restarts it). Checks: the run ends by itself with exit 0 on every host; B's
+launcher saw the outage (summary.json `run_unreachable`, ~30 s) and C's none; B's and C's
+actors play with weights broadcast after their cut or restart (the weights cross the mesh
+again) and their episodes reach A's recorder afterwards; no episode of any actor is missing
+from A's episode index (the ones made while the link was down come from the actors' caches);
+C's summary shows the hub's restart. Needs root (namespaces); fails under TGS_CI without it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, ROOT)
+STARTED = time.monotonic()
+CUT_S = 30
+# ~100k steps: long enough on 2 cores for a cut of 30 s and a router restart before the end.
+RUN = ["--task", "stacking-2", "--total-steps", "100000", "--epoch-steps", "20000", "--test-steps", "300",
+       "--min-replay", "500", "--final-test-episodes", "20"]
+
+
+def say(text: str) -> None:
+    print(f"[mesh-test {time.monotonic() - STARTED:5.0f} s] {text}", flush=True)
+
+
+class Skip(Exception):
+    pass
+
+
+def sh(*argv, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    if check and result.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)}: exit {result.returncode}: {result.stderr.strip()}")
+    return result
+
+
+class Hosts:
+    """The namespaces and the veth pairs between them, removed by ``close``."""
+
+    def __init__(self, tag: str):
+        self.names = {h: f"tgs-{h}-{tag}" for h in "abc"}
+        self.links = {}  # host -> (A's end, the host's end)
+        self.made: list[str] = []
+
+    def make(self) -> None:
+        for name in self.names.values():
+            sh("ip", "netns", "add", name)
+            self.made.append(name)
+            sh("ip", "-n", name, "link", "set", "lo", "up")
+        for k, host in ((1, "b"), (2, "c")):
+            near, far = f"tg{host}a{os.getpid() % 100000}", f"tg{host}{os.getpid() % 100000}"
+            sh("ip", "link", "add", near, "netns", self.names["a"], "type", "veth", "peer", "name", far,
+               "netns", self.names[host])
+            sh("ip", "-n", self.names["a"], "addr", "add", f"198.18.{k}.1/30", "dev", near)
+            sh("ip", "-n", self.names[host], "addr", "add", f"198.18.{k}.2/30", "dev", far)
+            sh("ip", "-n", self.names["a"], "link", "set", near, "up")
+            sh("ip", "-n", self.names[host], "link", "set", far, "up")
+            self.links[host] = (near, far)
+
+    def cap(self, host: str, rate: str) -> None:
+        for ns, dev in ((self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])):
+            sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", rate,
+               "burst", "32kbit", "latency", "50ms")
+
+    def link(self, host: str, up: bool) -> None:
+        sh("ip", "-n", self.names[host], "link", "set", self.links[host][1], "up" if up else "down")
+
+    def start(self, host: str, argv: list[str], log_path: str) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        with open(log_path, "ab") as log:
+            return subprocess.Popen(["ip", "netns", "exec", self.names[host], sys.executable, "-m", *argv],
+                                    cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+    def close(self) -> None:
+        for name in reversed(self.made):  # deleting a namespace deletes its veth ends too
+            sh("ip", "netns", "del", name, check=False)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 40.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def tail(path: str, n: int = 25) -> str:
+    try:
+        with open(path, errors="replace") as f:
+            return "".join(f.readlines()[-n:])
+    except OSError:
+        return "(no log)"
+
+
+def episodes_by_source(run_dir: str) -> dict[str, list[dict]]:
+    from recorder.episode_files import read_index
+
+    found: dict[str, list[dict]] = {}
+    path = os.path.join(run_dir, "episodes", "index.jsonl")
+    for entry in read_index(path) if os.path.exists(path) else []:
+        found.setdefault(entry["source"], []).append(entry)
+    return found
+
+
+def newest_weights(by_source: dict[str, list[dict]], sources) -> int:
+    return max((e["weight_version"] for s in sources for e in by_source.get(s, [])), default=-1)
+
+
+def wait_until(predicate, timeout: float, what: str, procs) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        for name, proc in procs.items():
+            if proc.poll() is not None:
+                raise AssertionError(f"{name}'s launcher exited ({proc.returncode}) while waiting for {what}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} did not happen within {timeout:.0f} s")
+        time.sleep(1.0)
+
+
+def main() -> int:
+    if os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("tc") is None:
+        why = "needs root and the ip and tc tools (network namespaces)"
+        if os.environ.get("TGS_CI"):
+            say(f"FAILED under TGS_CI, which needs the mesh test to run: {why}")
+            return 1
+        say(f"SKIPPED: {why}")
+        return 0
+    work = tempfile.mkdtemp(prefix="tgs-mesh-")
+    hosts = Hosts(str(os.getpid()))
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {h: os.path.join(work, f"launcher-{h}.log") for h in "abc"}
+    dirs = {h: os.path.join(work, h) for h in "abc"}
+    try:
+        hosts.make()
+        hosts.cap("c", "10mbit")
+        say(f"namespaces {', '.join(hosts.names.values())}; B at 198.18.1.2, C at 198.18.2.2 (10 Mbit/s); files in {work}")
+        procs["a"] = hosts.start("a", ["launcher", "--listen", "tcp/0.0.0.0:7447", "--run", "mesh", "--run-dir", dirs["a"],
+                                       "--roles", "replay,learner,evaluator,recorder", "--actors", "4", *RUN], logs["a"])
+        for host, first, k in (("b", 0, 1), ("c", 2, 2)):
+            procs[host] = hosts.start(host, ["launcher", "--roles", "actor", "--actors", "2", "--first-actor", str(first),
+                                             "--run", "mesh", "--run-dir", dirs[host],
+                                             "--router-link", f"tcp/198.18.{k}.1:7447"], logs[host])
+
+        def sources_seen(*sources):
+            return lambda: all(episodes_by_source(dirs["a"]).get(s) for s in sources)
+
+        wait_until(sources_seen("actor-0", "actor-1", "actor-2", "actor-3"), 300,
+                   "episodes of all four actors (two hosts) in A's recorder", procs)
+        wait_until(lambda: os.path.exists(os.path.join(dirs["a"], "evaluations.jsonl")), 400, "the first test epoch", procs)
+        say("all four actors' episodes reach A; the first test epoch is in: cutting B's link for "
+            f"{CUT_S} s")
+        hosts.link("b", up=False)
+        time.sleep(CUT_S)
+        hosts.link("b", up=True)
+        at_rejoin = newest_weights(episodes_by_source(dirs["a"]), ["actor-2", "actor-3"])
+        say(f"B's link is back (the learner's weights were at version >= {at_rejoin}); waiting for B's actors "
+            "to play with newer weights")
+        wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1"]) > at_rejoin, 240,
+                   "an episode of B's actors with weights sent after the cut", procs)
+        import psutil
+
+        hub = next(p for p in psutil.Process(procs["c"].pid).children() if "launcher.hub" in " ".join(p.cmdline()))
+        hub.kill()
+        at_kill = newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1"])
+        say(f"SIGKILLed C's router (pid {hub.pid}); waiting for C's actors to play with weights after version {at_kill}")
+        wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), ["actor-2", "actor-3"]) > at_kill, 240,
+                   "an episode of C's actors with weights sent after its router's restart", procs)
+        say("C's actors are back through the restarted router; waiting for the run's end")
+        deadline = time.monotonic() + 600
+        while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
+            time.sleep(1.0)
+        codes = {h: p.poll() for h, p in procs.items()}
+        assert codes == {"a": 0, "b": 0, "c": 0}, f"exit codes {codes}:\n" + "\n".join(
+            f"--- {h}:\n{tail(logs[h])}" for h in "abc")
+        summaries = {h: json.load(open(os.path.join(dirs[h], "summary.json"))) for h in "abc"}
+        assert summaries["a"]["final_evaluation"]["epoch"] == 5 and summaries["a"]["failed"] is None
+        outages = summaries["b"]["run_unreachable"]
+        assert len(outages) == 1 and CUT_S - 5 <= outages[0]["seconds"] <= CUT_S + 20, outages
+        assert summaries["c"]["run_unreachable"] == [], summaries["c"]["run_unreachable"]
+        assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], summaries["c"]["restarts"]
+        by_source = episodes_by_source(dirs["a"])
+        for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
+            numbers = sorted(e["episode"] for e in by_source[source])
+            missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
+            assert not missing, f"{source}: episodes missing from A's index: {missing[:20]} ({len(missing)})"
+        steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
+        say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outage {outages[0]['seconds']} s "
+            f"(seen by B); C's router restarted once; no episode missing; episodes per actor "
+            f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}")
+        return 0
+    except (AssertionError, RuntimeError, StopIteration) as error:
+        say(f"FAILED: {error}")
+        for h in "abc":
+            print(f"--- launcher {h}:\n{tail(logs[h])}", flush=True)
+        return 1
+    finally:
+        for host in ("b", "c", "a"):
+            if host in procs:
+                stop(procs[host])
+        hosts.close()
+        if os.environ.get("TGS_KEEP_MESH_FILES"):
+            say(f"files kept in {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
