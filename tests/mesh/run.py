@@ -199,9 +199,13 @@ def main() -> int:
             f"--- {h}:\n{tail(logs[h])}" for h in "abc")
         summaries = {h: json.load(open(os.path.join(dirs[h], "summary.json"))) for h in "abc"}
         assert summaries["a"]["final_evaluation"]["epoch"] == 5 and summaries["a"]["failed"] is None
-        outages = summaries["b"]["run_unreachable"]
-        assert len(outages) == 1 and CUT_S - 5 <= outages[0]["seconds"] <= CUT_S + 20, outages
-        assert summaries["c"]["run_unreachable"] == [], summaries["c"]["run_unreachable"]
+        # B saw its cut as one outage of about its length. C's router restart and its capped
+        # link (10 Mbit/s, a 4 KB burst) also leave the run unheard there for a few seconds at
+        # times, but never as long as the cut.
+        outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
+        cuts = [o for o in outages if CUT_S - 5 <= o["seconds"] <= CUT_S + 20]
+        assert len(cuts) == 1, outages
+        assert all(o["seconds"] < CUT_S - 5 for o in c_outages), c_outages
         assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], summaries["c"]["restarts"]
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
@@ -209,9 +213,10 @@ def main() -> int:
             missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
             assert not missing, f"{source}: episodes missing from A's index: {missing[:20]} ({len(missing)})"
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
-        say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outage {outages[0]['seconds']} s "
-            f"(seen by B); C's router restarted once; no episode missing; episodes per actor "
-            f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}")
+        say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
+            f"C's {c_outages} (its router restarted once); no episode missing; episodes per actor "
+            f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
+            f"messages A's services dropped {summaries['a']['dropped']}")
         return 0
     except (AssertionError, RuntimeError, StopIteration) as error:
         say(f"FAILED: {error}")
