@@ -36,7 +36,7 @@ leave a run freely.
 --router-link ENDPOINT: a launcher that joins starts a hub of its own, linked to the router at
 ENDPOINT (a router mesh: docs/ARCHITECTURE.md), and its services attach to that local hub
 instead of crossing the network one session each. While the run's home (its replay server) is
-not heard on this host for RUN_UNREACHABLE_S seconds (a cut link), the progress line says
+not heard on this host for 5 s (``launcher.monitor.RUN_UNREACHABLE_S``; a cut link), the progress line says
 `run=unreachable` and the outage goes into summary.json (`run_unreachable`) when it ends.
 
 --secure: the bus takes TLS only, a password per role and per actor, and access rules that

@@ -32,8 +32,9 @@ class RunReach:
     Its own session may be up (its local router answers) while the link to the run is cut: the
     replay server's stats (``replay/0``, one a second) stop arriving. ``update`` says whether
     they are overdue by ``after`` seconds, and keeps each outage once it ends, as seconds from
-    the last message before it to the first one after (``outages``: ``from_s`` counts from this
-    launcher's start); ``close`` keeps one still open at the end, with ``ongoing``."""
+    the last message before it to the first one after (``outages``: ``from_s`` counts from when
+    this launcher began to watch the run); ``close`` keeps one still open at the end, with
+    ``ongoing``."""
 
     def __init__(self, say, home: str = "replay/0", after: float = RUN_UNREACHABLE_S):
         self.say, self.home, self.after = say, home, after
