@@ -8,14 +8,14 @@
 #  3 blocks: the mirror + remaining-goal recipe (docs/RESULTS.md, "What is left to build"),
 #            seeds 0 and 1; each final agent at epsilon 0.05 and greedy with the loop breaker,
 #            and the two as an ensemble (greedy, loop breaker).
-# A run already finished (final_test.json) and a test already written are kept.
+# A run already finished (final_test.json) and a test already written are kept; a run stopped
+# before its end (Ctrl-C) is continued from its checkpoints by the same command.
 set -e
 out=results/generalisation
 py=.venv/bin/python
 for s in 0 1 2; do
   d=$out/random-2-egocentric-s$s
   if [ ! -f $d/final_test.json ]; then
-    rm -rf $d
     $py -m launcher --task stacking:random-2 --egocentric true --seed $s --no-episode-logs --run-dir $d > $out/random-2-s$s.log 2>&1
   fi
   [ -f $d/novel.json ] || $py -m evaluator.evaluate $d/final.pt --targets random-2-heldout random-2-novel --episodes 200 --json $d/novel.json >> $out/random-2-s$s.log 2>&1
@@ -23,7 +23,6 @@ done
 for s in 0 1; do
   d=$out/random-3-remaining-goal-s$s
   if [ ! -f $d/final_test.json ]; then
-    rm -rf $d
     $py -m launcher --task stacking:random-3 --egocentric true --samples-per-insert 16 --hidden 64,64 \
       --total-steps 1000000 --lr-final 5e-5 --mirror true --final-test-greedy true --remaining-goal true \
       --seed $s --no-episode-logs --run-dir $d > $out/random-3-s$s.log 2>&1
