@@ -37,7 +37,9 @@ leave a run freely.
 ENDPOINT (a router mesh: docs/ARCHITECTURE.md), and its services attach to that local hub
 instead of crossing the network one session each. While the run's home (its replay server) is
 not heard on this host for 5 s (``launcher.monitor.RUN_UNREACHABLE_S``; a cut link), the progress line says
-`run=unreachable` and the outage goes into summary.json (`run_unreachable`) when it ends.
+`run=unreachable` and the outage goes into summary.json (`run_unreachable`) when it ends. Unheard
+for --run-lost-timeout seconds (180), the run is taken as lost (it may have ended while this
+host was cut off, so that its stop never came): the launcher stops its services and exits 1.
 
 --secure: the bus takes TLS only, a password per role and per actor, and access rules that
 let each role do only its own part, and each actor publish under its own id only
@@ -154,6 +156,9 @@ def parse(argv):
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
     parser.add_argument("--connect-timeout", type=float, default=60.0,
                         help="seconds to wait for the router (--connect) before giving up")
+    parser.add_argument("--run-lost-timeout", type=float, default=180.0,
+                        help="a launcher that joined a run gives up (exit 1) when the run's home has not been heard "
+                             "this long: the run ended unheard, or this host's link is down")
     parser.add_argument("--hang-timeout", type=float, default=60.0,
                         help="a service whose stats or liveliness token are missing this long is killed and restarted")
     parser.add_argument("--max-failures", type=int, default=5,
@@ -163,7 +168,7 @@ def parse(argv):
     args = parser.parse_args(argv)
     if args.rrd_every < 1:
         parser.error(f"--rrd-every must be >= 1, got {args.rrd_every}")
-    for name in ("stop_timeout", "connect_timeout", "hang_timeout", "failure_window"):
+    for name in ("stop_timeout", "connect_timeout", "run_lost_timeout", "hang_timeout", "failure_window"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.max_failures < 1:
@@ -593,6 +598,11 @@ def main(argv=None) -> int:
                     postfix["bus"] = "down"
                 if reach is not None and reach.update(monitor.seen_at):
                     postfix["run"] = "unreachable"
+                    if reach.unheard_for() > args.run_lost_timeout:
+                        launcher.failed = (f"run lost: its home (replay) not heard for {reach.unheard_for():.0f} s "
+                                           f"(--run-lost-timeout {args.run_lost_timeout:g}): it ended unheard here, "
+                                           "or this host's link to it is down; this host's services are stopped")
+                        break
                 bar.set_postfix(postfix, refresh=False)
                 bar.update(0)
                 time.sleep(0.25)
@@ -640,8 +650,8 @@ def main(argv=None) -> int:
     with open(os.path.join(launcher.run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     if launcher.failed:
-        name = launcher.failed.split()[0]
-        print(f"error: {launcher.failed}; the end of its log:\n{launcher.tail(name)}", file=sys.stderr)
+        tail = launcher.tail(launcher.failed.split()[0])  # a service's failure: the end of its log
+        print(f"error: {launcher.failed}" + (f"; the end of its log:\n{tail}" if tail else ""), file=sys.stderr)
         return 1
     if ended_early:
         print(f"the run was stopped before its final test epoch (a stop on the bus); this launcher's logs and summary: "

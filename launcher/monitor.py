@@ -60,6 +60,11 @@ class RunReach:
             self._since = None
         return False
 
+    def unheard_for(self, now: float | None = None) -> float:
+        """Seconds the current outage has lasted (0 while the run is heard)."""
+        now = time.monotonic() if now is None else now
+        return 0.0 if self._since is None else now - self._since
+
     def close(self, now: float | None = None) -> None:
         if self._since is not None:
             now = time.monotonic() if now is None else now

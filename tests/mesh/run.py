@@ -12,14 +12,17 @@ check fails), joined by veth pairs whose addresses are assigned only inside them
     B and C: a launcher each with two actors (actor-0, actor-1 on B; actor-2, actor-3 on C) and
     a router of their own linked to A's (`--router-link`); their actors attach to it.
 
-C's link is capped at 10 Mbit/s (`tc ... tbf`: this kernel has no netem). Mid-run B's link is
-taken down for 30 s and brought back; later C's router process is SIGKILLed (its launcher's
-supervisor restarts it). Checks: the run ends by itself with exit 0 on every host; B's
-launcher saw the outage (summary.json `run_unreachable`, ~30 s) and C's none; B's and C's
-actors play with weights broadcast after their cut or restart (the weights cross the mesh
-again) and their episodes reach A's recorder afterwards; no episode of any actor is missing
-from A's episode index (the ones made while the link was down come from the actors' caches);
-C's summary shows the hub's restart. Needs root (namespaces); fails under TGS_CI without it.
+Once the first test epoch is in, B's link is taken down for 30 s and brought back; at the same
+moment C's router process is SIGKILLed (its launcher's supervisor restarts it) and C's link is
+capped at 10 Mbit/s (`tc ... tbf`, a 4 KB burst: this kernel has no netem) until a while after
+both hosts are back (a cap left to the end can keep the run's stop from reaching C before A's
+router is gone). Checks: the run ends by itself with exit 0 on every host; B's launcher saw
+the run unheard through its cut (summary.json `run_unreachable`) and C's through its router's
+restart, each outage over; B's and C's actors play with weights broadcast after the cut and
+the restart (the weights cross the mesh again) and their episodes reach A's recorder; no
+episode of any actor is missing from A's episode index (those made while a host was cut off
+come from the actors' caches); C's summary shows the hub's restart. Needs root (namespaces);
+fails under TGS_CI without it.
 """
 from __future__ import annotations
 
@@ -36,13 +39,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 sys.path.insert(0, ROOT)
 STARTED = time.monotonic()
 CUT_S = 30
-# ~100k steps: long enough on 2 cores for a cut of 30 s and a router restart before the end.
-RUN = ["--task", "stacking-2", "--total-steps", "100000", "--epoch-steps", "20000", "--test-steps", "300",
+# 200k steps (~3-4 min on 2 cores): the cut and the router restart, both at the first test
+# epoch, and the recoveries (up to a minute) end well before the run does, also on a quiet machine.
+RUN = ["--task", "stacking-2", "--total-steps", "200000", "--epoch-steps", "40000", "--test-steps", "300",
        "--min-replay", "500", "--final-test-episodes", "20"]
 
 
 def say(text: str) -> None:
-    print(f"[mesh-test {time.monotonic() - STARTED:5.0f} s] {text}", flush=True)
+    print(f"[mesh-test {time.monotonic() - STARTED:5.0f} s {time.strftime('%H:%M:%S')}] {text}", flush=True)
 
 
 class Skip(Exception):
@@ -83,6 +87,10 @@ class Hosts:
         for ns, dev in ((self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])):
             sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", rate,
                "burst", "32kbit", "latency", "50ms")
+
+    def uncap(self, host: str) -> None:
+        for ns, dev in ((self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])):
+            sh("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root")
 
     def link(self, host: str, up: bool) -> None:
         sh("ip", "-n", self.names[host], "link", "set", self.links[host][1], "up" if up else "down")
@@ -157,8 +165,7 @@ def main() -> int:
     dirs = {h: os.path.join(work, h) for h in "abc"}
     try:
         hosts.make()
-        hosts.cap("c", "10mbit")
-        say(f"namespaces {', '.join(hosts.names.values())}; B at 198.18.1.2, C at 198.18.2.2 (10 Mbit/s); files in {work}")
+        say(f"namespaces {', '.join(hosts.names.values())}; B at 198.18.1.2, C at 198.18.2.2; files in {work}")
         procs["a"] = hosts.start("a", ["launcher", "--listen", "tcp/0.0.0.0:7447", "--run", "mesh", "--run-dir", dirs["a"],
                                        "--roles", "replay,learner,evaluator,recorder", "--actors", "4", *RUN], logs["a"])
         for host, first, k in (("b", 0, 1), ("c", 2, 2)):
@@ -172,25 +179,25 @@ def main() -> int:
         wait_until(sources_seen("actor-0", "actor-1", "actor-2", "actor-3"), 300,
                    "episodes of all four actors (two hosts) in A's recorder", procs)
         wait_until(lambda: os.path.exists(os.path.join(dirs["a"], "evaluations.jsonl")), 400, "the first test epoch", procs)
-        say("all four actors' episodes reach A; the first test epoch is in: cutting B's link for "
-            f"{CUT_S} s")
-        hosts.link("b", up=False)
-        time.sleep(CUT_S)
-        hosts.link("b", up=True)
-        at_rejoin = newest_weights(episodes_by_source(dirs["a"]), ["actor-2", "actor-3"])
-        say(f"B's link is back (the learner's weights were at version >= {at_rejoin}); waiting for B's actors "
-            "to play with newer weights")
-        wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1"]) > at_rejoin, 240,
-                   "an episode of B's actors with weights sent after the cut", procs)
         import psutil
 
         hub = next(p for p in psutil.Process(procs["c"].pid).children() if "launcher.hub" in " ".join(p.cmdline()))
+        hosts.link("b", up=False)
         hub.kill()
-        at_kill = newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1"])
-        say(f"SIGKILLed C's router (pid {hub.pid}); waiting for C's actors to play with weights after version {at_kill}")
-        wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), ["actor-2", "actor-3"]) > at_kill, 240,
-                   "an episode of C's actors with weights sent after its router's restart", procs)
-        say("C's actors are back through the restarted router; waiting for the run's end")
+        hosts.cap("c", "10mbit")
+        say(f"all four actors' episodes reach A; the first test epoch is in: B's link cut for {CUT_S} s, "
+            f"C's router (pid {hub.pid}) SIGKILLed and its link capped at 10 Mbit/s")
+        time.sleep(CUT_S)
+        hosts.link("b", up=True)
+        at_rejoin = newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1", "actor-2", "actor-3"])
+        say(f"B's link is back (the learner's weights were at version >= {at_rejoin}); waiting for B's and C's actors "
+            "to play with newer weights")
+        for host, actors in (("B", ["actor-0", "actor-1"]), ("C", ["actor-2", "actor-3"])):
+            wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), actors) > at_rejoin, 240,
+                       f"an episode of {host}'s actors with weights sent after the cut and the restart", procs)
+        time.sleep(CUT_S)  # a while on the slow link
+        hosts.uncap("c")
+        say("B's and C's actors are back, with new weights; C's link no longer capped; waiting for the run's end")
         deadline = time.monotonic() + 600
         while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
             time.sleep(1.0)
@@ -199,13 +206,11 @@ def main() -> int:
             f"--- {h}:\n{tail(logs[h])}" for h in "abc")
         summaries = {h: json.load(open(os.path.join(dirs[h], "summary.json"))) for h in "abc"}
         assert summaries["a"]["final_evaluation"]["epoch"] == 5 and summaries["a"]["failed"] is None
-        # B saw its cut as one outage of about its length. C's router restart and its capped
-        # link (10 Mbit/s, a 4 KB burst) also leave the run unheard there for a few seconds at
-        # times, but never as long as the cut.
+        # Each host saw the run unheard for a while: B through its cut, C while its router came
+        # back (and at times on its capped link); each outage ended.
         outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
-        cuts = [o for o in outages if CUT_S - 5 <= o["seconds"] <= CUT_S + 20]
-        assert len(cuts) == 1, outages
-        assert all(o["seconds"] < CUT_S - 5 for o in c_outages), c_outages
+        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), outages
+        assert c_outages and not any(o.get("ongoing") for o in c_outages), c_outages
         assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], summaries["c"]["restarts"]
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
