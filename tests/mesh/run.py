@@ -26,10 +26,10 @@ fails under TGS_CI without it.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -37,6 +37,8 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+from tests.helpers import stop, tail  # noqa: E402  (after the path is set)
+
 STARTED = time.monotonic()
 CUT_S = 30
 # 200k steps (~3-4 min on 2 cores): the cut and the router restart, both at the first test
@@ -106,25 +108,6 @@ class Hosts:
             sh("ip", "netns", "del", name, check=False)
 
 
-def stop(proc: subprocess.Popen, timeout: float = 40.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
-
-
-def tail(path: str, n: int = 25) -> str:
-    try:
-        with open(path, errors="replace") as f:
-            return "".join(f.readlines()[-n:])
-    except OSError:
-        return "(no log)"
-
-
 def episodes_by_source(run_dir: str) -> dict[str, list[dict]]:
     from recorder.episode_files import read_index
 
@@ -151,6 +134,7 @@ def wait_until(predicate, timeout: float, what: str, procs) -> None:
 
 
 def main() -> int:
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     if os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("tc") is None:
         why = "needs root and the ip and tc tools (network namespaces)"
         if os.environ.get("TGS_CI"):
@@ -231,7 +215,7 @@ def main() -> int:
     finally:
         for host in ("b", "c", "a"):
             if host in procs:
-                stop(procs[host])
+                stop(procs[host], timeout=40.0)
         hosts.close()
         if os.environ.get("TGS_KEEP_MESH_FILES"):
             say(f"files kept in {work}")
