@@ -465,7 +465,10 @@ class Inbox:
 
     def _count_misses(self) -> None:
         while self.misses is not None and (miss := self.misses.try_recv()) is not None:
-            self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that its cache no longer held", miss.nb)
+            # Zenoh's own recovery gave up on these; a receiver may still fetch them by number
+            # (ask_cached: the recorder does, and counts what stays lost as episodes_lost).
+            self.bus.drop("missed", f"{miss.nb} message(s) of a cached publisher that Zenoh's recovery did not bring",
+                          miss.nb)
 
     def _next_sample(self):
         """The next waiting sample: replies to ``ask_cached`` first."""
