@@ -80,9 +80,10 @@ def main(argv=None) -> None:
     per_step = sum(len(c) for c in chunks) / steps
     print(f"machine: {machine()}")
     print(f"transitions: {per_step:.0f} bytes per environment step ({len(chunks)} chunks, {steps} steps, 2 blocks)")
-    logs = episode_log_bytes_per_step(TrainConfig(task="stacking-2").resolve())
+    default = TrainConfig(task="stacking-2").resolve()
+    logs = episode_log_bytes_per_step(default)
     print(f"episode logs (on by default): {logs:.0f} bytes per environment step")
-    for name, config in (("default (make run)", TrainConfig(task="stacking-2").resolve()),
+    for name, config in (("default (make run)", default),
                          ("paper preset", TrainConfig(task="stacking-2", preset="paper").resolve())):
         size = len(weights_message(config))
         every = config.publish_every * config.batch_size / config.samples_per_insert

@@ -158,6 +158,7 @@ assert tuple(PAPER_TARGETS) == PAPER_BLOCK_COUNTS, "envs.spec names the paper's 
 
 RANDOM_POOL_SEED = 0
 RANDOM_POOL_ATTEMPTS = 400
+MORE_POOL_SEED = RANDOM_POOL_SEED + 100  # plus N
 MORE_POOL_ATTEMPTS = 2000
 NOVEL_POOL_SEED = 200  # plus N; a pool no set drew from before the recipes were frozen
 NOVEL_POOL_ATTEMPTS = 4000
@@ -244,7 +245,7 @@ def _random_pool(n_blocks: int) -> tuple[Target, ...]:
 
 @functools.lru_cache(maxsize=None)
 def _more_pool(n_blocks: int) -> tuple[Target, ...]:
-    found = random_targets(n_blocks, MORE_POOL_ATTEMPTS, RANDOM_POOL_SEED + 100 + n_blocks)
+    found = random_targets(n_blocks, MORE_POOL_ATTEMPTS, MORE_POOL_SEED + n_blocks)
     return tuple(dataclasses.replace(t, name=f"r{n_blocks}m-{i:04d}") for i, t in enumerate(found) if not is_held_out(t))
 
 
@@ -253,7 +254,7 @@ def _novel_pool(n_blocks: int) -> tuple[Target, ...]:
     # Every attempt of the larger training pool counts, stable or not (a superset of its shapes,
     # so no shape of a training set slips in), and only new shapes get the physics check.
     trained = {shape(t) for t in _random_pool(n_blocks)}
-    trained |= {shape(t) for t in random_targets(n_blocks, MORE_POOL_ATTEMPTS, RANDOM_POOL_SEED + 100 + n_blocks, verify=False)}
+    trained |= {shape(t) for t in random_targets(n_blocks, MORE_POOL_ATTEMPTS, MORE_POOL_SEED + n_blocks, verify=False)}
     from envs.physics import PhysicsWorld  # here, not at the top: naming a set needs no simulator
 
     world, found = PhysicsWorld(), []

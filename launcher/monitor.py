@@ -54,11 +54,14 @@ class RunReach:
                          "from this host (its link cut?); this host's services keep going and catch up when it is back")
             return True
         if self._since is not None:
-            seconds = last - self._since
-            self.outages.append({"from_s": round(self._since - self.started, 1), "seconds": round(seconds, 1)})
-            self.say(f"the run is reachable again, after {seconds:.0f} s")
-            self._since = None
+            self.say(f"the run is reachable again, after {last - self._since:.0f} s")
+            self._end(last)
         return False
+
+    def _end(self, until: float, **extra) -> None:
+        self.outages.append({"from_s": round(self._since - self.started, 1), "seconds": round(until - self._since, 1),
+                             **extra})
+        self._since = None
 
     def unheard_for(self, now: float | None = None) -> float:
         """Seconds the current outage has lasted (0 while the run is heard)."""
@@ -67,10 +70,7 @@ class RunReach:
 
     def close(self, now: float | None = None) -> None:
         if self._since is not None:
-            now = time.monotonic() if now is None else now
-            self.outages.append({"from_s": round(self._since - self.started, 1),
-                                 "seconds": round(now - self._since, 1), "ongoing": True})
-            self._since = None
+            self._end(time.monotonic() if now is None else now, ongoing=True)
 
 
 class Monitor:

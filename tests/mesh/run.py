@@ -37,7 +37,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
-from tests.helpers import stop, tail  # noqa: E402  (after the path is set)
+from tests.helpers import stop, tail, wait_for  # noqa: E402  (after the path is set)
 
 STARTED = time.monotonic()
 CUT_S = 30
@@ -85,13 +85,17 @@ class Hosts:
             sh("ip", "-n", self.names[host], "link", "set", far, "up")
             self.links[host] = (near, far)
 
+    def _ends(self, host: str):
+        """(namespace, device) of both ends of A's link to ``host``."""
+        return (self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])
+
     def cap(self, host: str, rate: str) -> None:
-        for ns, dev in ((self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])):
+        for ns, dev in self._ends(host):
             sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", rate,
                "burst", "32kbit", "latency", "50ms")
 
     def uncap(self, host: str) -> None:
-        for ns, dev in ((self.names["a"], self.links[host][0]), (self.names[host], self.links[host][1])):
+        for ns, dev in self._ends(host):
             sh("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root")
 
     def link(self, host: str, up: bool) -> None:
@@ -123,14 +127,14 @@ def newest_weights(by_source: dict[str, list[dict]], sources) -> int:
 
 
 def wait_until(predicate, timeout: float, what: str, procs) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
+    """``wait_for``, failing at once when a host's launcher has exited meanwhile."""
+    def done():
         for name, proc in procs.items():
             if proc.poll() is not None:
                 raise AssertionError(f"{name}'s launcher exited ({proc.returncode}) while waiting for {what}")
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} did not happen within {timeout:.0f} s")
-        time.sleep(1.0)
+        return predicate()
+
+    wait_for(done, timeout, interval=1.0, what=what)
 
 
 def main() -> int:
