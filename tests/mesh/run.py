@@ -14,9 +14,9 @@ check fails), joined by veth pairs whose addresses are assigned only inside them
 
 Once the first test epoch is in, B's link is taken down for 30 s and brought back; at the same
 moment C's router process is SIGKILLed (its launcher's supervisor restarts it) and C's link is
-capped at 10 Mbit/s (`tc ... tbf`, a 4 KB burst: this kernel has no netem) until a while after
-both hosts are back (a cap left to the end can keep the run's stop from reaching C before A's
-router is gone). Checks: the run ends by itself with exit 0 on every host; B's launcher saw
+capped at 10 Mbit/s (`tc ... tbf`, a 4 KB burst: this kernel has no netem) for the same 30 s
+(a congested link near the run's end can keep the run's stop from reaching C before A's router
+is gone: docs/RELIABILITY.md). Checks: the run ends by itself with exit 0 on every host; B's launcher saw
 the run unheard through its cut (summary.json `run_unreachable`) and C's through its router's
 restart, each outage over; B's and C's actors play with weights broadcast after the cut and
 the restart (the weights cross the mesh again) and their episodes reach A's recorder; no
@@ -177,15 +177,15 @@ def main() -> int:
             f"C's router (pid {hub.pid}) SIGKILLed and its link capped at 10 Mbit/s")
         time.sleep(CUT_S)
         hosts.link("b", up=True)
+        hosts.uncap("c")
         at_rejoin = newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1", "actor-2", "actor-3"])
-        say(f"B's link is back (the learner's weights were at version >= {at_rejoin}); waiting for B's and C's actors "
+        say(f"B's link is back, C's no longer capped (the learner's weights were at version >= {at_rejoin}); "
+            "waiting for B's and C's actors "
             "to play with newer weights")
         for host, actors in (("B", ["actor-0", "actor-1"]), ("C", ["actor-2", "actor-3"])):
             wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), actors) > at_rejoin, 240,
                        f"an episode of {host}'s actors with weights sent after the cut and the restart", procs)
-        time.sleep(CUT_S)  # a while on the slow link
-        hosts.uncap("c")
-        say("B's and C's actors are back, with new weights; C's link no longer capped; waiting for the run's end")
+        say("B's and C's actors are back, with new weights; waiting for the run's end")
         deadline = time.monotonic() + 600
         while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
             time.sleep(1.0)
