@@ -41,9 +41,11 @@ from tests.helpers import stop, tail, wait_for  # noqa: E402  (after the path is
 
 STARTED = time.monotonic()
 CUT_S = 30
-# 200k steps (~3-4 min on 2 cores): the cut and the router restart, both at the first test
-# epoch, and the recoveries (up to a minute) end well before the run does, also on a quiet machine.
-RUN = ["--task", "stacking-2", "--total-steps", "200000", "--epoch-steps", "40000", "--test-steps", "300",
+# 400k steps (~2-3 min on 2 cores): the cut and the router restart, both at the first test
+# epoch (80k), and the recoveries (up to a minute) end well before the run does, also on a fast
+# machine: in CI a 200k-step run went on at ~5,500 steps/s once the cut was over and ended ~20 s
+# later, before the checks of the recovery were through.
+RUN = ["--task", "stacking-2", "--total-steps", "400000", "--epoch-steps", "80000", "--test-steps", "300",
        "--min-replay", "500", "--final-test-episodes", "20"]
 
 
@@ -129,10 +131,12 @@ def newest_weights(by_source: dict[str, list[dict]], sources) -> int:
 def wait_until(predicate, timeout: float, what: str, procs) -> None:
     """``wait_for``, failing at once when a host's launcher has exited meanwhile."""
     def done():
+        if predicate():
+            return True
         for name, proc in procs.items():
             if proc.poll() is not None:
                 raise AssertionError(f"{name}'s launcher exited ({proc.returncode}) while waiting for {what}")
-        return predicate()
+        return False
 
     wait_for(done, timeout, interval=1.0, what=what)
 
@@ -190,21 +194,23 @@ def main() -> int:
         while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
             time.sleep(1.0)
         codes = {h: p.poll() for h, p in procs.items()}
-        assert codes == {"a": 0, "b": 0, "c": 0}, f"exit codes {codes}:\n" + "\n".join(
-            f"--- {h}:\n{tail(logs[h])}" for h in "abc")
+        assert codes == {"a": 0, "b": 0, "c": 0}, f"exit codes {codes}"
         summaries = {h: json.load(open(os.path.join(dirs[h], "summary.json"))) for h in "abc"}
-        assert summaries["a"]["final_evaluation"]["epoch"] == 5 and summaries["a"]["failed"] is None
+        final, failed = summaries["a"]["final_evaluation"], summaries["a"]["failed"]
+        assert final and final["epoch"] == 5 and failed is None, f"A's final evaluation {final}, failed {failed}"
         # Each host saw the run unheard for a while: B through its cut, C while its router came
         # back (and at times on its capped link); each outage ended.
         outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
-        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), outages
-        assert c_outages and not any(o.get("ongoing") for o in c_outages), c_outages
-        assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], summaries["c"]["restarts"]
+        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), \
+            f"B's outages as B saw them: {outages}"
+        assert c_outages and not any(o.get("ongoing") for o in c_outages), f"C's outages as C saw them: {c_outages}"
+        assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], f"C's restarts: {summaries['c']['restarts']}"
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
             numbers = sorted(e["episode"] for e in by_source[source])
             missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
-            assert not missing, f"{source}: episodes missing from A's index: {missing[:20]} ({len(missing)})"
+            assert not missing, (f"{source}: episodes missing from A's index: {missing[:20]} ({len(missing)}); "
+                                 f"A's services dropped {summaries['a']['dropped']}")
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
         say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
             f"C's {c_outages} (its router restarted once); no episode missing; episodes per actor "
@@ -212,9 +218,10 @@ def main() -> int:
             f"messages A's services dropped {summaries['a']['dropped']}")
         return 0
     except (AssertionError, RuntimeError, StopIteration) as error:
-        say(f"FAILED: {error}")
         for h in "abc":
             print(f"--- launcher {h}:\n{tail(logs[h])}", flush=True)
+        # Last, so that the reason is in the few lines a CI log keeps.
+        say(f"FAILED: {error or type(error).__name__}")
         return 1
     finally:
         for host in ("b", "c", "a"):
