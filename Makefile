@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool compose-test mesh-test compose-secrets wheelhouse clean
+.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool k8s-tool compose-test mesh-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements-test.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,14 @@ compose-tool:
 	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq docker-compose >/dev/null 2>&1; }; }) || \
 	  echo "note: docker-compose could not be installed; the compose validation test will be skipped"
 
+# A Kubernetes client (Debian's kubernetes-client), for the manifests' offline check
+# (tests/test_kubernetes.py renders deploy/k8s with `kubectl kustomize`; no cluster is needed).
+k8s-tool:
+	@command -v kubectl >/dev/null 2>&1 || \
+	  (command -v apt-get >/dev/null 2>&1 && { apt-get install -y -qq kubernetes-client >/dev/null 2>&1 || \
+	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq kubernetes-client >/dev/null 2>&1; }; }) || \
+	  echo "note: kubectl could not be installed; the Kubernetes manifests' test will be skipped"
+
 # Headless Chromium, for the live view's screenshot test (tests/test_web.py).
 web-tool:
 	@command -v chromium >/dev/null 2>&1 || \
@@ -32,7 +40,7 @@ web-tool:
 	   { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null 2>&1; }; }) || \
 	  echo "note: chromium could not be installed; the live view's screenshot test will be skipped"
 
-test: $(STAMP) compose-tool web-tool
+test: $(STAMP) compose-tool web-tool k8s-tool
 	$(PY) -m pytest -q tests $(ARGS)
 
 # `docker compose up` for real: an offline-built image, three compose runs (tests/compose/run.py).

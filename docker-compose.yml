@@ -23,6 +23,7 @@ x-service: &service
     context: .
     args:
       BASE: ${TGS_BASE_IMAGE:-python:3.11-slim}
+      TORCH_INDEX: ${TGS_TORCH_INDEX:-https://download.pytorch.org/whl/cpu}  # a CUDA build: docker-compose.gpu.yml
   image: ${TGS_IMAGE:-target-stacking:latest}
   depends_on: [zenoh]
   volumes:

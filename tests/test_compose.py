@@ -8,12 +8,14 @@ import subprocess
 import sys
 
 import pytest
+import yaml
 
 from tests.helpers import ROOT
 
 COMPOSE = os.path.join(ROOT, "docker-compose.yml")
 OVERRIDE = os.path.join(ROOT, "docker-compose.override.yml")
 SECURE = os.path.join(ROOT, "docker-compose.secure.yml")
+GPU = os.path.join(ROOT, "docker-compose.gpu.yml")
 TEST_OVERRIDE = os.path.join(ROOT, "tests", "compose", "docker-compose.test.yml")
 TEST_SECURE = os.path.join(ROOT, "tests", "compose", "docker-compose.test-secure.yml")
 
@@ -24,7 +26,7 @@ def test_compose_file_is_valid():
         assert not os.environ.get("TGS_CI"), "docker-compose is missing in CI (make test installs it with apt)"
         pytest.skip("docker-compose is not installed (make test installs it with apt)")
     variants = [[COMPOSE], [COMPOSE, OVERRIDE], [COMPOSE, OVERRIDE, SECURE],
-                [COMPOSE, SECURE, TEST_OVERRIDE, TEST_SECURE]]
+                [COMPOSE, SECURE, TEST_OVERRIDE, TEST_SECURE], [COMPOSE, OVERRIDE, GPU]]
     for files in variants:
         flags = [a for f in files for a in ("-f", f)]
         env = dict(os.environ, TGS_IMAGE="x", TGS_PORT="1")
@@ -45,6 +47,15 @@ def test_compose_file_is_valid():
     published = subprocess.run(["docker-compose", "-f", COMPOSE, "-f", OVERRIDE, "config"], capture_output=True,
                                text=True, timeout=60).stdout
     assert "- 127.0.0.1:7447:7447" in published and "8000" not in published
+    # The GPU variant: the learner (alone) asks for a GPU and says --device cuda; the image's
+    # torch comes from the index given at build time.
+    gpu = yaml.safe_load(subprocess.run(
+        ["docker-compose", "-f", COMPOSE, "-f", OVERRIDE, "-f", GPU, "config"], capture_output=True, text=True,
+        timeout=60, env=dict(os.environ, TGS_TORCH_INDEX="https://example.invalid/cu")).stdout)["services"]
+    asks_gpu = {name for name, s in gpu.items() if "devices" in s.get("deploy", {}).get("resources", {}).get("reservations", {})}
+    base_learner = yaml.safe_load(open(COMPOSE))["services"]["learner"]["command"]
+    assert asks_gpu == {"learner"} and gpu["learner"]["command"] == base_learner.replace(" $$TGS_ARGS", " --device cuda $$TGS_ARGS")
+    assert {s["build"]["args"]["TORCH_INDEX"] for s in gpu.values() if "build" in s} == {"https://example.invalid/cu"}
     text = open(COMPOSE).read()
     # Supervision lives in each container (launcher.keep), so that --abort-on-container-exit ends the stack.
     assert text.count('restart: "no"') == 1 and text.count("python -m launcher.keep --") == 5

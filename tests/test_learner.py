@@ -408,3 +408,20 @@ def test_an_unreadable_newest_checkpoint_is_passed_over_for_the_one_before(tmp_p
     with open(older, "wb") as f:
         f.write(b"not a checkpoint")
     assert checkpoint.newest_readable(directory) == (None, None, [newer, older])
+
+
+def test_learner_device_bench_measures_every_network_and_batch_on_cpu(capsys, monkeypatch):
+    """The GPU check script (bench/learner_device.py) runs here on CPU: one row per network and
+    batch, a positive rate per device; asked for CUDA where torch sees none, it says so."""
+    from bench import learner_device
+
+    monkeypatch.setattr(learner_device, "BATCHES", (16,))
+    learner_device.main(["--rounds", "1", "--seconds", "0.01", "--devices", "cpu"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "16 |" in line]
+    assert [row.split(" | ")[0][2:] for row in rows] == list(learner_device.NETWORKS)
+    for row in rows:
+        rates = [float(cell.replace(",", "")) for cell in row.strip(" |").split(" | ")[2:]]
+        assert len(rates) == 3 and all(rate > 0 for rate in rates), row
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="sees no CUDA device"):
+            learner_device.main(["--devices", "cuda"])
