@@ -113,7 +113,10 @@ STATS_FIELDS = {
     "evaluator": Record(epochs=int, best=(dict, None), last=(dict, None), weight_version=int, **_DROPPED),
     "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, history_asks=int, episodes_lost=int,
                        **_DROPPED),
-    "launcher": Record(restarts=int, recent_restarts=list, children=int, **_DROPPED),
+    # ended: its last beat, sent as it ends (the run's home waits for joined hosts to say so);
+    # run_complete: the run's final test epoch is in, as this launcher knows (a host cut off
+    # when it went by learns it from the home's last beat, sent again with the stop).
+    "launcher": Record(restarts=int, recent_restarts=list, children=int, ended=bool, run_complete=bool, **_DROPPED),
 }
 
 A = Array

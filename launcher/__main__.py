@@ -31,7 +31,9 @@ summary.json into its own run directory, and gives its actors ids from --first-a
 launcher of the evaluator ends the run as above; the others end when they hear the run's stop
 on the bus (the evaluator's, after its final test, or the one a launcher sends as it stops the
 run). Ctrl-C on a host stops the whole run, unless that host runs only actors: actors join and
-leave a run freely.
+leave a run freely. The launcher that stops the run keeps its router up, sending the stop
+again, until every other launcher has said it ended (up to --hosts-stop-wait seconds), so
+that a host cut off when the stop went out hears it once its link is back.
 
 --router-link ENDPOINT: a launcher that joins starts a hub of its own, linked to the router at
 ENDPOINT (a router mesh: docs/ARCHITECTURE.md), and its services attach to that local hub
@@ -39,7 +41,7 @@ instead of crossing the network one session each. While the run's home (its repl
 not heard on this host for 5 s (``launcher.monitor.RUN_UNREACHABLE_S``; a cut link), the progress line says
 `run=unreachable` and the outage goes into summary.json (`run_unreachable`) when it ends. Unheard
 for --run-lost-timeout seconds (180), the run is taken as lost (it may have ended while this
-host was cut off, so that its stop never came): the launcher stops its services and exits 1.
+host was cut off past the home's --hosts-stop-wait): the launcher stops its services and exits 1.
 
 --secure: the bus takes TLS only, a password per role and per actor, and access rules that
 let each role do only its own part, and each actor publish under its own id only
@@ -159,6 +161,10 @@ def parse(argv):
     parser.add_argument("--run-lost-timeout", type=float, default=180.0,
                         help="a launcher that joined a run gives up (exit 1) when the run's home has not been heard "
                              "this long: the run ended unheard, or this host's link is down")
+    parser.add_argument("--hosts-stop-wait", type=float, default=60.0,
+                        help="at the run's end, the launcher that stops the run keeps its router up and sends the stop "
+                             "again for up to this long, until every other launcher heard lately has said it ended "
+                             "(a host cut off when the stop went out hears it once its link is back)")
     parser.add_argument("--hang-timeout", type=float, default=60.0,
                         help="a service whose stats or liveliness token are missing this long is killed and restarted")
     parser.add_argument("--max-failures", type=int, default=5,
@@ -168,7 +174,7 @@ def parse(argv):
     args = parser.parse_args(argv)
     if args.rrd_every < 1:
         parser.error(f"--rrd-every must be >= 1, got {args.rrd_every}")
-    for name in ("stop_timeout", "connect_timeout", "run_lost_timeout", "hang_timeout", "failure_window"):
+    for name in ("stop_timeout", "connect_timeout", "run_lost_timeout", "hosts_stop_wait", "hang_timeout", "failure_window"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.max_failures < 1:
@@ -300,7 +306,9 @@ class Launcher:
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
         self.stopping = threading.Event()  # Ctrl-C / SIGTERM
+        self.interrupts = 0  # how many: one more cuts the wait for joined hosts short
         self.failed: str | None = None
+        self.unconfirmed_hosts: list[str] = []  # launchers that never said they heard the run's stop
         self.connect = ""
         self.socket_dir: str | None = None  # the private endpoint's directory, removed at the end
         self.secrets = os.path.abspath(args.secrets or os.path.join(self.run_dir, "secrets")) if args.secure else None
@@ -450,8 +458,13 @@ class Launcher:
 
     def final_epoch_in(self, monitor: Monitor) -> bool:
         """The final test epoch is in: seen on the bus, or in evaluations.jsonl (the
-        evaluator writes it before it publishes it, so a lost message does not matter)."""
+        evaluator writes it before it publishes it, so a lost message does not matter), or
+        said by another launcher's heartbeat (``run_complete``: the home's, for a host that
+        was cut off when the epoch went by)."""
         if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
+            return True
+        own = f"launcher/{self.stats_id}"
+        if any(k.startswith("launcher/") and k != own and f.get("run_complete") for k, f in monitor.stats.items()):
             return True
         last = monitor.stats.get("evaluator/0", {}).get("last") or {}  # for a launcher that joined after it went by
         if isinstance(last.get("epoch"), int) and last["epoch"] >= self.config.final_epoch:
@@ -515,6 +528,45 @@ class Launcher:
                           f"threads were: the end of logs/{child.name}.log)", file=sys.stderr)
                     kill_showing_stacks(child.proc)
 
+    def wait_for_joined_hosts(self, monitor: Monitor, bus: Bus, last_beat) -> None:
+        """Before this launcher's router goes: wait (up to ``--hosts-stop-wait``) until every
+        other launcher heard within ``--run-lost-timeout`` has said it ended (its heartbeat's
+        ``ended``), sending ``last_beat()`` (this launcher's last heartbeat: whether the run
+        is complete) and then the run's stop again every 2 s. The stop is one message: a host
+        whose link was down when it went out would otherwise never hear it, and give up on
+        the run only after its run-lost timeout, with exit 1."""
+        if not self.stops_run:
+            return
+        own, started, said, resend_at = f"launcher/{self.stats_id}", time.monotonic(), False, 0.0
+        interrupts = self.interrupts
+        while True:
+            monitor.poll()
+            now = time.monotonic()
+            waiting = sorted(key for key, fields in monitor.stats.items()
+                             if key.startswith("launcher/") and key != own and not fields.get("ended")
+                             and now - monitor.seen_at[key] < self.args.run_lost_timeout)
+            if not waiting or now - started >= self.args.hosts_stop_wait or self.interrupts > interrupts:
+                break
+            if now - started > 2.0 and not said:
+                self.say(f"the run's stop is not yet confirmed by {', '.join(waiting)} (cut off?): keeping this "
+                         f"router up and sending the stop again for up to {self.args.hosts_stop_wait:.0f} s "
+                         "(Ctrl-C: stop waiting)")
+                said = True
+            if now >= resend_at:
+                try:
+                    last_beat()  # first: a host that hears the stop knows then how the run ended
+                    bus.send(bus.keys.control, "control", command="stop")
+                except Exception:
+                    pass
+                resend_at = now + 2.0
+            time.sleep(0.1)
+        if waiting:
+            self.say(f"gave up waiting for {', '.join(waiting)} to hear the run's stop "
+                     + ("(Ctrl-C)" if self.interrupts > interrupts else f"(--hosts-stop-wait {self.args.hosts_stop_wait:g} s)"))
+        elif said:
+            self.say(f"every host has heard the run's stop ({time.monotonic() - started:.0f} s)")
+        self.unconfirmed_hosts = waiting
+
     def tail(self, name: str, lines: int = 15) -> str:
         path = os.path.join(self.run_dir, "logs", f"{name}.log")
         try:
@@ -548,11 +600,12 @@ def main(argv=None) -> int:
               + (f" (changed since: {', '.join(launcher.changed)})" if launcher.changed else ""), flush=True)
 
     def interrupt(signum, frame):
+        launcher.interrupts += 1
         launcher.stopping.set()
 
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
-    curves = monitor = bar = reach = None
+    curves = monitor = bar = reach = heartbeat = None
     try:
         live_url = launcher.start_web() if args.web and launcher.home else None
         bus = launcher.start()
@@ -586,8 +639,7 @@ def main(argv=None) -> int:
                 if launcher.supervise(monitor.seen_at, budget_done=monitor.env_steps >= c.total_steps):
                     break
                 restarts = launcher.supervisor.summary()
-                heartbeat.beat(lambda: {"restarts": len(restarts), "recent_restarts": restarts[-5:],
-                                        "children": len(launcher.supervisor.running())})
+                heartbeat.beat(lambda: launcher_stats(launcher, monitor, ended=False))
                 bar.n = min(monitor.env_steps, c.total_steps)
                 postfix = monitor.postfix()
                 if launcher.final_epoch_in(monitor):
@@ -612,14 +664,24 @@ def main(argv=None) -> int:
             bar.refresh()
     finally:
         if reach is not None:
-            reach.close()
+            reach.close(stop_heard=launcher.stop_heard)
         if bar is not None:
             bar.close()
+        def last_beat():
+            if heartbeat is not None:
+                heartbeat.beat(lambda: launcher_stats(launcher, monitor, ended=True), force=True)
+
+        try:  # said at once: the run's home may be waiting for it
+            last_beat()
+        except Exception as error:  # the bus gone: nothing to tell, and the stop must go on
+            print(f"could not say this launcher ended: {error}", file=sys.stderr)
         if launcher.interrupted:
             print("interrupted: stopping every service ...", flush=True)
-        launcher.stop_all(launcher.bus)
+        launcher.stop_all(launcher.bus, STOP_ORDER[:-1])
         if monitor is not None:  # each service's last stats, sent as it stopped
             monitor.poll()
+            launcher.wait_for_joined_hosts(monitor, launcher.bus, last_beat)
+        launcher.stop_all(None, STOP_ORDER[-1:])  # the hub last: joined hosts reach the run through it
         if curves is not None:
             curves.close()
         launcher.stop_all(None, LAST_TO_STOP)
@@ -644,6 +706,7 @@ def main(argv=None) -> int:
         "skipped_epochs": (sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations})
                            if evaluator_here else None),
         "restarts": restarts, "token_losses": launcher.supervisor.token_losses,
+        "hosts_not_confirming_the_stop": launcher.unconfirmed_hosts,
         "dropped": {k: v["dropped"] for k, v in (monitor.stats if monitor else {}).items() if v.get("dropped")},
         "final_stats": dict(monitor.stats) if monitor else {},  # each service's last stats message
     }
@@ -665,6 +728,13 @@ def main(argv=None) -> int:
         print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
               + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
     return 130 if launcher.interrupted else 0
+
+
+def launcher_stats(launcher: Launcher, monitor: Monitor, ended: bool) -> dict:
+    """A launcher's heartbeat (wire.STATS_FIELDS["launcher"])."""
+    restarts = launcher.supervisor.summary()
+    return {"restarts": len(restarts), "recent_restarts": restarts[-5:], "children": len(launcher.supervisor.running()),
+            "ended": ended, "run_complete": launcher.final_epoch_in(monitor)}
 
 
 def _keep_replay_capacity(path: str, config: TrainConfig, given: bool) -> TrainConfig:

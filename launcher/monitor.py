@@ -34,7 +34,7 @@ class RunReach:
     they are overdue by ``after`` seconds, and keeps each outage once it ends, as seconds from
     the last message before it to the first one after (``outages``: ``from_s`` counts from when
     this launcher began to watch the run); ``close`` keeps one still open at the end, with
-    ``ongoing``."""
+    ``ongoing`` unless the run's stop came through it (``stop_heard``: the link was back)."""
 
     def __init__(self, say, home: str = "replay/0", after: float = RUN_UNREACHABLE_S):
         self.say, self.home, self.after = say, home, after
@@ -68,9 +68,9 @@ class RunReach:
         now = time.monotonic() if now is None else now
         return 0.0 if self._since is None else now - self._since
 
-    def close(self, now: float | None = None) -> None:
+    def close(self, stop_heard: bool = False, now: float | None = None) -> None:
         if self._since is not None:
-            self._end(time.monotonic() if now is None else now, ongoing=True)
+            self._end(time.monotonic() if now is None else now, **({"ended_by": "stop"} if stop_heard else {"ongoing": True}))
 
 
 class Monitor:

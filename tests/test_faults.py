@@ -484,3 +484,70 @@ def test_a_joined_host_notes_each_stretch_the_runs_home_went_unheard():
     assert reach.update(seen, now=t0 + 40)
     reach.close(now=t0 + 45)
     assert reach.outages[-1] == {"from_s": 31.0, "seconds": 14.0, "ongoing": True}
+
+
+def test_an_outage_open_when_the_runs_stop_comes_through_is_over():
+    """The stop reached this host, so its link was back: the outage ends there, not ongoing."""
+    from launcher.monitor import RunReach
+
+    reach = RunReach(lambda line: None, after=5.0)
+    t0 = reach.started
+    assert reach.update({"replay/0": t0 + 1}, now=t0 + 10)
+    reach.close(stop_heard=True, now=t0 + 20)
+    assert reach.outages == [{"from_s": 1.0, "seconds": 19.0, "ended_by": "stop"}]
+
+
+def test_the_runs_home_keeps_sending_the_stop_until_every_joined_host_has_ended():
+    """A host cut off when the stop went out: the home keeps its router up and sends the stop
+    again until that host's heartbeat says it ended; a host unheard for longer than the
+    run-lost timeout (gone long ago) is not waited for; the wait is bounded."""
+    import types
+
+    from launcher.__main__ import Launcher
+
+    class FakeMonitor:
+        def __init__(self, polls_until_ended):
+            now = time.monotonic()
+            self.stats = {"launcher/0": {"ended": False}, "launcher/b": {"ended": False}, "launcher/c": {"ended": True},
+                          "launcher/gone": {"ended": False}, "replay/0": {}}
+            self.seen_at = {"launcher/0": now, "launcher/b": now, "launcher/c": now, "launcher/gone": now - 500, "replay/0": now}
+            self.polls, self.polls_until_ended = 0, polls_until_ended
+
+        def poll(self):
+            self.polls += 1
+            if self.polls == self.polls_until_ended:
+                self.stats["launcher/b"] = {"ended": True}
+
+    sent, said = [], []
+    bus = types.SimpleNamespace(keys=types.SimpleNamespace(control="tgs/x/control"),
+                                send=lambda key, kind, **fields: sent.append((key, kind, fields)))
+    home = types.SimpleNamespace(stops_run=True, stats_id="0", say=said.append, unconfirmed_hosts=[], interrupts=0,
+                                 args=types.SimpleNamespace(hosts_stop_wait=10.0, run_lost_timeout=180.0))
+    monitor = FakeMonitor(polls_until_ended=25)  # ~2.5 s of polls
+    started = time.monotonic()
+    beats = []
+    Launcher.wait_for_joined_hosts(home, monitor, bus, lambda: beats.append(len(sent)))
+    assert 2.0 < time.monotonic() - started < 5.0 and home.unconfirmed_hosts == []
+    assert len(sent) >= 2 and all(s == ("tgs/x/control", "control", {"command": "stop"}) for s in sent)
+    assert beats == list(range(len(sent)))  # this launcher's last beat again before each stop
+    assert "not yet confirmed by launcher/b" in said[0] and "every host has heard the run's stop" in said[-1]
+    # Never confirmed: given up after --hosts-stop-wait, and named in the summary.
+    home.args.hosts_stop_wait, said[:] = 1.0, []
+    Launcher.wait_for_joined_hosts(home, FakeMonitor(polls_until_ended=-1), bus, lambda: None)
+    assert home.unconfirmed_hosts == ["launcher/b"] and "gave up waiting for launcher/b" in said[-1]
+    # Ctrl-C (once more, after the one that may have stopped the run) ends the wait at once.
+    class Interrupted(FakeMonitor):
+        def poll(self):
+            super().poll()
+            if self.polls == 3:
+                home.interrupts += 1
+
+    home.args.hosts_stop_wait = 30.0
+    started = time.monotonic()
+    Launcher.wait_for_joined_hosts(home, Interrupted(polls_until_ended=-1), bus, lambda: None)
+    assert time.monotonic() - started < 2.0 and home.unconfirmed_hosts == ["launcher/b"] and "(Ctrl-C)" in said[-1]
+    # A launcher that does not stop the run (actors only, joined) does not wait.
+    actors_only = types.SimpleNamespace(**{**vars(home), "stops_run": False, "unconfirmed_hosts": []})
+    started = time.monotonic()
+    Launcher.wait_for_joined_hosts(actors_only, FakeMonitor(polls_until_ended=-1), bus, lambda: None)
+    assert time.monotonic() - started < 0.5

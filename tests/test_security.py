@@ -422,6 +422,48 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     assert not [name for name, text in outputs.items() if any(p in text for p in passwords)]
 
 
+def test_an_actor_added_to_a_running_secure_run_plays_under_the_identity_made_for_it(tmp_path):
+    """The router's users and rules are fixed when it starts, so an actor added later gets an
+    identity made beforehand (`launcher.security --actor ID`): started once the run trains,
+    with that one file, it joins, takes the run's configuration, its episodes reach the
+    recorder under its id, and it ends with the run (docs/SECURITY.md, "Actors on another
+    machine")."""
+    from tests.helpers import stop
+
+    port = free_port()
+    secrets = tmp_path / "secrets"
+    generate(str(secrets), "run", connect=f"tls/127.0.0.1:{port}", listen=f"tls/127.0.0.1:{port}",
+             actors=["actor-0", "remote-7"])
+    added = {}
+
+    def add_actor(run_dir):
+        deadline = time.monotonic() + 120
+        while not (run_dir / "episodes" / "actor-0").exists():  # the run trains without it
+            assert time.monotonic() < deadline, "the run's own actor made no episode"
+            time.sleep(0.5)
+        added["log"] = open(tmp_path / "remote-7.log", "w")
+        added["proc"] = subprocess.Popen([sys.executable, "-m", "actors", "--run", "run",
+                                          "--zenoh-config", str(secrets / "remote-7.json5")], cwd=ROOT,
+                                         stdout=added["log"], stderr=subprocess.STDOUT, env=dict(os.environ, HOME=str(tmp_path)))
+
+    try:
+        code, _, log, _ = run_and_watch_listeners(tmp_path, "--secure", "--secrets", str(secrets), "--actors", "1",
+                                                  "--listen", f"tls/127.0.0.1:{port}", while_running=add_actor)
+        assert code == 0, log
+        assert "proc" in added, "the run's endpoint was never written"
+        remote_code = added["proc"].wait(timeout=60)
+    finally:
+        if "proc" in added:
+            stop(added["proc"], timeout=20)
+            added["log"].close()
+    remote_log = (tmp_path / "remote-7.log").read_text(errors="replace")
+    assert remote_code == 0, remote_log[-3000:]
+    sources = {json.loads(line)["source"] for line in open(tmp_path / "run" / "episodes" / "index.jsonl")}
+    assert {"actor-0", "remote-7", "evaluator"} <= sources, sources
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["final_stats"]["actor/remote-7"]["steps"] > 0 and summary["restarts"] == []
+
+
 def test_the_hub_drops_a_message_larger_than_the_wire_carries_as_it_arrives(tmp_path):
     """Zenoh's receive limit (common/bus.py) drops an oversized put at the hub once its
     fragments pass the limit; the same sender's next message still arrives (the positive

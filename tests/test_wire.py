@@ -131,7 +131,7 @@ def test_a_flood_on_its_own_keys_never_freezes_a_process_that_publishes_there():
         flooder.join(timeout=30)
         assert not flooder.is_alive(), "a put into the process's own full inbox held its thread"
         bus.send(bus.keys.stats_of("launcher", "0"), "stats", role="launcher", source="0",
-                 fields={"restarts": 0, "recent_restarts": [], "children": 3, "dropped": {}})
+                 fields={"restarts": 0, "recent_restarts": [], "children": 3, "ended": False, "run_complete": False, "dropped": {}})
         monitor.poll()
         assert monitor.stats["launcher/0"]["children"] == 3  # the newest message is kept
     finally:
@@ -159,3 +159,26 @@ def test_a_holding_inbox_does_hold_a_local_put_when_full():
 
 def test_batch_rows_are_the_batch_fields_but_its_goals_table():
     assert set(wire.BATCH_ROWS) == set(wire.SCHEMAS["batch"]) - {"goals"}
+
+
+def test_only_latest_value_keys_are_put_with_congestion_control_drop():
+    """Stats, flow, weights and episode summaries supersede each other: DROP, so that a reader
+    that stopped reading holds nobody. Everything whose every message matters (transitions,
+    episode logs, control, evaluations, answers) stays BLOCK: held, never lost."""
+    import zenoh
+
+    from common.bus import Bus
+
+    bus = Bus("congestion-test")
+    k = bus.keys
+    try:
+        latest = [k.stats_of("actor", "actor-0"), k.stats_of("launcher", "0"), k.flow, k.weights,
+                  k.episodes_of("actor", "actor-1"), k.episodes_of("evaluator", "0")]
+        every = [k.transitions_of("actor-0"), k.episode_logs_of("actor", "actor-0"), k.control, k.evaluation,
+                 k.priorities, k.weights_latest, k.config]
+        for key in latest + every:
+            bus.put(key, b"x")
+        modes = {key: bus._publishers[key].congestion_control for key in latest + every}
+        assert {key for key, mode in modes.items() if mode == zenoh.CongestionControl.DROP} == set(latest), modes
+    finally:
+        bus.close()

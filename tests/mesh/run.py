@@ -14,15 +14,21 @@ check fails), joined by veth pairs whose addresses are assigned only inside them
 
 Once the first test epoch is in, B's link is taken down for 30 s and brought back; at the same
 moment C's router process is SIGKILLed (its launcher's supervisor restarts it) and C's link is
-capped at 10 Mbit/s (`tc ... tbf`, a 4 KB burst: this kernel has no netem) for the same 30 s
-(a congested link near the run's end can keep the run's stop from reaching C before A's router
-is gone: docs/RELIABILITY.md). Checks: the run ends by itself with exit 0 on every host; B's launcher saw
-the run unheard through its cut (summary.json `run_unreachable`) and C's through its router's
-restart, each outage over; B's and C's actors play with weights broadcast after the cut and
-the restart (the weights cross the mesh again) and their episodes reach A's recorder; no
-episode of any actor is missing from A's episode index (those made while a host was cut off
-come from the actors' caches); C's summary shows the hub's restart. Needs root (namespaces);
-fails under TGS_CI without it.
+capped at 10 Mbit/s (`tc ... tbf`, a 4 KB burst: this kernel has no netem) for the same 30 s.
+Once the fourth test epoch is in, C's link is cut again, through the run's end: the run's stop
+goes out while C cannot hear it, so A's launcher must keep its router up and send the stop
+again; C's link comes back once A's launcher says it is waiting for C.
+
+Checks: the run ends by itself with exit 0 on every host (C included: it hears the stop
+late); B's launcher saw the run unheard through its cut (summary.json `run_unreachable`), and
+never for 10 s or more besides (C's link dying must not hold B); C's last outage, the cut at
+the end, was ended by the stop A sent again; B's and C's actors play
+with weights broadcast after the cut and the restart (the weights cross the mesh again) and
+their episodes reach A's recorder; no episode of any actor is missing from A's episode index
+(those made while a host was cut off come from the actors' caches; C's last episodes, made
+after the run's recorder stopped, never reach it); C's summary shows the hub's restart; A's
+summary names no host that failed to confirm the stop. Needs root (namespaces); fails under
+TGS_CI without it.
 """
 from __future__ import annotations
 
@@ -40,6 +46,10 @@ sys.path.insert(0, ROOT)
 from tests.helpers import stop, tail, wait_for  # noqa: E402  (after the path is set)
 
 STARTED = time.monotonic()
+# What A's launcher says while it keeps its router up for a host that has not heard the stop,
+# and once every host has (launcher/__main__.py, Launcher.wait_for_joined_hosts).
+WAITING_FOR_HOSTS = "the run's stop is not yet confirmed by"
+HEARD_BY_ALL = "every host has heard the run's stop"
 CUT_S = 30
 # 400k steps (~2-3 min on 2 cores): the cut and the router restart, both at the first test
 # epoch (80k), and the recoveries (up to a minute) end well before the run does, also on a fast
@@ -128,6 +138,11 @@ def newest_weights(by_source: dict[str, list[dict]], sources) -> int:
     return max((e["weight_version"] for s in sources for e in by_source.get(s, [])), default=-1)
 
 
+def test_epochs(run_dir: str) -> int:
+    path = os.path.join(run_dir, "evaluations.jsonl")
+    return sum(1 for line in open(path) if line.strip()) if os.path.exists(path) else 0
+
+
 def wait_until(predicate, timeout: float, what: str, procs) -> None:
     """``wait_for``, failing at once when a host's launcher has exited meanwhile."""
     def done():
@@ -189,7 +204,15 @@ def main() -> int:
         for host, actors in (("B", ["actor-0", "actor-1"]), ("C", ["actor-2", "actor-3"])):
             wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), actors) > at_rejoin, 240,
                        f"an episode of {host}'s actors with weights sent after the cut and the restart", procs)
-        say("B's and C's actors are back, with new weights; waiting for the run's end")
+        say("B's and C's actors are back, with new weights; waiting for the fourth test epoch")
+        wait_until(lambda: test_epochs(dirs["a"]) >= 4, 400, "the fourth test epoch", procs)
+        hosts.link("c", up=False)
+        say("the fourth test epoch is in: C's link cut through the run's end, until A's launcher waits for C")
+        wait_until(lambda: WAITING_FOR_HOSTS in open(logs["a"], errors="replace").read(), 400,
+                   "A's launcher keeping its router up for C at the run's end",
+                   {h: procs[h] for h in "ac"})  # B ends as the stop goes out
+        hosts.link("c", up=True)
+        say("A's launcher is waiting for C to hear the run's stop: C's link is back; waiting for the run's end")
         deadline = time.monotonic() + 600
         while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
             time.sleep(1.0)
@@ -198,12 +221,20 @@ def main() -> int:
         summaries = {h: json.load(open(os.path.join(dirs[h], "summary.json"))) for h in "abc"}
         final, failed = summaries["a"]["final_evaluation"], summaries["a"]["failed"]
         assert final and final["epoch"] == 5 and failed is None, f"A's final evaluation {final}, failed {failed}"
+        assert summaries["a"]["hosts_not_confirming_the_stop"] == [] and HEARD_BY_ALL in open(logs["a"]).read(), \
+            f"A's launcher did not see every host hear the stop: {summaries['a']['hosts_not_confirming_the_stop']}"
         # Each host saw the run unheard for a while: B through its cut, C while its router came
         # back (and at times on its capped link); each outage ended.
         outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
-        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), \
-            f"B's outages as B saw them: {outages}"
-        assert c_outages and not any(o.get("ongoing") for o in c_outages), f"C's outages as C saw them: {c_outages}"
+        # B's own cut, and nothing long besides: a host whose link is up is not held by another
+        # host's dead link (with congestion control BLOCK on every key, B went unheard 21.6 s
+        # while C's link was down; the latest-value keys now take DROP: common/bus.py).
+        lengths = sorted(o["seconds"] for o in outages)
+        assert lengths and lengths[-1] >= CUT_S - 5 and all(x < 10 for x in lengths[:-1]) \
+            and not any(o.get("ongoing") for o in outages), f"B's outages as B saw them: {outages}"
+        # C's: its last, from the cut at the run's end, ended by the stop A sent again.
+        assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
+            f"C's outages as C saw them: {c_outages}"
         assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], f"C's restarts: {summaries['c']['restarts']}"
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
@@ -213,7 +244,7 @@ def main() -> int:
                                  f"A's services dropped {summaries['a']['dropped']}")
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
         say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
-            f"C's {c_outages} (its router restarted once); no episode missing; episodes per actor "
+            f"C's {c_outages} (its router restarted once; the last ended by the stop A sent again); no episode missing; episodes per actor "
             f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
             f"messages A's services dropped {summaries['a']['dropped']}")
         return 0
