@@ -96,7 +96,12 @@ class Keys:
         and another follows within seconds): stats, replay's flow, weights broadcasts and
         episode summaries. These go out with congestion control DROP (``Bus.put``), so that a
         reader that cannot keep up (a frozen process, a host whose link just died, a slow
-        link) never holds their publisher, nor the router that forwards to everyone else."""
+        link) never holds their publisher, nor the router that forwards to everyone else.
+        A launcher's heartbeat is not one: its last says that launcher ended, which the run's
+        home waits for (with DROP, lost in the burst of a run's last messages, it cost the home
+        its whole ``--hosts-stop-wait`` in 3 of 6 runs behind a second router)."""
+        if key.startswith(self.stats_of("launcher", "")):
+            return False
         return (key in (self.flow, self.weights) or key.startswith(self.stats + "/")
                 or key.startswith(self.episodes + "/"))
 

@@ -161,7 +161,7 @@ def parse(argv):
     parser.add_argument("--run-lost-timeout", type=float, default=180.0,
                         help="a launcher that joined a run gives up (exit 1) when the run's home has not been heard "
                              "this long: the run ended unheard, or this host's link is down")
-    parser.add_argument("--hosts-stop-wait", type=float, default=60.0,
+    parser.add_argument("--hosts-stop-wait", type=float, default=20.0,
                         help="at the run's end, the launcher that stops the run keeps its router up and sends the stop "
                              "again for up to this long, until every other launcher heard lately has said it ended "
                              "(a host cut off when the stop went out hears it once its link is back)")
@@ -680,6 +680,10 @@ def main(argv=None) -> int:
         launcher.stop_all(launcher.bus, STOP_ORDER[:-1])
         if monitor is not None:  # each service's last stats, sent as it stopped
             monitor.poll()
+            try:  # once more, its services stopped: one copy was once missed by the home
+                last_beat()
+            except Exception:
+                pass
             launcher.wait_for_joined_hosts(monitor, launcher.bus, last_beat)
         launcher.stop_all(None, STOP_ORDER[-1:])  # the hub last: joined hosts reach the run through it
         if curves is not None:

@@ -172,10 +172,11 @@ def test_only_latest_value_keys_are_put_with_congestion_control_drop():
     bus = Bus("congestion-test")
     k = bus.keys
     try:
-        latest = [k.stats_of("actor", "actor-0"), k.stats_of("launcher", "0"), k.flow, k.weights,
+        latest = [k.stats_of("actor", "actor-0"), k.stats_of("replay", "0"), k.flow, k.weights,
                   k.episodes_of("actor", "actor-1"), k.episodes_of("evaluator", "0")]
         every = [k.transitions_of("actor-0"), k.episode_logs_of("actor", "actor-0"), k.control, k.evaluation,
-                 k.priorities, k.weights_latest, k.config]
+                 k.priorities, k.weights_latest, k.config,
+                 k.stats_of("launcher", "0"), k.stats_of("launcher", "host-7")]  # its last beat says it ended
         for key in latest + every:
             bus.put(key, b"x")
         modes = {key: bus._publishers[key].congestion_control for key in latest + every}

@@ -174,7 +174,9 @@ def main() -> int:
         hosts.make()
         say(f"namespaces {', '.join(hosts.names.values())}; B at 198.18.1.2, C at 198.18.2.2; files in {work}")
         procs["a"] = hosts.start("a", ["launcher", "--listen", "tcp/0.0.0.0:7447", "--run", "mesh", "--run-dir", dirs["a"],
-                                       "--roles", "replay,learner,evaluator,recorder", "--actors", "4", *RUN], logs["a"])
+                                       "--roles", "replay,learner,evaluator,recorder", "--actors", "4",
+                                       # room for C's link to come back and its router to relink
+                                       "--hosts-stop-wait", "90", *RUN], logs["a"])
         for host, first, k in (("b", 0, 1), ("c", 2, 2)):
             procs[host] = hosts.start(host, ["launcher", "--roles", "actor", "--actors", "2", "--first-actor", str(first),
                                              "--run", "mesh", "--run-dir", dirs[host],
