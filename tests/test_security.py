@@ -447,8 +447,11 @@ def test_an_actor_added_to_a_running_secure_run_plays_under_the_identity_made_fo
                                          stdout=added["log"], stderr=subprocess.STDOUT, env=dict(os.environ, HOME=str(tmp_path)))
 
     try:
+        # A budget that outlasts the added actor's start (~10 s: pybullet, the configuration,
+        # replay's flow): it must join while the run trains, not after.
         code, _, log, _ = run_and_watch_listeners(tmp_path, "--secure", "--secrets", str(secrets), "--actors", "1",
-                                                  "--listen", f"tls/127.0.0.1:{port}", while_running=add_actor)
+                                                  "--listen", f"tls/127.0.0.1:{port}", "--total-steps", "100000",
+                                                  "--epoch-steps", "25000", while_running=add_actor)
         assert code == 0, log
         assert "proc" in added, "the run's endpoint was never written"
         remote_code = added["proc"].wait(timeout=60)
