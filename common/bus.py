@@ -7,11 +7,8 @@ listens (``make_config``). Multicast scouting is off: sessions find each other
 through the hub only. ``--zenoh-config`` files (TLS, credentials; the secure profile's) are
 merged over these settings.
 
-Traps handled here (measured on Zenoh 1.10): every ``put`` is reliable and uses congestion
-control BLOCK (the default DROP lost 39% of messages at full speed), but for keys whose newest
-message is all that matters (``Keys.latest_value``: stats, flow, weights, episode summaries),
-which take DROP: with BLOCK one reader that stopped reading (a host whose link had just died)
-held their publishers and, through the router, every other host; receiving uses pull
+Traps handled here (measured on Zenoh 1.10): every ``put`` uses congestion control BLOCK and
+reliable delivery (the default DROP lost 39% of messages at full speed); receiving uses pull
 handlers drained by the service's own loop (callbacks that block or publish can deadlock
 Zenoh); sessions are closed explicitly from the main thread.
 """
@@ -90,20 +87,6 @@ class Keys:
 
     def alive_of(self, role: str, source: str) -> str:
         return f"{self.alive}/{role}/{source}"
-
-    def latest_value(self, key: str) -> bool:
-        """Whether only the newest message of ``key`` matters (each supersedes the one before,
-        and another follows within seconds): stats, replay's flow, weights broadcasts and
-        episode summaries. These go out with congestion control DROP (``Bus.put``), so that a
-        reader that cannot keep up (a frozen process, a host whose link just died, a slow
-        link) never holds their publisher, nor the router that forwards to everyone else.
-        A launcher's heartbeat is not one: its last says that launcher ended, which the run's
-        home waits for (with DROP, lost in the burst of a run's last messages, it cost the home
-        its whole ``--hosts-stop-wait`` in 3 of 6 runs behind a second router)."""
-        if key.startswith(self.stats_of("launcher", "")):
-            return False
-        return (key in (self.flow, self.weights) or key.startswith(self.stats + "/")
-                or key.startswith(self.episodes + "/"))
 
     def sender(self, kind: str, key: str) -> dict[str, str] | None:
         """Who sent a message of ``kind`` on ``key``, from the key alone: ``{"role": ...,
@@ -334,8 +317,7 @@ class Bus:
         if publisher is None:
             publisher = self.session.declare_publisher(
                 key,
-                congestion_control=(zenoh.CongestionControl.DROP if self.keys.latest_value(key)
-                                    else zenoh.CongestionControl.BLOCK),
+                congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._publishers[key] = publisher

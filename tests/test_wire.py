@@ -160,26 +160,3 @@ def test_a_holding_inbox_does_hold_a_local_put_when_full():
 def test_batch_rows_are_the_batch_fields_but_its_goals_table():
     assert set(wire.BATCH_ROWS) == set(wire.SCHEMAS["batch"]) - {"goals"}
 
-
-def test_only_latest_value_keys_are_put_with_congestion_control_drop():
-    """Stats, flow, weights and episode summaries supersede each other: DROP, so that a reader
-    that stopped reading holds nobody. Everything whose every message matters (transitions,
-    episode logs, control, evaluations, answers) stays BLOCK: held, never lost."""
-    import zenoh
-
-    from common.bus import Bus
-
-    bus = Bus("congestion-test")
-    k = bus.keys
-    try:
-        latest = [k.stats_of("actor", "actor-0"), k.stats_of("replay", "0"), k.flow, k.weights,
-                  k.episodes_of("actor", "actor-1"), k.episodes_of("evaluator", "0")]
-        every = [k.transitions_of("actor-0"), k.episode_logs_of("actor", "actor-0"), k.control, k.evaluation,
-                 k.priorities, k.weights_latest, k.config,
-                 k.stats_of("launcher", "0"), k.stats_of("launcher", "host-7")]  # its last beat says it ended
-        for key in latest + every:
-            bus.put(key, b"x")
-        modes = {key: bus._publishers[key].congestion_control for key in latest + every}
-        assert {key for key, mode in modes.items() if mode == zenoh.CongestionControl.DROP} == set(latest), modes
-    finally:
-        bus.close()
