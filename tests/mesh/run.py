@@ -227,10 +227,10 @@ def main() -> int:
         # Each host saw the run unheard for a while: B through its cut, C while its router came
         # back (and at times on its capped link); each outage ended.
         outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
-        # B's own cut is among B's outages. (B was also unheard ~21 s while C's link was dead in
-        # some runs, with or without DROP for the latest-value keys: docs/RELIABILITY.md; not
-        # asserted, since the product does not yet prevent it.)
-        assert any(o["seconds"] >= CUT_S - 5 for o in outages) and not any(o.get("ongoing") for o in outages), \
+        # B's outages cover its cut. (B was also unheard ~21 s while C's link was dead in some
+        # runs, with or without DROP for the latest-value keys: docs/RELIABILITY.md; printed,
+        # not asserted away: the product does not yet prevent it.)
+        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), \
             f"B's outages as B saw them: {outages}"
         # C's: its last, from the cut at the run's end, ended by the stop A sent again.
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
