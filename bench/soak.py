@@ -60,21 +60,17 @@ class TokenWatch:
 
 
 def episodes_missing(run_dir: str) -> dict[str, int]:
-    """Per source, how many episode numbers are skipped in the episode index (first to last seen)."""
+    """Per source process (a restarted source numbers its episodes from 0 again:
+    ``source_start``), how many episode numbers are skipped in the episode index, first to
+    last seen."""
     from recorder.episode_files import read_index
 
-    numbers: dict[str, set[int]] = {}
+    numbers: dict[tuple[str, int | None], set[int]] = {}
     path = os.path.join(run_dir, "episodes", "index.jsonl")
     for entry in read_index(path) if os.path.exists(path) else []:
-        numbers.setdefault(entry["source"], set()).add(entry["episode"])
-    return {source: max(seen) - min(seen) + 1 - len(seen) for source, seen in numbers.items()}
-
-
-def rss_mib(process: psutil.Process | None) -> str:
-    try:
-        return f"{process.memory_info().rss / 2**20:.0f}" if process is not None else "–"
-    except psutil.Error:
-        return "–"
+        numbers.setdefault((entry["source"], entry.get("source_start")), set()).add(entry["episode"])
+    return {f"{source} (started {start})": max(seen) - min(seen) + 1 - len(seen)
+            for (source, start), seen in numbers.items()}
 
 
 def main(argv=None) -> None:

@@ -463,8 +463,7 @@ class Launcher:
         was cut off when the epoch went by)."""
         if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
             return True
-        own = f"launcher/{self.stats_id}"
-        if any(k.startswith("launcher/") and k != own and f.get("run_complete") for k, f in monitor.stats.items()):
+        if any(fields.get("run_complete") for fields in other_launchers(monitor, self.stats_id).values()):
             return True
         last = monitor.stats.get("evaluator/0", {}).get("last") or {}  # for a launcher that joined after it went by
         if isinstance(last.get("epoch"), int) and last["epoch"] >= self.config.final_epoch:
@@ -537,14 +536,12 @@ class Launcher:
         the run only after its run-lost timeout, with exit 1."""
         if not self.stops_run:
             return
-        own, started, said, resend_at = f"launcher/{self.stats_id}", time.monotonic(), False, 0.0
-        interrupts = self.interrupts
+        started, said, resend_at, interrupts = time.monotonic(), False, 0.0, self.interrupts
         while True:
             monitor.poll()
             now = time.monotonic()
-            waiting = sorted(key for key, fields in monitor.stats.items()
-                             if key.startswith("launcher/") and key != own and not fields.get("ended")
-                             and now - monitor.seen_at[key] < self.args.run_lost_timeout)
+            waiting = sorted(key for key, fields in other_launchers(monitor, self.stats_id).items()
+                             if not fields.get("ended") and now - monitor.seen_at[key] < self.args.run_lost_timeout)
             if not waiting or now - started >= self.args.hosts_stop_wait or self.interrupts > interrupts:
                 break
             if now - started > 2.0 and not said:
@@ -553,8 +550,8 @@ class Launcher:
                          "(Ctrl-C: stop waiting)")
                 said = True
             if now >= resend_at:
+                last_beat()  # first: a host that hears the stop knows then how the run ended
                 try:
-                    last_beat()  # first: a host that hears the stop knows then how the run ended
                     bus.send(bus.keys.control, "control", command="stop")
                 except Exception:
                     pass
@@ -668,22 +665,21 @@ def main(argv=None) -> int:
         if bar is not None:
             bar.close()
         def last_beat():
-            if heartbeat is not None:
+            """This launcher's heartbeat saying it ended; never raises: the stop must go on."""
+            if heartbeat is None:
+                return
+            try:
                 heartbeat.beat(lambda: launcher_stats(launcher, monitor, ended=True), force=True)
+            except Exception as error:  # the bus gone: nothing to tell
+                print(f"could not say this launcher ended: {error}", file=sys.stderr)
 
-        try:  # said at once: the run's home may be waiting for it
-            last_beat()
-        except Exception as error:  # the bus gone: nothing to tell, and the stop must go on
-            print(f"could not say this launcher ended: {error}", file=sys.stderr)
+        last_beat()  # at once: the run's home may be waiting for it
         if launcher.interrupted:
             print("interrupted: stopping every service ...", flush=True)
         launcher.stop_all(launcher.bus, STOP_ORDER[:-1])
         if monitor is not None:  # each service's last stats, sent as it stopped
             monitor.poll()
-            try:  # once more, its services stopped: one copy was once missed by the home
-                last_beat()
-            except Exception:
-                pass
+            last_beat()  # once more, its services stopped: one copy was once missed by the home
             launcher.wait_for_joined_hosts(monitor, launcher.bus, last_beat)
         launcher.stop_all(None, STOP_ORDER[-1:])  # the hub last: joined hosts reach the run through it
         if curves is not None:
@@ -732,6 +728,12 @@ def main(argv=None) -> int:
         print(f"restarts:       {len(restarts)} (" + ", ".join(f"{r['name']}: {r['reason']}" for r in restarts[:5])
               + (", ..." if len(restarts) > 5 else "") + "; see summary.json)")
     return 130 if launcher.interrupted else 0
+
+
+def other_launchers(monitor: Monitor, stats_id: str) -> dict[str, dict]:
+    """The newest heartbeat of every launcher of the run but the one of ``stats_id``, by stats key."""
+    own = f"launcher/{stats_id}"
+    return {key: fields for key, fields in monitor.stats.items() if key.startswith("launcher/") and key != own}
 
 
 def launcher_stats(launcher: Launcher, monitor: Monitor, ended: bool) -> dict:
