@@ -227,12 +227,15 @@ def main() -> int:
         # Each host saw the run unheard for a while: B through its cut, C while its router came
         # back (and at times on its capped link); each outage ended.
         outages, c_outages = summaries["b"]["run_unreachable"], summaries["c"]["run_unreachable"]
-        # B's outages cover its cut. (B was also unheard ~21 s while C's link was dead in some
-        # runs, with or without DROP for the latest-value keys: docs/RELIABILITY.md; printed,
-        # not asserted away: the product does not yet prevent it.)
-        assert sum(o["seconds"] for o in outages) >= CUT_S - 5 and not any(o.get("ongoing") for o in outages), \
-            f"B's outages as B saw them: {outages}"
-        # C's: its last, from the cut at the run's end, ended by the stop A sent again.
+        # B saw its cut as one outage of about its length, and every outage ended. (B was also
+        # unheard ~21 s while C's link was dead in some runs, with or without DROP for the
+        # latest-value keys: docs/RELIABILITY.md; shorter than a cut, so not counted as one:
+        # printed, not asserted away, since the product does not yet prevent it.)
+        cuts = [o for o in outages if CUT_S - 5 <= o["seconds"] <= CUT_S + 20]
+        assert len(cuts) == 1 and not any(o.get("ongoing") for o in outages), f"B's outages as B saw them: {outages}"
+        # C's: its last, from the cut at the run's end, ended by the stop A sent again. (Before
+        # it, its router's restart and the 10 Mbit/s cap, below what two actors and the weights
+        # need, left the run unheard there for 6-34 s: not bounded here.)
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
             f"C's outages as C saw them: {c_outages}"
         assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], f"C's restarts: {summaries['c']['restarts']}"
