@@ -115,8 +115,11 @@ STATS_FIELDS = {
                        **_DROPPED),
     # ended: its last beat, sent as it ends (the run's home waits for joined hosts to say so);
     # run_complete: the run's final test epoch is in, as this launcher knows (a host cut off
-    # when it went by learns it from the home's last beat, sent again with the stop).
-    "launcher": Record(restarts=int, recent_restarts=list, children=int, ended=bool, run_complete=bool, **_DROPPED),
+    # when it went by learns it from the home's last beat, sent again with the stop);
+    # heard_ended: from the launcher that stops the run, the stats ids of the launchers it has
+    # heard say ``ended`` (a joined host keeps its router up until it is named there).
+    "launcher": Record(restarts=int, recent_restarts=list, children=int, ended=bool, run_complete=bool,
+                       heard_ended=list, **_DROPPED),
 }
 
 A = Array

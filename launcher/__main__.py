@@ -82,6 +82,9 @@ from launcher.supervisor import Supervisor
 STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
 # The live view outlasts the services: their last stats are drawn, then the curves close.
 LAST_TO_STOP = ("web",)
+# How long a joined launcher keeps its router up at its end for the run's home to confirm that
+# it heard this launcher's last heartbeat (``heard_ended``).
+HOME_CONFIRM_WAIT_S = 5.0
 # The roles a launcher can supervise (--roles): every role on the bus but the launcher's own, in
 # the order they start. The hub is none of them: the launcher without --connect starts it.
 ROLES = tuple(role for role in BUS_ROLES if role != "launcher")
@@ -537,11 +540,17 @@ class Launcher:
         if not self.stops_run:
             return
         started, said, resend_at, interrupts = time.monotonic(), False, 0.0, self.interrupts
+        confirmed = None
         while True:
             monitor.poll()
             now = time.monotonic()
-            waiting = sorted(key for key, fields in other_launchers(monitor, self.stats_id).items()
+            launchers = other_launchers(monitor, self.stats_id)
+            waiting = sorted(key for key, fields in launchers.items()
                              if not fields.get("ended") and now - monitor.seen_at[key] < self.args.run_lost_timeout)
+            ended = {key for key, fields in launchers.items() if fields.get("ended")}
+            if ended != confirmed:  # at once: each of them keeps its router up until it reads that it was heard
+                last_beat()
+                confirmed = ended
             if not waiting or now - started >= self.args.hosts_stop_wait or self.interrupts > interrupts:
                 break
             if now - started > 2.0 and not said:
@@ -563,6 +572,28 @@ class Launcher:
         elif said:
             self.say(f"every host has heard the run's stop ({time.monotonic() - started:.0f} s)")
         self.unconfirmed_hosts = waiting
+
+    def wait_for_the_home_to_hear_the_end(self, monitor: Monitor, last_beat) -> bool:
+        """On a launcher that does not stop the run: before its router goes (with its last
+        heartbeat still queued in it), wait up to ``HOME_CONFIRM_WAIT_S`` until the run's home
+        names it in ``heard_ended``, sending ``last_beat()`` again every 0.5 s. True when it did.
+        (The home once missed both joined hosts' last beats this way and waited for them its
+        whole ``--hosts-stop-wait``.)"""
+        if self.stops_run:
+            return True
+        deadline, resend_at, interrupts = time.monotonic() + HOME_CONFIRM_WAIT_S, time.monotonic() + 0.5, self.interrupts
+        while time.monotonic() < deadline and self.interrupts == interrupts:
+            monitor.poll()
+            if any(self.stats_id in (fields.get("heard_ended") or ())
+                   for fields in other_launchers(monitor, self.stats_id).values()):
+                return True
+            if time.monotonic() >= resend_at:
+                last_beat()
+                resend_at = time.monotonic() + 0.5
+            time.sleep(0.05)
+        self.say(f"the run's home did not confirm that it heard this launcher end (waited {HOME_CONFIRM_WAIT_S:.0f} s): "
+                 "it may wait for this host until its --hosts-stop-wait")
+        return False
 
     def tail(self, name: str, lines: int = 15) -> str:
         path = os.path.join(self.run_dir, "logs", f"{name}.log")
@@ -679,8 +710,9 @@ def main(argv=None) -> int:
         launcher.stop_all(launcher.bus, STOP_ORDER[:-1])
         if monitor is not None:  # each service's last stats, sent as it stopped
             monitor.poll()
-            last_beat()  # once more, its services stopped: one copy was once missed by the home
+            last_beat()  # once more, its services stopped
             launcher.wait_for_joined_hosts(monitor, launcher.bus, last_beat)
+            launcher.wait_for_the_home_to_hear_the_end(monitor, last_beat)
         launcher.stop_all(None, STOP_ORDER[-1:])  # the hub last: joined hosts reach the run through it
         if curves is not None:
             curves.close()
@@ -740,7 +772,14 @@ def launcher_stats(launcher: Launcher, monitor: Monitor, ended: bool) -> dict:
     """A launcher's heartbeat (wire.STATS_FIELDS["launcher"])."""
     restarts = launcher.supervisor.summary()
     return {"restarts": len(restarts), "recent_restarts": restarts[-5:], "children": len(launcher.supervisor.running()),
-            "ended": ended, "run_complete": launcher.final_epoch_in(monitor)}
+            "ended": ended, "run_complete": launcher.final_epoch_in(monitor),
+            "heard_ended": heard_ended(launcher, monitor) if launcher.stops_run else []}
+
+
+def heard_ended(launcher: Launcher, monitor: Monitor) -> list[str]:
+    """The stats ids of the other launchers whose heartbeat has said they ended."""
+    return sorted(key.split("/", 1)[1] for key, fields in other_launchers(monitor, launcher.stats_id).items()
+                  if fields.get("ended"))
 
 
 def _keep_replay_capacity(path: str, config: TrainConfig, given: bool) -> TrainConfig:

@@ -529,7 +529,9 @@ def test_the_runs_home_keeps_sending_the_stop_until_every_joined_host_has_ended(
     Launcher.wait_for_joined_hosts(home, monitor, bus, lambda: beats.append(len(sent)))
     assert 2.0 < time.monotonic() - started < 5.0 and home.unconfirmed_hosts == []
     assert len(sent) >= 2 and all(s == ("tgs/x/control", "control", {"command": "stop"}) for s in sent)
-    assert beats == list(range(len(sent)))  # this launcher's last beat again before each stop
+    # This launcher's last beat again before each stop, and at once when it hears another host
+    # end (the last: b's), so that host learns it was heard and lets its router go.
+    assert sorted(set(beats)) == list(range(len(sent) + 1)) and beats[-1] == len(sent)
     assert "not yet confirmed by launcher/b" in said[0] and "every host has heard the run's stop" in said[-1]
     # Never confirmed: given up after --hosts-stop-wait, and named in the summary.
     home.args.hosts_stop_wait, said[:] = 1.0, []
@@ -551,3 +553,38 @@ def test_the_runs_home_keeps_sending_the_stop_until_every_joined_host_has_ended(
     started = time.monotonic()
     Launcher.wait_for_joined_hosts(actors_only, FakeMonitor(polls_until_ended=-1), bus, lambda: None)
     assert time.monotonic() - started < 0.5
+
+
+def test_a_joined_launcher_keeps_its_router_up_until_the_home_confirms_it_heard_the_end(monkeypatch):
+    """A joined host's last heartbeat can still be queued in its router when the router goes
+    (the home then waited for it its whole --hosts-stop-wait): it sends the beat again every
+    0.5 s until the home's heartbeat names it in ``heard_ended``, for a bounded time."""
+    import types
+
+    import launcher.__main__ as launcher_main
+    from launcher.__main__ import Launcher
+
+    class FakeMonitor:
+        def __init__(self, polls_until_heard):
+            self.stats = {"launcher/0": {"heard_ended": ["b"]}, "launcher/c": {}, "launcher/b": {"heard_ended": []}}
+            self.polls, self.polls_until_heard = 0, polls_until_heard
+
+        def poll(self):
+            self.polls += 1
+            if self.polls == self.polls_until_heard:
+                self.stats["launcher/0"] = {"heard_ended": ["b", "c"]}
+
+    said, beats = [], []
+    joined = types.SimpleNamespace(stops_run=False, stats_id="c", say=said.append, interrupts=0)
+    started = time.monotonic()
+    monitor = FakeMonitor(polls_until_heard=30)  # ~1.5 s of polls: the home names c
+    assert Launcher.wait_for_the_home_to_hear_the_end(joined, monitor, lambda: beats.append(time.monotonic()))
+    assert 1.0 < time.monotonic() - started < 4.0 and len(beats) >= 2 and not said
+    # Never confirmed (the home gone): given up after HOME_CONFIRM_WAIT_S, and said.
+    monkeypatch.setattr(launcher_main, "HOME_CONFIRM_WAIT_S", 1.0)
+    started = time.monotonic()
+    assert not Launcher.wait_for_the_home_to_hear_the_end(joined, FakeMonitor(polls_until_heard=-1), lambda: None)
+    assert 0.9 < time.monotonic() - started < 2.0 and "did not confirm" in said[-1]
+    # The launcher that stops the run waits for nobody's confirmation.
+    home = types.SimpleNamespace(**{**vars(joined), "stops_run": True})
+    assert Launcher.wait_for_the_home_to_hear_the_end(home, FakeMonitor(polls_until_heard=-1), lambda: None)

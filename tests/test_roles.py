@@ -85,6 +85,7 @@ def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port,
     joiner_summary = json.loads((tmp_path / "actors" / "summary.json").read_text())
     assert home_summary["actors"] == [] and home_summary["hub"] and home_summary["failed"] is None
     assert home_summary["hosts_not_confirming_the_stop"] == []  # the joined launcher said it ended
+    assert "did not confirm" not in open(joiner_log).read()  # and it read that the home heard it
     assert home_summary["final_evaluation"]["epoch"] == 3 and (tmp_path / "run" / "final_test.json").exists()
     assert not list((tmp_path / "run" / "logs").glob("actor-*.log"))
     assert joiner_summary["actors"] == ["actor-0"] and joiner_summary["roles"] == ["actor"]

@@ -131,7 +131,8 @@ def test_a_flood_on_its_own_keys_never_freezes_a_process_that_publishes_there():
         flooder.join(timeout=30)
         assert not flooder.is_alive(), "a put into the process's own full inbox held its thread"
         bus.send(bus.keys.stats_of("launcher", "0"), "stats", role="launcher", source="0",
-                 fields={"restarts": 0, "recent_restarts": [], "children": 3, "ended": False, "run_complete": False, "dropped": {}})
+                 fields={"restarts": 0, "recent_restarts": [], "children": 3, "ended": False, "run_complete": False,
+                         "heard_ended": [], "dropped": {}})
         monitor.poll()
         assert monitor.stats["launcher/0"]["children"] == 3  # the newest message is kept
     finally:

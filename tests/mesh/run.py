@@ -21,14 +21,13 @@ again; C's link comes back once A's launcher says it is waiting for C.
 
 Checks: the run ends by itself with exit 0 on every host (C included: it hears the stop
 late); B's launcher saw the run unheard through its cut (summary.json `run_unreachable`); C's last
-outage, the cut at the end, was ended by the stop A sent again; B's and C's actors play
-with weights broadcast after the cut and the restart (the weights cross the mesh again) and
+outage, the cut at the end, was ended by the stop A sent again; each of B's and C's actors
+plays with weights broadcast after the cut and the restart (the weights cross the mesh again) and
 their episodes reach A's recorder; no episode of any actor is missing from A's episode index
 (those made while a host was cut off come from the actors' caches; C's last episodes, made
-after the run's recorder stopped, never reach it); C's summary shows the hub's restart. (A's summary may still name hosts that ended without
-A seeing their last heartbeat, `hosts_not_confirming_the_stop`: a known fault, printed, not
-asserted: docs/RELIABILITY.md.) Needs root (namespaces); fails under
-TGS_CI without it.
+after the run's recorder stopped, never reach it); C's summary shows the hub's restart; A
+heard every host say it ended (`hosts_not_confirming_the_stop` empty) and B and C read that
+it did. Needs root (namespaces); fails under TGS_CI without it.
 """
 from __future__ import annotations
 
@@ -200,11 +199,13 @@ def main() -> int:
         hosts.uncap("c")
         at_rejoin = newest_weights(episodes_by_source(dirs["a"]), ["actor-0", "actor-1", "actor-2", "actor-3"])
         say(f"B's link is back, C's no longer capped (the learner's weights were at version >= {at_rejoin}); "
-            "waiting for B's and C's actors "
-            "to play with newer weights")
-        for host, actors in (("B", ["actor-0", "actor-1"]), ("C", ["actor-2", "actor-3"])):
-            wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), actors) > at_rejoin, 240,
-                       f"an episode of {host}'s actors with weights sent after the cut and the restart", procs)
+            "waiting for each of B's and C's actors to play with newer weights")
+        # Each actor, not only one per host: one of C's once never heard replay's flow again
+        # after its router's restart (a subscription the new router never served) and waited
+        # for credit through the run's end, its heartbeat and token fine.
+        for host, actor in (("B", "actor-0"), ("B", "actor-1"), ("C", "actor-2"), ("C", "actor-3")):
+            wait_until(lambda: newest_weights(episodes_by_source(dirs["a"]), [actor]) > at_rejoin, 240,
+                       f"an episode of {host}'s {actor} with weights sent after the cut and the restart", procs)
         say("B's and C's actors are back, with new weights; waiting for the fourth test epoch")
         wait_until(lambda: test_epochs(dirs["a"]) >= 4, 400, "the fourth test epoch", procs)
         hosts.link("c", up=False)
@@ -237,6 +238,11 @@ def main() -> int:
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
             f"C's outages as C saw them: {c_outages}"
         assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], f"C's restarts: {summaries['c']['restarts']}"
+        # The end's handshake: A heard B and C say they ended, and they read that it did.
+        assert summaries["a"]["hosts_not_confirming_the_stop"] == [], \
+            f"hosts A did not hear end: {summaries['a']['hosts_not_confirming_the_stop']}"
+        for h in "bc":
+            assert "did not confirm" not in open(logs[h], errors="replace").read(), f"{h.upper()} had no word from A"
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
             numbers = sorted(e["episode"] for e in by_source[source])
@@ -247,8 +253,7 @@ def main() -> int:
         say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
             f"C's {c_outages} (its router restarted once; the last ended by the stop A sent again); no episode missing; episodes per actor "
             f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
-            f"messages A's services dropped {summaries['a']['dropped']}; hosts A did not hear confirm the stop "
-            f"{summaries['a']['hosts_not_confirming_the_stop']}")
+            f"messages A's services dropped {summaries['a']['dropped']}")
         return 0
     except (AssertionError, RuntimeError, StopIteration) as error:
         for h in "abc":
