@@ -75,6 +75,7 @@ class ActorService:
                                     [chunks, self.episode_log], source_start=time.time_ns())
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.flow: dict | None = None
+        self.flow_at: float | None = None  # when the newest flow message came (its age is in stats)
         self.steps_since_flow = 0
         self.throttled_s = 0.0
         self.heartbeat = StatsPublisher(bus, role, self.source)
@@ -83,7 +84,7 @@ class ActorService:
     def _take_flow(self) -> None:
         message = self.flow_inbox.latest()
         if message is not None:
-            self.flow, self.steps_since_flow = message, 0
+            self.flow, self.steps_since_flow, self.flow_at = message, 0, time.monotonic()
 
     @property
     def global_step(self) -> int:
@@ -101,7 +102,7 @@ class ActorService:
     def _wait_for_credit(self, stop, check_control) -> bool:
         """Block until the replay server lets this actor insert; False when told to stop."""
         started = time.monotonic()
-        warned = False
+        warn_after = 5.0  # then doubling: a run that is over (or not yet up) is said, not waited on in silence
         while not stop.is_set() and not check_control():
             self._take_flow()
             self.heartbeat.beat(self.stats)
@@ -111,9 +112,11 @@ class ActorService:
                 if self._may_step():
                     self.throttled_s += time.monotonic() - started
                     return True
-            elif not warned and time.monotonic() - started > 5:
-                log.info("waiting for the replay server on %s", self.bus.keys.flow)
-                warned = True
+            waited = time.monotonic() - started
+            if waited > warn_after and (self.flow is None or time.monotonic() - self.flow_at > warn_after):
+                log.info("waiting for the replay server on %s for %.0f s (%s)", self.bus.keys.flow, waited,
+                         "it has not answered yet" if self.flow is None else "it has not been heard since")
+                warn_after *= 2
             time.sleep(0.001)
         return False
 
@@ -125,6 +128,7 @@ class ActorService:
         self._act(stop, check_control)
         if self.stay:  # the budget is spent: wait for the run's stop, beating, instead of exiting
             while not stop.is_set() and not check_control():
+                self._take_flow()  # (its age in stats says this actor still hears the run)
                 self.heartbeat.beat(self.stats)
                 stop.wait(0.2)
         self.close()
@@ -152,6 +156,7 @@ class ActorService:
             "steps": self.loop.steps, "episodes": self.loop.finished, "weight_version": self.policy.version,
             "weight_load_latency_ms": None if self.policy.load_latency is None else round(self.policy.load_latency * 1e3, 2),
             "epsilon": round(self.epsilon(), 4), "throttled_s": round(self.throttled_s, 1),
+            "flow_age_s": None if self.flow_at is None else round(time.monotonic() - self.flow_at, 1),
         }
 
     def close(self) -> None:

@@ -36,10 +36,6 @@ RX_MESSAGE_LIMIT = wire.MAX_MESSAGE_BYTES + (1 << 20)
 UNIX_SOCKET = "unixsock-stream/"  # Zenoh's Unix socket transport; its endpoint is a path
 ACCEPT_PENDING, ACCEPT_TIMEOUT_MS = 4096, 5000  # handshakes under way at once, and how long one may take
 MISS_HEARTBEAT_S = 1.0  # how often a cached publisher tells its subscribers its last sequence number
-ROUTER_CHECK_S = 1.0  # how often a session looks whether its router is another one (a restarted hub)
-# While an inbox subscribes again: time for a delivery that Zenoh began into the old
-# subscription alone (it matched before the new one was declared) to land there.
-RESUBSCRIBE_SETTLE_S = 0.05
 
 
 # Messages whose key names their sender: kind -> (the Keys attribute they live under, the
@@ -295,11 +291,6 @@ class Bus:
             raise Unreachable(str(error).split(" at /")[0]) from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared = []
-        self._inboxes: list[Inbox] = []
-        self._routers: frozenset[str] | None = None  # the router(s) this session last reached
-        self._next_router_check = 0.0
-        self._redeclaring = threading.Lock()
-        self.redeclared = 0  # times this session's subscriptions were declared again (a new router)
         self.dropped: collections.Counter = collections.Counter()
         self._closed = False
 
@@ -319,39 +310,6 @@ class Bus:
         """Whether this session reaches anyone (a router or a peer) right now."""
         info = self.session.info
         return bool(list(info.routers_zid()) or list(info.peers_zid()))
-
-    def check_router(self, now: float | None = None) -> bool:
-        """Declare every subscription again when this session now reaches another router than
-        before (its hub was restarted: a new process, a new Zenoh id); True when it did.
-        Looked at once per ``ROUTER_CHECK_S`` at most, from ``Inbox.poll``.
-
-        Why: a client that reconnects to a restarted router should have its declarations
-        re-sent by Zenoh, and mostly does; but in the mesh test, one actor in two tries had a
-        subscription the restarted hub never served again (its flow never came, so it waited
-        for credit for the rest of the run, heartbeats and token fine; Zenoh 1.10). A fresh
-        declaration is served."""
-        now = time.monotonic() if now is None else now
-        if now < self._next_router_check or self._closed:
-            return False
-        self._next_router_check = now + ROUTER_CHECK_S
-        routers = frozenset(str(z) for z in self.session.info.routers_zid())
-        if not routers:
-            return False  # cut off: wait until it reaches one
-        before, self._routers = self._routers, routers
-        if before is None or routers == before:
-            return False
-        self.redeclare()
-        log.info("reached another router (%s, was %s): declared this session's %d subscription(s) again",
-                 ", ".join(sorted(routers)), ", ".join(sorted(before)), len(self._inboxes))
-        return True
-
-    def redeclare(self) -> None:
-        """Declare every ``subscribe`` inbox's subscription again (what the old ones hold is
-        still read first)."""
-        with self._redeclaring:
-            for inbox in self._inboxes:
-                inbox.redeclare()
-            self.redeclared += 1
 
     # -- sending -------------------------------------------------------------------------------
     def put(self, key: str, payload: bytes) -> None:
@@ -401,27 +359,24 @@ class Bus:
         itself: Zenoh delivers a local put in the putting thread, so a put into a full inbox
         that the same thread drains waits forever (a flood of junk on ``stats/**`` froze the
         launcher's loop that way, in its own heartbeat's put)."""
-        def declare():
-            if latest_only:
-                handler = zenoh.handlers.RingChannel(1)
-            else:
-                handler = zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
-            if not history:
-                subscriber = self.session.declare_subscriber(key, handler)
-                self._declared.append(subscriber)
-                return subscriber, None
-            subscriber = zenoh.ext.declare_advanced_subscriber(
-                self.session, key, handler,
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
-                recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
-            # What recovery could not fetch (gone from the publisher's cache) is counted.
-            misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
-            self._declared += [subscriber, misses]  # (the misses undeclared first: the list closes in reverse)
-            return subscriber, misses
+        if latest_only:
+            handler = zenoh.handlers.RingChannel(1)
+        else:
+            handler = zenoh.handlers.RingChannel(capacity) if drop_oldest else zenoh.handlers.FifoChannel(capacity)
 
-        inbox = Inbox(declare, kind, self)
-        self._inboxes.append(inbox)
-        return inbox
+        if not history:
+            subscriber = self.session.declare_subscriber(key, handler)
+            self._declared.append(subscriber)
+            return Inbox(subscriber, None, kind, self)
+
+        subscriber = zenoh.ext.declare_advanced_subscriber(
+            self.session, key, handler,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+        # What recovery could not fetch (gone from the publisher's cache) is counted.
+        misses = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(256))
+        self._declared += [subscriber, misses]  # (the misses undeclared first: the list closes in reverse)
+        return Inbox(subscriber, misses, kind, self)
 
     def undeclare(self, *entities) -> None:
         """Undeclare entities this bus declared."""
@@ -490,28 +445,10 @@ class Inbox:
     key names: a payload whose own ``role`` or ``source`` disagrees is dropped and counted
     (``sender_mismatch``), so what a receiver reads in those fields is always the key's."""
 
-    def __init__(self, declare, kind, bus: "Bus"):
-        self._declare, self.kind, self.bus = declare, kind, bus
-        self.subscriber, self.misses = declare()  # (``declare``: a new subscription and its miss listener)
+    def __init__(self, subscriber, misses, kind, bus: "Bus"):
+        self.subscriber, self.misses, self.kind, self.bus = subscriber, misses, kind, bus
         self.dropped = bus.dropped
         self._asked: list = []  # reply channels of ask_cached, read before the subscription
-        self._held: collections.deque = collections.deque()  # what a replaced subscription held
-        self._repeats: set = set()  # stamps of those samples, which the new one may hold again
-
-    def redeclare(self) -> None:
-        """Subscribe again (``Bus.check_router``), losing nothing and reading nothing twice:
-        the new subscription is declared before the old one goes, what the old one holds is
-        read first, and a sample both got (same Zenoh timestamp; every session stamps its
-        puts) is read once. (A sample lost once in 2,000 when the old one went at once after
-        the new one was declared: one Zenoh had begun delivering to the old one alone.)"""
-        self._count_misses()
-        old, old_misses = self.subscriber, self.misses
-        self.subscriber, self.misses = self._declare()
-        time.sleep(RESUBSCRIBE_SETTLE_S)
-        while (sample := _try_recv(old)) is not None:
-            self._held.append(sample)
-        self.bus.undeclare(*(e for e in (old_misses, old) if e is not None))
-        self._repeats = {_stamp(s) for s in self._held if s.timestamp is not None}
 
     def ask_cached(self, key: str, first: int, last: int, timeout: float = 10.0) -> None:
         """Ask the cached publishers of ``key`` (``Bus.send_cached``) for their messages
@@ -545,16 +482,7 @@ class Inbox:
                 break  # still under way
             if reply.ok is not None:
                 return reply.ok
-        if self._held:
-            return self._held.popleft()
-        sample = self.subscriber.try_recv()
-        while sample is not None and self._repeats:
-            if sample.timestamp is None or _stamp(sample) not in self._repeats:
-                self._repeats.clear()  # past the samples both subscriptions got: none follow
-                break
-            self._repeats.discard(_stamp(sample))
-            sample = self.subscriber.try_recv()
-        return sample
+        return self.subscriber.try_recv()
 
     def _decode(self, sample) -> dict | None:
         key = str(sample.key_expr)
@@ -571,7 +499,6 @@ class Inbox:
 
     def poll(self, limit: int = 1 << 30) -> Iterator[tuple[str, dict]]:
         """Yield up to ``limit`` (key, message) pairs that are waiting; never blocks."""
-        self.bus.check_router()
         self._count_misses()
         for _ in range(limit):
             sample = self._next_sample()
@@ -596,17 +523,6 @@ class Inbox:
                 return message
             time.sleep(0.002)
         return None
-
-
-def _try_recv(subscriber):
-    try:
-        return subscriber.try_recv()
-    except zenoh.ZError:  # empty and closed
-        return None
-
-
-def _stamp(sample) -> tuple[int, str]:
-    return sample.timestamp.get_time_as_ntp64(), str(sample.timestamp.get_id())
 
 
 class AliveWatcher:

@@ -108,8 +108,10 @@ STATS_FIELDS = {
                      sample_rate=float, credit=int, actors=int, memory_mb=float, refused=dict, snapshot=dict, **_DROPPED),
     "learner": Record(updates=int, version=int, incarnation=int, loss=(float, None), q_mean=(float, None),
                       updates_per_s=float, device=str, wait_s=float, **_DROPPED),
+    # flow_age_s: seconds since its newest flow message (None before the first): an actor that
+    # hears nothing from replay while its launcher does is deaf, and is restarted.
     "actor": Record(steps=int, episodes=int, weight_version=int, weight_load_latency_ms=(float, None), epsilon=float,
-                    throttled_s=float, **_DROPPED),
+                    throttled_s=float, flow_age_s=(float, None), **_DROPPED),
     "evaluator": Record(epochs=int, best=(dict, None), last=(dict, None), weight_version=int, **_DROPPED),
     "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, history_asks=int, episodes_lost=int,
                        **_DROPPED),

@@ -450,11 +450,11 @@ class Launcher:
             self.supervisor.add("actor", ident, self.service_argv("actors", ["--index", str(index)], ident), f"actor/{ident}")
         return bus
 
-    def supervise(self, seen_at: dict[str, float], budget_done: bool = False) -> bool:
+    def supervise(self, seen_at: dict[str, float], budget_done: bool = False, deaf: dict[str, float] | None = None) -> bool:
         """One supervision round; True when the run must stop (a role failed too often)."""
         finished = {"actor"} if budget_done else set()
         failure = self.supervisor.check(self.alive.poll() if self.bus else set(), seen_at, finished,
-                                        bus_up=self.bus is None or self.bus.connected())
+                                        bus_up=self.bus is None or self.bus.connected(), deaf=deaf)
         if failure:
             self.failed = failure
         return failure is not None
@@ -664,7 +664,8 @@ def main(argv=None) -> int:
                 monitor.poll()
                 if launcher.run_over(monitor) or launcher.heard_stop():
                     break
-                if launcher.supervise(monitor.seen_at, budget_done=monitor.env_steps >= c.total_steps):
+                if launcher.supervise(monitor.seen_at, budget_done=monitor.env_steps >= c.total_steps,
+                                      deaf=monitor.deaf_actors()):
                     break
                 restarts = launcher.supervisor.summary()
                 heartbeat.beat(lambda: launcher_stats(launcher, monitor, ended=False))

@@ -24,6 +24,9 @@ from common.results import paper_sr
 
 MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 RUN_UNREACHABLE_S = 5.0  # the run's home unheard this long (its stats come every second): unreachable
+# An actor whose heartbeat says it has heard no flow (replay sends one at least every 0.25 s)
+# for this long, while this launcher has heard replay all along, is deaf (``Monitor.deaf_actors``).
+DEAF_S = 20.0
 
 
 class RunReach:
@@ -87,6 +90,7 @@ class Monitor:
         self.test_episode_inbox = None  # watch_test_episodes
         self.stats: dict[str, dict] = {}
         self.seen_at: dict[str, float] = {}
+        self.heard_since: dict[str, float] = {}  # the start of each source's unbroken stretch of stats
         self.evaluations: list[dict] = []
         self.recent = collections.deque(maxlen=100)  # recent training episodes
         self.training_episodes = 0
@@ -124,9 +128,28 @@ class Monitor:
             raise ValueError(f"more than {MAX_SOURCES} stats sources")
         fields = m["fields"]  # typed by role at decode (wire.STATS_FIELDS; the payload's role is the key's)
         self.stats[key] = fields
-        self.seen_at[key] = time.monotonic()
+        now = time.monotonic()
+        if now - self.seen_at.get(key, float("-inf")) > RUN_UNREACHABLE_S:
+            self.heard_since[key] = now
+        self.seen_at[key] = now
         if self.curves is not None:
             self.curves.stats(role, source, fields, self.env_steps)
+
+    def deaf_actors(self, now: float | None = None) -> dict[str, float]:
+        """Actors (``actor/<id>``: seconds since their newest flow) that have heard no flow for
+        ``DEAF_S`` seconds while this launcher heard replay all that time, and that beat lately.
+
+        Seen in the mesh test: after its router's restart one actor in two tries never heard
+        replay's flow again, nor did its episodes reach the run, while its heartbeat and token
+        reached its own launcher and its sibling actor on the same router was fine; it waited for
+        credit for the rest of the run. A new session (a restart) is served again."""
+        now = time.monotonic() if now is None else now
+        home = "replay/0"
+        if now - self.seen_at.get(home, float("-inf")) > 2.0 or now - self.heard_since.get(home, now) < DEAF_S + 2.0:
+            return {}
+        return {key: fields["flow_age_s"] for key, fields in self.stats.items()
+                if key.startswith("actor/") and now - self.seen_at[key] < 2.0
+                and isinstance(fields.get("flow_age_s"), (int, float)) and fields["flow_age_s"] > DEAF_S}
 
     def _evaluation(self, fields: dict) -> None:
         self.evaluations.append(fields)

@@ -88,7 +88,8 @@ def _actors(stats: dict) -> list[str]:
     for key in sorted(k for k in stats if k.startswith("actor/")):
         a = stats[key]
         lines.append(f"{key}: {a['steps']:,} steps, {a['episodes']:,} episodes, weights v{a['weight_version']} "
-                     f"(load latency {a['weight_load_latency_ms']} ms), epsilon {a['epsilon']}, throttled {a['throttled_s']} s")
+                     f"(load latency {a['weight_load_latency_ms']} ms), epsilon {a['epsilon']}, throttled {a['throttled_s']} s, "
+                     f"newest flow {a['flow_age_s']} s ago")
     return lines
 
 

@@ -22,6 +22,9 @@ Semantics, per supervised child:
   is cut off (its hub restarting) is the bus's, not the services': nobody is judged hung
   then, and the count starts again once the launcher is back on the bus (else a launcher cut
   off for longer than the hang timeout would kill every service as it came back).
+* **Deaf**: it beats, but says it has heard nothing from the run for long while this launcher
+  hears the run (``deaf``, from ``Monitor.deaf_actors``): its session lost its routes (seen
+  after a router's restart). It is killed and restarted like a hung one.
 * **Restart** after a backoff of ``backoff_start * 2^(k-1)`` seconds (capped at
   ``backoff_max``) for the k-th failure of that role within ``failure_window``; same command
   line, same log file (appended).
@@ -94,9 +97,10 @@ class Supervisor:
         return [c for c in self.children if c.proc is not None and c.proc.poll() is None]
 
     def check(self, alive: set[str], seen_at: dict[str, float], finished: set[str] = frozenset(),
-              bus_up: bool = True) -> str | None:
-        """One round: notice dead and hung children, restart those whose backoff is over.
-        ``bus_up``: whether the launcher's own session reaches the bus now.
+              bus_up: bool = True, deaf: dict[str, float] | None = None) -> str | None:
+        """One round: notice dead, hung and deaf children, restart those whose backoff is over.
+        ``bus_up``: whether the launcher's own session reaches the bus now; ``deaf``: the
+        heartbeats (role/id) of services deaf to the run, with how long they have been.
         Returns a message when a role has failed too often (the run should stop)."""
         now = self.clock()
         if not bus_up:
@@ -107,6 +111,8 @@ class Supervisor:
             code = child.proc.poll()
             if code is None:
                 reason = self._hung(child, alive, seen_at, now)
+                if reason is None and child.heartbeat in (deaf or {}):
+                    reason = f"deaf: heard nothing from replay for {deaf[child.heartbeat]:.0f} s while this launcher did"
                 if reason is None:
                     continue
                 kill_showing_stacks(child.proc)

@@ -588,3 +588,34 @@ def test_a_joined_launcher_keeps_its_router_up_until_the_home_confirms_it_heard_
     # The launcher that stops the run waits for nobody's confirmation.
     home = types.SimpleNamespace(**{**vars(joined), "stops_run": True})
     assert Launcher.wait_for_the_home_to_hear_the_end(home, FakeMonitor(polls_until_heard=-1), lambda: None)
+
+
+def test_a_deaf_actor_is_restarted_and_deafness_needs_the_run_heard_all_along():
+    """An actor that beats but has heard no flow for DEAF_S while this launcher heard replay
+    the whole time is killed and restarted (after a router's restart one actor's session was
+    never served again); one cut off with its launcher (a link down), one that just started,
+    or one whose stats are old is not judged deaf."""
+    from launcher.monitor import DEAF_S, Monitor
+
+    supervisor, clock, spawned, lines = make_supervisor(hang_timeout=60, backoff_start=0)
+    actor = supervisor.add("actor", "actor-0", ["actors"], "actor/actor-0")
+    seen = {"actor/actor-0": clock.now}
+    assert supervisor.check({"actor/actor-0"}, seen, deaf={}) is None and not actor.proc.killed
+    first = actor.proc
+    supervisor.check({"actor/actor-0"}, seen, deaf={"actor/actor-0": 31.0})
+    assert first.killed and "deaf: heard nothing from replay for 31 s" in lines[-1]
+    supervisor.check({"actor/actor-0"}, seen)
+    assert spawned.count("actor-0") == 2 and supervisor.restarts[-1]["reason"].startswith("deaf")
+
+    monitor = Monitor.__new__(Monitor)  # the rule alone, without a bus
+    now = 5000.0
+    monitor.stats = {"replay/0": {}, "actor/actor-0": {"flow_age_s": DEAF_S + 5}, "actor/actor-1": {"flow_age_s": 0.1},
+                     "actor/actor-2": {"flow_age_s": None}, "actor/actor-3": {"flow_age_s": DEAF_S + 5}}
+    monitor.seen_at = {"replay/0": now - 0.5, "actor/actor-0": now - 0.5, "actor/actor-1": now - 0.5,
+                       "actor/actor-2": now - 0.5, "actor/actor-3": now - 30}
+    monitor.heard_since = {"replay/0": now - 100}
+    assert monitor.deaf_actors(now) == {"actor/actor-0": DEAF_S + 5}  # not 1 (hears), 2 (no flow yet), 3 (stale)
+    monitor.heard_since["replay/0"] = now - 10  # the run heard again only lately (a cut just ended)
+    assert monitor.deaf_actors(now) == {}
+    monitor.heard_since["replay/0"], monitor.seen_at["replay/0"] = now - 100, now - 6  # the run unheard now
+    assert monitor.deaf_actors(now) == {}

@@ -513,7 +513,8 @@ def local_bus():
     bus.close()
 
 
-ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, dropped={})
+ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, flow_age_s=None,
+                   dropped={})
 LEARNER_STATS = dict(updates=7, version=3, incarnation=1, loss=0.1, q_mean=0.2, updates_per_s=10.0, device="cpu", wait_s=0.0,
                      dropped={})
 

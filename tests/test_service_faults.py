@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import msgpack
@@ -81,7 +80,8 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert recorder.get("episodes_lost") == 0, recorder
 
 
-ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, dropped={})
+ACTOR_STATS = dict(steps=1, episodes=1, weight_version=1, weight_load_latency_ms=None, epsilon=0.5, throttled_s=0.0, flow_age_s=None,
+                   dropped={})
 LEARNER_STATS = dict(updates=10**6, version=10**6, incarnation=1, loss=0.0, q_mean=0.0, updates_per_s=100.0, device="cpu",
                      wait_s=0.0, dropped={})
 
@@ -290,78 +290,6 @@ def test_cached_messages_put_while_the_hub_was_down_are_recovered_after_it_is_ba
         collect(set(range(35)), 30)
         assert got == set(range(35)), sorted(set(range(35)) - got)
         assert sink.dropped.get("missed", 0) == 0
-    finally:
-        for bus in (source, sink):
-            if bus is not None:
-                bus.close()
-        for proc in processes:
-            if proc.poll() is None:
-                proc.terminate()
-                proc.wait(timeout=30)
-
-
-def test_a_session_that_reaches_a_restarted_hub_subscribes_again_and_loses_nothing_waiting(tmp_path):
-    """``Bus.check_router``: a client whose hub came back as a new process declares its
-    subscriptions again (in the mesh test an actor's flow subscription was never served again
-    by its restarted hub, so it waited for credit for the rest of the run); messages that
-    waited in a subscription it replaced are still read, once, before the new ones."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-
-    def hub():
-        return subprocess.Popen([sys.executable, "-m", "launcher.hub", "--listen", endpoint], cwd=ROOT,
-                                stdout=open(tmp_path / "hub.log", "ab"), stderr=subprocess.STDOUT)
-
-    processes = [hub()]
-    source = sink = None
-    try:
-        source, sink = (open_bus("again", connect=[endpoint], timeout=30) for _ in range(2))
-        key = source.keys.prefix + "/test/again"
-        fifo, latest = sink.subscribe(key, "flow"), sink.subscribe(key, "flow", latest_only=True)
-
-        def put(numbers):
-            for i in numbers:
-                source.send(key, "flow", inserts=i, env_steps=i, credit=1, actors=1)
-
-        def collect(inbox, count: int) -> list[int]:
-            got: list[int] = []
-            deadline = time.monotonic() + 20
-            while len(got) < count and time.monotonic() < deadline:
-                got += [m["inserts"] for _, m in inbox.poll()]
-                time.sleep(0.05)
-            return got
-
-        assert sink.check_router() is False  # the first router it reaches is no change
-        put(range(5))
-        time.sleep(2.0)  # delivered into the subscription, not yet read
-        sink.redeclare()
-        put(range(5, 8))
-        assert collect(fifo, 8) == list(range(8))  # the replaced subscription's first
-        # Subscribing again while messages stream in: none lost, none read twice, in order.
-        putter = threading.Thread(target=lambda: [put([i]) or time.sleep(0.0005) for i in range(1000, 3000)])
-        putter.start()
-        got: list[int] = []
-        while putter.is_alive():
-            got += [m["inserts"] for _, m in fifo.poll()]
-            sink.redeclare()
-            time.sleep(0.02)
-        putter.join()
-        got += collect(fifo, 2000 - len(got))
-        assert got == list(range(1000, 3000)), (len(got), len(set(got)))
-        redeclared_by_hand = sink.redeclared
-        processes[0].kill()
-        processes[0].wait()
-        processes.append(hub())
-        wait_for(lambda: source.connected() and sink.connected(), 60, what="both sessions back on the new hub")
-
-        def subscribed_again() -> bool:
-            assert not list(fifo.poll())  # (polling is what looks at the router)
-            return sink.redeclared > redeclared_by_hand
-
-        wait_for(subscribed_again, 10, what="the sink subscribing again")
-        put(range(100, 103))
-        assert collect(fifo, 3) == [100, 101, 102]
-        wait_for(lambda: (m := latest.latest()) is not None and m["inserts"] == 102, 10,
-                 what="the newest message in the latest-only inbox")
     finally:
         for bus in (source, sink):
             if bus is not None:

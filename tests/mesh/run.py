@@ -237,7 +237,11 @@ def main() -> int:
         # need, left the run unheard there for 6-34 s: not bounded here.)
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
             f"C's outages as C saw them: {c_outages}"
-        assert [r["name"] for r in summaries["c"]["restarts"]] == ["hub"], f"C's restarts: {summaries['c']['restarts']}"
+        # Its router once; an actor whose session the restarted router no longer served is
+        # restarted as deaf (launcher/monitor.py deaf_actors), and said below.
+        c_restarts = summaries["c"]["restarts"]
+        assert [r["name"] for r in c_restarts if r["name"] == "hub"] == ["hub"] and all(
+            r["name"] == "hub" or r["reason"].startswith("deaf") for r in c_restarts), f"C's restarts: {c_restarts}"
         # The end's handshake: A heard B and C say they ended, and they read that it did.
         assert summaries["a"]["hosts_not_confirming_the_stop"] == [], \
             f"hosts A did not hear end: {summaries['a']['hosts_not_confirming_the_stop']}"
@@ -245,13 +249,15 @@ def main() -> int:
             assert "did not confirm" not in open(logs[h], errors="replace").read(), f"{h.upper()} had no word from A"
         by_source = episodes_by_source(dirs["a"])
         for source in ("actor-0", "actor-1", "actor-2", "actor-3"):
-            numbers = sorted(e["episode"] for e in by_source[source])
-            missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
-            assert not missing, (f"{source}: episodes missing from A's index: {missing[:20]} ({len(missing)}); "
-                                 f"A's services dropped {summaries['a']['dropped']}")
+            for start in sorted({e["source_start"] for e in by_source[source]}):  # each process of it numbers from 0
+                numbers = sorted(e["episode"] for e in by_source[source] if e["source_start"] == start)
+                missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
+                assert not missing, (f"{source} (started {start}): episodes missing from A's index: {missing[:20]} "
+                                     f"({len(missing)}); A's services dropped {summaries['a']['dropped']}")
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
         say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
-            f"C's {c_outages} (its router restarted once; the last ended by the stop A sent again); no episode missing; episodes per actor "
+            f"C's {c_outages} (its router restarted once; the last ended by the stop A sent again); C's restarts "
+            f"{[(r['name'], r['reason']) for r in c_restarts]}; no episode missing; episodes per actor "
             f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
             f"messages A's services dropped {summaries['a']['dropped']}")
         return 0
