@@ -25,7 +25,7 @@ from typing import Iterator
 import zenoh
 import zenoh.ext
 
-from common import wire
+from common import roles, wire
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ def check_sender(role: str, source: str) -> None:
     wire.check_name(role, "role")
     wire.check_name(source)
     claimed = source.split("-", 1)[0]
-    if claimed in wire.ROLES and claimed != role:
+    if claimed in roles.NAMES and claimed != role:
         raise wire.WireError("sender_mismatch", f"{role} {source[:40]!r} takes the name of the {claimed} role")
 
 

@@ -64,6 +64,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common.roles import ROSTER
+
 SCHEMA_VERSION = 4
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _DTYPES = {"u1": np.uint8, "i4": np.int32, "i8": np.int64, "f4": np.float32}
@@ -100,29 +102,9 @@ EPISODE_FIELDS = Record(**{"return": float, "length": int, "success": bool, "OR"
 EVALUATION_FIELDS = Record(epoch=int, env_steps=int, SR=float, SR_paper=float, OR=(float, None), episodes=int,
                            weight_version=int,
                            best_epoch=(int, None), best_SR=(float, None), best_OR=(float, None))
-# A service's stats, by role (what each service's ``stats()`` returns; ``dropped`` is added by
-# its heartbeat). Stats of other roles are free-form maps.
-_DROPPED = {"dropped": dict}
-STATS_FIELDS = {
-    "replay": Record(size=int, capacity=int, inserts=int, env_steps=int, samples=int, insert_rate=float,
-                     sample_rate=float, credit=int, actors=int, memory_mb=float, refused=dict, snapshot=dict, **_DROPPED),
-    "learner": Record(updates=int, version=int, incarnation=int, loss=(float, None), q_mean=(float, None),
-                      updates_per_s=float, device=str, wait_s=float, **_DROPPED),
-    # flow_age_s: seconds since its newest flow message (None before the first): an actor that
-    # hears nothing from replay while its launcher does is deaf, and is restarted.
-    "actor": Record(steps=int, episodes=int, weight_version=int, weight_load_latency_ms=(float, None), epsilon=float,
-                    throttled_s=float, flow_age_s=(float, None), **_DROPPED),
-    "evaluator": Record(epochs=int, best=(dict, None), last=(dict, None), weight_version=int, **_DROPPED),
-    "recorder": Record(episodes=int, steps=int, open_files=int, repeats_skipped=int, history_asks=int, episodes_lost=int,
-                       **_DROPPED),
-    # ended: its last beat, sent as it ends (the run's home waits for joined hosts to say so);
-    # run_complete: the run's final test epoch is in, as this launcher knows (a host cut off
-    # when it went by learns it from the home's last beat, sent again with the stop);
-    # heard_ended: from the launcher that stops the run, the stats ids of the launchers it has
-    # heard say ``ended`` (a joined host keeps its router up until it is named there).
-    "launcher": Record(restarts=int, recent_restarts=list, children=int, ended=bool, run_complete=bool,
-                       heard_ended=list, **_DROPPED),
-}
+# A service's stats, by role (what each service's ``stats()`` returns, from the roster;
+# ``dropped`` is added by its heartbeat). Stats of other roles are free-form maps.
+STATS_FIELDS = {role.name: Record(**role.stats, dropped=dict) for role in ROSTER}
 
 A = Array
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -288,7 +270,6 @@ def _check_scalar(value: Any, expected, name: str) -> None:
         raise WireError("bad_field", f"{name} is not {'a finite number' if expected is float else expected.__name__}")
 
 
-ROLES = ("launcher", "replay", "learner", "evaluator", "recorder", "actor")
 MAX_NAME = 128  # a sender's id (an actor's, a test set's) in a key and in the files named after it
 
 

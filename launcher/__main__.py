@@ -73,21 +73,22 @@ from common.service import (PARENT_ENV, StatsPublisher, add_zenoh_config_argumen
                             kill_showing_stacks, make_run_dir)
 from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
                             read_evaluations, read_final_test, test_table)
-from common.wire import ROLES as BUS_ROLES, WireError, check_name
+from common import roles
+from common.wire import WireError, check_name
 from launcher.curves import TrainingCurves
 from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
 from launcher.monitor import Monitor, RunReach
 from launcher.supervisor import Supervisor
 
-STOP_ORDER = ("actor", "evaluator", "recorder", "learner", "replay", "hub")
+STOP_ORDER = (*sorted(roles.SUPERVISED, key=lambda name: roles.BY_NAME[name].stop_rank), "hub")
 # The live view outlasts the services: their last stats are drawn, then the curves close.
 LAST_TO_STOP = ("web",)
 # How long a joined launcher keeps its router up at its end for the run's home to confirm that
 # it heard this launcher's last heartbeat (``heard_ended``).
 HOME_CONFIRM_WAIT_S = 5.0
-# The roles a launcher can supervise (--roles): every role on the bus but the launcher's own, in
-# the order they start. The hub is none of them: the launcher without --connect starts it.
-ROLES = tuple(role for role in BUS_ROLES if role != "launcher")
+# The roles a launcher can supervise (--roles), in the order they start (the roster's). The hub
+# is none of them: the launcher without --connect starts it.
+ROLES = roles.SUPERVISED
 
 
 def _check_web(args) -> None:
@@ -352,13 +353,14 @@ class Launcher:
         if self.socket_dir:
             shutil.rmtree(self.socket_dir, ignore_errors=True)
 
-    def service_argv(self, module: str, extra=(), ident: str | None = None) -> list[str]:
-        argv = [module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
+    def service_argv(self, role: str, extra=(), ident: str | None = None) -> list[str]:
+        """The command line (after ``python -m``) of a service of ``role`` (an actor's: ``ident``)."""
+        argv = [roles.BY_NAME[role].module, "--connect", self.connect, "--run", self.run, "--run-dir", self.run_dir,
                 "--config-json", self.config.to_json(), *extra]
-        zenoh_config = self.zenoh_config({"actors": "actor"}.get(module, module), ident)
+        zenoh_config = self.zenoh_config(role, ident)
         if zenoh_config:
             argv += ["--zenoh-config", zenoh_config]
-        if self.args.no_episode_logs and module in ("actors", "evaluator"):
+        if self.args.no_episode_logs and role in ("actor", "evaluator"):
             argv.append("--no-episode-logs")
         return argv
 
@@ -425,14 +427,12 @@ class Launcher:
             self.config = config_from_bus(bus, self.stopping)  # as a remote actor takes it
             if self.config is None:
                 return None
-        for role in ("replay", "learner", "evaluator"):
-            if role in self.roles:
-                self.supervisor.add(role, role, self.service_argv(role), f"{role}/0")
-        needed = {"replay/0", "learner/0", "evaluator/0"}
-        if "recorder" in self.roles and not self.args.no_episode_logs:
-            self.supervisor.add("recorder", "recorder", self.service_argv("recorder", ["--rrd-every", str(self.args.rrd_every)]),
-                                "recorder/0")
-            needed.add("recorder/0")
+        needed = {role.only for role in roles.ROSTER if role.before_actors}  # here or on other hosts
+        for role in roles.ROSTER:
+            if role.single and role.name in self.roles and not (role.name == "recorder" and self.args.no_episode_logs):
+                extra = ["--rrd-every", str(self.args.rrd_every)] if role.name == "recorder" else []
+                self.supervisor.add(role.name, role.name, self.service_argv(role.name, extra), role.only)
+                needed.add(role.only)
         if "actor" not in self.roles:
             return bus
         # Actors start once the others are up (here or on other hosts), so that no early epoch
@@ -447,7 +447,7 @@ class Launcher:
                 raise SystemExit(f"error: {missing} did not come up within 120 s; see {self.run_dir}/logs{elsewhere}")
             time.sleep(0.2)
         for index, ident in enumerate(self.actor_ids(), start=self.args.first_actor):
-            self.supervisor.add("actor", ident, self.service_argv("actors", ["--index", str(index)], ident), f"actor/{ident}")
+            self.supervisor.add("actor", ident, self.service_argv("actor", ["--index", str(index)], ident), f"actor/{ident}")
         return bus
 
     def supervise(self, seen_at: dict[str, float], budget_done: bool = False, deaf: dict[str, float] | None = None) -> bool:
@@ -468,7 +468,7 @@ class Launcher:
             return True
         if any(fields.get("run_complete") for fields in other_launchers(monitor, self.stats_id).values()):
             return True
-        last = monitor.stats.get("evaluator/0", {}).get("last") or {}  # for a launcher that joined after it went by
+        last = monitor.stats.get(roles.EVALUATOR, {}).get("last") or {}  # for a launcher that joined after it went by
         if isinstance(last.get("epoch"), int) and last["epoch"] >= self.config.final_epoch:
             return True
         evaluator = next((c for c in self.supervisor.children if c.role == "evaluator"), None)
@@ -484,7 +484,7 @@ class Launcher:
             return False
         if "evaluator" not in self.roles:
             # Its stop, or its token gone once the final epoch is in: the end does not hang on one message.
-            return self.heard_stop() or "evaluator/0" not in self.alive.poll()
+            return self.heard_stop() or roles.EVALUATOR not in self.alive.poll()
         return self.config.final_test_episodes == 0 or final_test_done(self.run_dir, self.config.final_epoch)
 
     def heard_stop(self) -> bool:
@@ -654,7 +654,7 @@ def main(argv=None) -> int:
             # A continued run starts where its replay snapshot is: wait briefly for replay's
             # first stats so the bar's rate counts only this session's steps.
             deadline = time.monotonic() + 10
-            while launcher.continued and "replay/0" not in monitor.stats and time.monotonic() < deadline:
+            while launcher.continued and roles.REPLAY not in monitor.stats and time.monotonic() < deadline:
                 monitor.poll()
                 time.sleep(0.1)
             # On a terminal the bar redraws in place; in a log file, a line every 15 s.

@@ -19,6 +19,7 @@ import collections
 import json
 import time
 
+from common import roles
 from common.bus import Bus
 from common.results import paper_sr
 
@@ -39,7 +40,7 @@ class RunReach:
     this launcher began to watch the run); ``close`` keeps one still open at the end, with
     ``ongoing`` unless the run's stop came through it (``stop_heard``: the link was back)."""
 
-    def __init__(self, say, home: str = "replay/0", after: float = RUN_UNREACHABLE_S):
+    def __init__(self, say, home: str = roles.REPLAY, after: float = RUN_UNREACHABLE_S):
         self.say, self.home, self.after = say, home, after
         self.started = time.monotonic()
         self.outages: list[dict] = []
@@ -144,8 +145,8 @@ class Monitor:
         reached its own launcher and its sibling actor on the same router was fine; it waited for
         credit for the rest of the run. A new session (a restart) is served again."""
         now = time.monotonic() if now is None else now
-        home = "replay/0"
-        if now - self.seen_at.get(home, float("-inf")) > 2.0 or now - self.heard_since.get(home, now) < DEAF_S + 2.0:
+        if (now - self.seen_at.get(roles.REPLAY, float("-inf")) > 2.0
+                or now - self.heard_since.get(roles.REPLAY, now) < DEAF_S + 2.0):
             return {}
         return {key: fields["flow_age_s"] for key, fields in self.stats.items()
                 if key.startswith("actor/") and now - self.seen_at[key] < 2.0
@@ -165,11 +166,11 @@ class Monitor:
     @property
     def env_steps(self) -> int:
         evaluated = self.evaluations[-1]["env_steps"] if self.evaluations else 0
-        return max(int(self.stats.get("replay/0", {}).get("env_steps", 0)), evaluated)
+        return max(int(self.stats.get(roles.REPLAY, {}).get("env_steps", 0)), evaluated)
 
     def postfix(self) -> dict:
-        learner = self.stats.get("learner/0", {})
-        replay = self.stats.get("replay/0", {})
+        learner = self.stats.get(roles.LEARNER, {})
+        replay = self.stats.get(roles.REPLAY, {})
         last = self.evaluations[-1] if self.evaluations else None
         recent = list(self.recent)
         eps = [a["epsilon"] for k, a in self.stats.items() if k.startswith("actor/") and "epsilon" in a]

@@ -12,7 +12,7 @@ Writes, into a directory only its owner can read (files 0600):
   dictionary: one user per role, and one per actor id given (``--actors N``, ``--actor ID``);
 - ``router.json5``: the router's Zenoh config (the embedded hub's, or ``zenohd -c``'s):
   TLS only, user/password authentication, and access control that denies by default and
-  allows each role exactly what it does on the bus (``PERMISSIONS`` below);
+  allows each role exactly what it does on the bus (the roster's permissions, common/roles.py);
 - ``<role>.json5`` for each role: a client config with the router's endpoint, the CA to
   check it against (inline), and that role's user and password: the one file a service
   needs, here or on another machine (``--zenoh-config``);
@@ -38,64 +38,10 @@ import os
 import secrets
 import sys
 
-from common.wire import ROLES  # launcher, replay, learner, evaluator, recorder, actor
+from common.roles import NAMES as ROLES, ROSTER  # launcher, replay, learner, evaluator, recorder, actor
 
-# What each role does on the bus: "NAME[/REST]" is the key ``Keys(run).NAME`` (common/bus.py)
-# followed by REST, e.g. "stats/replay/*" is ``Keys(run).stats + "/replay/*"``.
-# publish: put; subscribe: receive puts; answer: a queryable; ask: query one; token: hold
-# a liveliness token; watch: see tokens. "episode_logs/..." go through Zenoh advanced
-# publishers, whose caches and presence live under "<key>/@adv/..." (ADVANCED below).
-# "{id}" is the actor's own id for an actor with an identity of its own (its username), "*"
-# for the shared actor identity. Every key a receiver takes a sender from names it
-# (common/bus.py SENDER_KEYS), so these rules are what makes the key the truth.
-PERMISSIONS: dict[str, dict[str, list[str]]] = {
-    "launcher": {  # the operator: starts and stops the run, watches it
-        "publish": ["control", "stats/launcher/*"],
-        "subscribe": ["control", "stats/**", "evaluation", "episodes/**", "flow",
-                      "episode_logs/evaluator/*"],  # the test episodes, for --web
-        "ask": ["config"],
-        "watch": ["alive/**"],
-    },
-    "replay": {
-        "publish": ["flow", "stats/replay/*"],
-        "subscribe": ["transitions/*", "priorities", "control"],
-        "answer": ["sample", "config"],
-        "token": ["alive/replay/*"],
-        "watch": ["alive/replay/*"],  # its container's healthcheck
-    },
-    "learner": {
-        "publish": ["weights", "priorities", "stats/learner/*"],
-        "subscribe": ["control", "flow"],  # flow: the environment-step clock of the lr schedule
-        "answer": ["weights_latest"],
-        "ask": ["sample", "config"],
-        "token": ["alive/learner/*"],
-        "watch": ["alive/learner/*"],  # its container's healthcheck
-    },
-    "evaluator": {
-        "publish": ["evaluation", "control", "episodes/evaluator/*", "episode_logs/evaluator/*", "stats/evaluator/*"],
-        "subscribe": ["weights", "flow", "control"],
-        "ask": ["weights_latest", "config"],
-        "token": ["alive/evaluator/*"],
-        "watch": ["alive/evaluator/*"],  # its container's healthcheck
-        "advanced_publish": ["episode_logs/evaluator/*"],
-    },
-    "recorder": {
-        "publish": ["stats/recorder/*"],
-        "subscribe": ["episode_logs/**", "control"],
-        "ask": ["config"],
-        "token": ["alive/recorder/*"],
-        "watch": ["alive/recorder/*"],  # its container's healthcheck
-        "advanced_subscribe": ["episode_logs/**"],
-    },
-    "actor": {
-        "publish": ["transitions/{id}", "episodes/actor/{id}", "episode_logs/actor/{id}", "stats/actor/{id}"],
-        "subscribe": ["weights", "flow", "control"],
-        "ask": ["weights_latest", "config"],
-        "token": ["alive/actor/{id}"],
-        "watch": ["alive/actor/{id}"],  # its container's healthcheck
-        "advanced_publish": ["episode_logs/actor/{id}"],
-    },
-}
+# What each role does on the bus: the roster's (common/roles.py, where the notation is said).
+PERMISSIONS: dict[str, dict[str, list[str]]] = {role.name: role.permissions for role in ROSTER}
 
 # (Zenoh ACL message, flow at the router) for each kind of permission. Ingress is what a
 # role's session sends to the router, egress what the router sends on to it.

@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 
+from common import roles
 from common.bus import Bus, ZenohConfigError, open_bus
 from common.results import describe_best, describe_test_epoch
 from common.service import add_zenoh_config_argument, bus_arguments, container_id
@@ -62,7 +63,7 @@ def _launcher(stats: dict) -> list[str]:
 
 def _replay(stats: dict) -> list[str]:
     lines = []
-    replay = stats.get("replay/0")
+    replay = stats.get(roles.REPLAY)
     if replay:
         lines.append(f"replay: {replay['size']:,}/{replay['capacity']:,} transitions, {replay['env_steps']:,} env steps, {replay['inserts']:,} inserted "
                      f"({replay['insert_rate']:.0f}/s), {replay['samples']:,} sampled ({replay['sample_rate']:.0f}/s), "
@@ -76,7 +77,7 @@ def _replay(stats: dict) -> list[str]:
 
 def _learner(stats: dict) -> list[str]:
     lines = []
-    learner = stats.get("learner/0")
+    learner = stats.get(roles.LEARNER)
     if learner:
         lines.append(f"learner: {learner['updates']:,} updates ({learner['updates_per_s']}/s) on {learner['device']}, "
                      f"weights v{learner['version']}, loss {learner['loss']}, waited {learner['wait_s']} s for data")
@@ -95,7 +96,7 @@ def _actors(stats: dict) -> list[str]:
 
 def _evaluator(stats: dict) -> list[str]:
     lines = []
-    evaluator = stats.get("evaluator/0")
+    evaluator = stats.get(roles.EVALUATOR)
     if evaluator and evaluator.get("last"):
         last = evaluator["last"]
         lines.append(f"{describe_test_epoch(last, 'last test epoch')}; {describe_best(evaluator.get('best'))}")

@@ -67,11 +67,27 @@ def test_compose_has_the_router_and_actor_replicas():
     assert re.search(r"actor:[\s\S]*deploy:\s*\n\s*replicas: \d", text)
 
 
+def test_compose_runs_each_role_of_the_roster_as_the_roster_says():
+    """One service per role the launcher supervises (common/roles.py), named after it, running
+    its module under launcher.keep, its healthcheck asking for its own token; plus the router
+    and the monitor, and nothing else."""
+    from common import roles
+
+    services = yaml.safe_load(open(COMPOSE))["services"]
+    assert sorted(services) == sorted([*roles.SUPERVISED, "zenoh", "monitor"])
+    for name in roles.SUPERVISED:
+        role = roles.BY_NAME[name]
+        assert f"python -m launcher.keep -- {role.module} " in services[name]["command"], name
+        assert services[name]["environment"]["TGS_ALIVE"] == (role.only if role.single else "actor/container"), name
+
+
 def test_every_service_command_starts():
+    from common import roles
+
     modules = sorted(set(re.findall(r"python -m ([\w.]+)", open(COMPOSE).read())))
     assert modules == ["launcher.keep", "launcher.monitor", "launcher.status"]
     kept = sorted(set(re.findall(r"python -m launcher.keep -- ([\w.]+)", open(COMPOSE).read())))
-    assert kept == ["actors", "evaluator", "learner", "recorder", "replay"]
+    assert kept == sorted(roles.BY_NAME[name].module for name in roles.SUPERVISED)
     for module in modules + kept + ["launcher", "launcher.hub", "launcher.together", "launcher.security", "reproduce", "tools.view"]:
         result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=120)
         assert result.returncode == 0 and "usage" in result.stdout, (module, result.stderr[-1000:])

@@ -11,11 +11,12 @@ import subprocess
 import pytest
 import yaml
 
+from common import roles
 from launcher.security import generate
 from tests.helpers import ROOT
 
 K8S = os.path.join(ROOT, "deploy", "k8s")
-HOME_ROLES = ("replay", "learner", "evaluator", "recorder")
+HOME_ROLES = tuple(name for name in roles.SUPERVISED if roles.BY_NAME[name].single)  # replay, learner, evaluator, recorder
 
 
 def kubectl() -> str:
@@ -124,7 +125,7 @@ def test_base_manifests_are_whole_and_consistent():
         assert mounts["/app/runs"] == "runs"
     for role in HOME_ROLES:  # readiness asks the bus for the service's own token
         probe = " ".join(containers[role]["readinessProbe"]["exec"]["command"])
-        assert f"--alive {role}/0 " in probe and "livenessProbe" not in containers[role]
+        assert f"--alive {roles.BY_NAME[role].only} " in probe and "livenessProbe" not in containers[role]
     assert pod_spec(home)["restartPolicy"] == "Never" and home["spec"]["backoffLimit"] == 0
     assert pod_spec(home)["securityContext"]["runAsUser"] == 1000 and pod_spec(home)["securityContext"]["fsGroup"] == 1000
     # Actors: replicas of one Deployment, each under its pod's name; otherwise compose's command.
