@@ -214,6 +214,19 @@ def test_help_lists_the_choices_and_reads_as_plain_text():
     assert "``" not in text
 
 
+def test_every_field_has_its_help_from_the_config_docstring():
+    """The class docstring is the one place each field is explained (flag help is read from
+    it): a field it does not explain, or one it explains that is not a field, is a mistake."""
+    import dataclasses
+
+    from common.config import TrainConfig, _field_help
+
+    helps = _field_help()
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert {name for name in fields if len(helps.get(name, "")) < 10} == set()
+    assert set(helps) - fields == set()
+
+
 def test_a_config_file_counts_as_configuration_given(tmp_path):
     parser = argparse.ArgumentParser()
     add_config_arguments(parser)
