@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import threading
 
-import threadpoolctl
 import torch
 
 from common.bus import Bus, ZenohConfigError
@@ -24,9 +23,8 @@ def main(argv=None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("roles", nargs="+", choices=ROLES, help="services to run in this process")
     args = parser.parse_args(argv)
-    config, run, run_dir = setup(args, "+".join(args.roles))
+    config, run, run_dir = setup(args, "+".join(args.roles))  # (one BLAS thread, as every service)
     torch.set_num_threads(1)
-    threadpoolctl.threadpool_limits(1, user_api="blas")  # as every service (common/service.py)
     stop = stop_on_signals()
     where = bus_arguments(args)
     if where["listen"] and not args.connect:  # this process is the hub
@@ -41,9 +39,9 @@ def main(argv=None) -> None:
 
         services.append(("replay", ReplayServer(config, bus, run_dir=run_dir)))
     if "learner" in args.roles:
-        from learner.service import LearnerService, pick_device
+        from learner.service import learner_for
 
-        services.append(("learner", LearnerService(config, bus, run_dir, pick_device(config.device))))
+        services.append(("learner", learner_for(config, bus, run_dir)))  # refuses as python -m learner does
     if "evaluator" in args.roles:
         from evaluator.service import Evaluator
 

@@ -61,6 +61,20 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def learner_for(config: TrainConfig, bus: Bus, run_dir: str) -> "LearnerService":
+    """The run's learner service, however it is started (``python -m learner``,
+    ``launcher.together``), or the refusal of a configuration it cannot start from (a device
+    this torch cannot use, initial weights it cannot load: ``refuse_configuration``, exit 78,
+    which a supervisor does not restart: restarting would not help)."""
+    try:
+        device = pick_device(config.device)
+        if device.type == "cpu":
+            torch.set_num_threads(1)  # small networks; several processes share the cores
+        return LearnerService(config, bus, run_dir, device)
+    except ValueError as error:
+        refuse_configuration(str(error))
+
+
 class LearnerService:
     def __init__(self, config: TrainConfig, bus: Bus, run_dir: str, device: torch.device):
         self.config, self.bus, self.run_dir = config, bus, run_dir
