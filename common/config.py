@@ -582,7 +582,7 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-CONFIG_FILE_TYPES = (".json", ".toml")
+CONFIG_FILE_TYPES = (".json", ".toml", ".yaml", ".yml")
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -598,7 +598,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     whole = group.add_mutually_exclusive_group()
     whole.add_argument("--config", metavar="FILE",
                        help="a configuration file: JSON (a run's config.json, or a run directory for its config.json) "
-                            "or TOML (.toml), TrainConfig field names as keys; flags override it. A saved config.json "
+                            "or TOML (.toml) or YAML (.yaml, .yml), TrainConfig field names as keys; flags override it. A saved config.json "
                             "holds every derived value too (replay_capacity, lr_final ...): they stay as saved when a "
                             "flag changes what they were derived from")
     whole.add_argument("--config-json", metavar="TEXT", help="a whole TrainConfig as JSON text (flags override it)")
@@ -640,10 +640,22 @@ def _read_config_file(path: str) -> dict:
         path = os.path.join(path, "config.json")
     extension = os.path.splitext(path)[1].lower()
     if extension not in CONFIG_FILE_TYPES:
-        # YAML would need PyYAML, which the pinned environment does not have
         raise ValueError(f"a configuration file is {' or '.join(CONFIG_FILE_TYPES)}, got {path!r}")
     with open(path, "rb") as f:
-        return tomllib.load(f) if extension == ".toml" else json.load(f)
+        if extension == ".toml":
+            data = tomllib.load(f)
+        elif extension in (".yaml", ".yml"):
+            import yaml  # only here: every service imports this module
+
+            try:
+                data = yaml.safe_load(f)
+            except yaml.YAMLError as error:
+                raise ValueError(f"not YAML: {error}") from None
+        else:
+            data = json.load(f)
+    if not isinstance(data, dict):
+        raise ValueError(f"it holds a {type(data).__name__}, not a mapping of TrainConfig fields")
+    return data
 
 
 def _whole_config(args: argparse.Namespace) -> tuple[str, dict]:

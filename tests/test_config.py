@@ -123,7 +123,7 @@ def test_a_saved_config_with_a_since_removed_option_loads_only_where_it_changed_
             TrainConfig.from_json(json.dumps({**saved, name: "other"}))
 
 
-def test_a_config_file_in_json_or_toml_gives_the_whole_configuration_and_flags_override_it(tmp_path):
+def test_a_config_file_in_json_toml_or_yaml_gives_the_whole_configuration_and_flags_override_it(tmp_path):
     saved = TrainConfig(task="stacking-3", reward="distance", her=True, hidden=(32, 16)).resolve()
     run = tmp_path / "run"
     run.mkdir()
@@ -136,6 +136,9 @@ def test_a_config_file_in_json_or_toml_gives_the_whole_configuration_and_flags_o
     c = parse("--config", str(toml), "--no-prioritized")
     assert c.task == "stacking:random-3" and c.hidden == (64, 64) and c.lr == 1.0 and not c.prioritized
     assert c.lr_final == pytest.approx(0.1)  # fields the file leaves out are derived as usual
+    yaml_file = tmp_path / "run.yml"
+    yaml_file.write_text("task: stacking:random-3\nreward: overlap\nhidden: [64, 64]\nlr: 1\nprioritized: true\n")
+    assert parse("--config", str(yaml_file), "--no-prioritized") == c  # the same configuration as the TOML's
 
 
 @pytest.mark.parametrize(
@@ -157,11 +160,16 @@ def test_a_bad_config_file_is_an_error_naming_the_file_and_the_field(tmp_path, t
     assert message.format(path=path) in str(info.value)
 
 
-def test_config_files_are_json_or_toml_and_config_json_takes_text_not_a_path(tmp_path):
-    path = tmp_path / "run.yaml"
-    path.write_text("task: stacking-3\n")
-    with pytest.raises(SystemExit, match=r"is \.json or \.toml"):
+def test_config_files_are_json_toml_or_yaml_and_config_json_takes_text_not_a_path(tmp_path):
+    path = tmp_path / "run.ini"
+    path.write_text("task = stacking-3\n")
+    with pytest.raises(SystemExit, match=r"is \.json or \.toml or \.yaml or \.yml, got"):
         parse("--config", str(path))
+    for text, said in (("- stacking-3\n", "holds a list, not a mapping"), ("task: [\n", "not YAML")):
+        path = tmp_path / "run.yaml"
+        path.write_text(text)
+        with pytest.raises(SystemExit, match=f"error: --config {path}: .*{said}"):
+            parse("--config", str(path))
     with pytest.raises(SystemExit, match="cannot read it"):
         parse("--config", str(tmp_path / "absent.json"))
     saved = tmp_path / "config.json"
