@@ -54,7 +54,11 @@ class TrainingCurves:
         if connect_url:
             sinks.append(rr.GrpcSink(connect_url))
         self.rec.set_sinks(*sinks)
-        views = [rrb.TimeSeriesView(origin=o, name=n) for o, n in PLOTS]
+        # Each plot's x axis spans the whole run, not a window that follows the newest step (the
+        # viewer's default while live, which left only the last ~1,000 steps of each curve).
+        whole_run = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                          end=rrb.TimeRangeBoundary.infinite()))
+        views = [rrb.TimeSeriesView(origin=o, name=n, axis_x=whole_run) for o, n in PLOTS]
         self.live = None
         if live_episodes:
             self.live = rr.RecordingStream("target-stacking", recording_id=f"{run}-training")
