@@ -547,7 +547,7 @@ class Launcher:
             launchers = other_launchers(monitor, self.stats_id)
             waiting = sorted(key for key, fields in launchers.items()
                              if not fields.get("ended") and now - monitor.seen_at[key] < self.args.run_lost_timeout)
-            ended = {key for key, fields in launchers.items() if fields.get("ended")}
+            ended = heard_ended(self, monitor)
             if ended != confirmed:  # at once: each of them keeps its router up until it reads that it was heard
                 last_beat()
                 confirmed = ended
