@@ -86,6 +86,11 @@ LAST_TO_STOP = ("web",)
 # How long a joined launcher keeps its router up at its end for the run's home to confirm that
 # it heard this launcher's last heartbeat (``heard_ended``).
 HOME_CONFIRM_WAIT_S = 5.0
+# A joined launcher with a router of its own (--router-link) that has not heard the run for this
+# long restarts that router: a fresh link. After a router's restart under load, Zenoh's routing
+# between routers did not always recover (the link up, nothing routed for minutes: the mesh
+# test; upstream eclipse-zenoh/zenoh#1886). During a real cut it costs a second of the local bus.
+RELINK_AFTER_S = 45.0
 # The roles a launcher can supervise (--roles), in the order they start (the roster's). The hub
 # is none of them: the launcher without --connect starts it.
 ROLES = roles.SUPERVISED
@@ -311,6 +316,7 @@ class Launcher:
         self.bus: Bus | None = None
         self.stopping = threading.Event()  # Ctrl-C / SIGTERM
         self.interrupts = 0  # how many: one more cuts the wait for joined hosts short
+        self._relinked_at = 0.0  # the outage's length at this host's last fresh router link
         self.failed: str | None = None
         self.unconfirmed_hosts: list[str] = []  # launchers that never said they heard the run's stop
         self.connect = ""
@@ -595,6 +601,17 @@ class Launcher:
                  "it may wait for this host until its --hosts-stop-wait")
         return False
 
+    def relink_if_unheard(self, reach: RunReach) -> None:
+        """Restart this host's own router (``--router-link``) once the run has been unheard for
+        ``RELINK_AFTER_S`` seconds, and again each ``RELINK_AFTER_S`` it stays so."""
+        unheard = reach.unheard_for()
+        if unheard < self._relinked_at:  # another outage
+            self._relinked_at = 0.0
+        if not self.args.router_link or unheard < RELINK_AFTER_S or unheard - self._relinked_at < RELINK_AFTER_S:
+            return
+        self._relinked_at = unheard
+        self.supervisor.restart("hub", f"the run unheard for {unheard:.0f} s: a fresh link to {self.args.router_link}")
+
     def tail(self, name: str, lines: int = 15) -> str:
         path = os.path.join(self.run_dir, "logs", f"{name}.log")
         try:
@@ -679,6 +696,7 @@ def main(argv=None) -> int:
                     postfix["bus"] = "down"
                 if reach is not None and reach.update(monitor.seen_at):
                     postfix["run"] = "unreachable"
+                    launcher.relink_if_unheard(reach)
                     if reach.unheard_for() > args.run_lost_timeout:
                         launcher.failed = (f"run lost: its home (replay) not heard for {reach.unheard_for():.0f} s "
                                            f"(--run-lost-timeout {args.run_lost_timeout:g}): it ended unheard here, "

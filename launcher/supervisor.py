@@ -163,6 +163,26 @@ class Supervisor:
         self.token_losses.append({"time": round(time.time() - missing, 3), "role": child.role, "name": child.name,
                                   "missing_s": round(missing, 2)})
 
+    def restart(self, name: str, reason: str) -> bool:
+        """Restart the running child ``name`` at once, on purpose: recorded in ``restarts``
+        with ``reason`` but not a failure (it counts toward no give-up). False if it is not
+        running (dead and due for its own restart, or done)."""
+        child = next((c for c in self.children if c.name == name), None)
+        if child is None or child.done or child.restart_at is not None or child.proc.poll() is not None:
+            return False
+        child.proc.terminate()  # (a router that closes says so to the routers it links to)
+        try:
+            child.proc.wait(timeout=5)
+        except Exception:  # subprocess.TimeoutExpired
+            child.proc.kill()
+            child.proc.wait(timeout=10)
+        now = self.clock()
+        self.restarts.append({"time": time.time(), "role": child.role, "name": child.name, "reason": reason,
+                              "restart_in_s": 0.0, "back_after_s": None, "_at": now})
+        self.report(f"{child.name} restarted: {reason}")
+        self._start(child)
+        return True
+
     def _failed(self, child: Child, reason: str, now: float) -> str | None:
         recent = [t for t in self._failures.get(child.role, []) if now - t <= self.failure_window] + [now]
         self._failures[child.role] = recent

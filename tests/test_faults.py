@@ -223,6 +223,9 @@ class FakeProc:
     def kill(self):
         self.killed, self.code = True, -9
 
+    def terminate(self):
+        self.killed, self.code = True, -15
+
     def wait(self, timeout=None):
         return self.code
 
@@ -619,3 +622,37 @@ def test_a_deaf_actor_is_restarted_and_deafness_needs_the_run_heard_all_along():
     assert monitor.deaf_actors(now) == {}
     monitor.heard_since["replay/0"], monitor.seen_at["replay/0"] = now - 100, now - 6  # the run unheard now
     assert monitor.deaf_actors(now) == {}
+
+
+def test_a_restart_on_purpose_is_recorded_and_is_no_failure():
+    supervisor, clock, spawned, lines = make_supervisor(max_failures=2, backoff_start=0)
+    hub = supervisor.add("hub", "hub", ["launcher.hub"], None)
+    for k in range(3):  # more than max_failures: none counts toward giving up
+        first = hub.proc
+        assert supervisor.restart("hub", "a fresh link")
+        assert first.killed and hub.proc is not first and "hub restarted: a fresh link" in lines[-1]
+        assert supervisor.check(set(), {}) is None
+    assert spawned.count("hub") == 4 and [r["reason"] for r in supervisor.summary()] == ["a fresh link"] * 3
+    hub.proc.code = 1  # dead: its own restart is due, not one on purpose
+    assert not supervisor.restart("hub", "a fresh link")
+
+
+def test_a_joined_host_relinks_its_router_when_the_run_stays_unheard():
+    """--router-link: a fresh router link after RELINK_AFTER_S of the run unheard, again each
+    RELINK_AFTER_S it stays so, counted anew for the next outage; never without a router of its own."""
+    import types
+
+    from launcher.__main__ import RELINK_AFTER_S, Launcher
+
+    restarted = []
+    launcher = types.SimpleNamespace(args=types.SimpleNamespace(router_link="tcp/198.18.2.1:7447"), _relinked_at=0.0,
+                                     supervisor=types.SimpleNamespace(restart=lambda name, why: restarted.append((name, why))))
+    reach = types.SimpleNamespace(unheard_for=lambda: unheard)
+    for unheard in (10.0, RELINK_AFTER_S - 1, RELINK_AFTER_S + 1, RELINK_AFTER_S + 30, 2 * RELINK_AFTER_S + 2, 3.0,
+                    RELINK_AFTER_S + 5):
+        Launcher.relink_if_unheard(launcher, reach)
+    assert [name for name, _ in restarted] == ["hub"] * 3 and "the run unheard for 46 s" in restarted[0][1]
+    launcher.args.router_link, restarted[:] = None, []
+    unheard = 10 * RELINK_AFTER_S
+    Launcher.relink_if_unheard(launcher, reach)
+    assert restarted == []

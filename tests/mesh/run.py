@@ -237,11 +237,14 @@ def main() -> int:
         # need, left the run unheard there for 6-34 s: not bounded here.)
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
             f"C's outages as C saw them: {c_outages}"
-        # Its router once; an actor whose session the restarted router no longer served is
-        # restarted as deaf (launcher/monitor.py deaf_actors), and said below.
+        # Its router once, killed; besides, an actor whose session the restarted router no longer
+        # served is restarted as deaf (launcher/monitor.py deaf_actors), and the router again for a
+        # fresh link when the run stays unheard (launcher RELINK_AFTER_S: the cut at the end, or
+        # a link that routes nothing after the restart); all said below.
         c_restarts = summaries["c"]["restarts"]
-        assert [r["name"] for r in c_restarts if r["name"] == "hub"] == ["hub"] and all(
-            r["name"] == "hub" or r["reason"].startswith("deaf") for r in c_restarts), f"C's restarts: {c_restarts}"
+        killed = [r for r in c_restarts if r["name"] == "hub" and r["reason"] == "killed by signal 9"]
+        assert len(killed) == 1 and all(r in killed or r["reason"].startswith(("deaf", "the run unheard"))
+                                        for r in c_restarts), f"C's restarts: {c_restarts}"
         # The end's handshake: A heard B and C say they ended, and they read that it did.
         assert summaries["a"]["hosts_not_confirming_the_stop"] == [], \
             f"hosts A did not hear end: {summaries['a']['hosts_not_confirming_the_stop']}"
@@ -256,7 +259,7 @@ def main() -> int:
                                      f"({len(missing)}); A's services dropped {summaries['a']['dropped']}")
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
         say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
-            f"C's {c_outages} (its router restarted once; the last ended by the stop A sent again); C's restarts "
+            f"C's {c_outages} (the last ended by the stop A sent again); C's restarts "
             f"{[(r['name'], r['reason']) for r in c_restarts]}; no episode missing; episodes per actor "
             f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
             f"messages A's services dropped {summaries['a']['dropped']}")
