@@ -238,13 +238,17 @@ def main() -> int:
         assert c_outages and c_outages[-1].get("ended_by") == "stop" and not any(o.get("ongoing") for o in c_outages), \
             f"C's outages as C saw them: {c_outages}"
         # Its router once, killed; besides, an actor whose session the restarted router no longer
-        # served is restarted as deaf (launcher/monitor.py deaf_actors), and the router again for a
-        # fresh link when the run stays unheard (launcher RELINK_AFTER_S: the cut at the end, or
-        # a link that routes nothing after the restart); all said below.
+        # served is restarted, as deaf (it beats but hears nothing: launcher/monitor.py
+        # deaf_actors) or as hung (not even its heartbeat reached its own launcher: seen once),
+        # and the router again for a fresh link when the run stays unheard (launcher
+        # RELINK_AFTER_S: the cut at the end, or a link that routes nothing after the restart);
+        # all said below. Each actor's play with new weights, checked above, is what counts.
         c_restarts = summaries["c"]["restarts"]
         killed = [r for r in c_restarts if r["name"] == "hub" and r["reason"] == "killed by signal 9"]
-        assert len(killed) == 1 and all(r in killed or r["reason"].startswith(("deaf", "the run unheard"))
-                                        for r in c_restarts), f"C's restarts: {c_restarts}"
+        assert len(killed) == 1 and all(
+            r in killed or (r["role"] == "actor" and r["reason"].startswith(("deaf", "hung")))
+            or (r["name"] == "hub" and r["reason"].startswith("the run unheard")) for r in c_restarts), \
+            f"C's restarts: {c_restarts}"
         # The end's handshake: A heard B and C say they ended, and they read that it did.
         assert summaries["a"]["hosts_not_confirming_the_stop"] == [], \
             f"hosts A did not hear end: {summaries['a']['hosts_not_confirming_the_stop']}"
