@@ -28,6 +28,7 @@ RUN_UNREACHABLE_S = 5.0  # the run's home unheard this long (its stats come ever
 # An actor whose heartbeat says it has heard no flow (replay sends one at least every 0.25 s)
 # for this long, while this launcher has heard replay all along, is deaf (``Monitor.deaf_actors``).
 DEAF_S = 20.0
+FRESH_S = 2.0  # stats this recent count as heard now (every service beats at least once a second)
 
 
 class RunReach:
@@ -145,11 +146,11 @@ class Monitor:
         reached its own launcher and its sibling actor on the same router was fine; it waited for
         credit for the rest of the run. A new session (a restart) is served again."""
         now = time.monotonic() if now is None else now
-        if (now - self.seen_at.get(roles.REPLAY, float("-inf")) > 2.0
-                or now - self.heard_since.get(roles.REPLAY, now) < DEAF_S + 2.0):
+        if (now - self.seen_at.get(roles.REPLAY, float("-inf")) > FRESH_S
+                or now - self.heard_since.get(roles.REPLAY, now) < DEAF_S + FRESH_S):
             return {}
         return {key: fields["flow_age_s"] for key, fields in self.stats.items()
-                if key.startswith("actor/") and now - self.seen_at[key] < 2.0
+                if key.startswith("actor/") and now - self.seen_at[key] < FRESH_S
                 and isinstance(fields.get("flow_age_s"), (int, float)) and fields["flow_age_s"] > DEAF_S}
 
     def _evaluation(self, fields: dict) -> None:
