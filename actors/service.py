@@ -31,7 +31,7 @@ from common.contract import DataContract, frame_pool
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
-from common.service import StatsPublisher
+from common.service import IdleWait, StatsPublisher
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,7 @@ class ActorService:
     def _wait_for_credit(self, stop, check_control) -> bool:
         """Block until the replay server lets this actor insert; False when told to stop."""
         started = time.monotonic()
+        idle = IdleWait(0.0005, 0.002)
         warn_after = 5.0  # then doubling: a run that is over (or not yet up) is said, not waited on in silence
         while not stop.is_set() and not check_control():
             self._take_flow()
@@ -117,7 +118,7 @@ class ActorService:
                 log.info("waiting for the replay server on %s for %.0f s (%s)", self.bus.keys.flow, waited,
                          "it has not answered yet" if self.flow is None else "it has not been heard since")
                 warn_after *= 2
-            time.sleep(0.001)
+            idle.idle()
         return False
 
     # -- acting ---------------------------------------------------------------------------------

@@ -179,6 +179,11 @@ class TrainConfig:
         up to k-1 updates older.
     checkpoint_every: learner updates between checkpoints.
     device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
+    hand_gradients: the plain MLP on a CPU trains through hand-written numpy gradients
+        (learner/mlp_gradients.py: autograd's loss and gradients, checked against it in
+        tests/test_learner.py, ~3x faster at the paper's batch); false: through autograd,
+        as every other network does (to check that learning per step is the same either way:
+        docs/BENCHMARKS.md).
     init_weights: a saved agent (``best.pt``, ``final.pt`` or a learner checkpoint) whose
         network the learner starts from instead of random weights: a curriculum (the 2-block
         agent starts a 3-block run; measured so far, it gained nothing: docs/RESULTS.md) or
@@ -238,6 +243,7 @@ class TrainConfig:
     batches_per_request: int = 4
     checkpoint_every: int = 2000
     device: str = "auto"
+    hand_gradients: bool = True
     init_weights: str = ""
     seed: int = 0
 

@@ -278,6 +278,26 @@ def start_watchdog(timeout: float, stop: threading.Event) -> None:
     threading.Thread(target=watch, name="watchdog", daemon=True).start()
 
 
+class IdleWait:
+    """The sleep of a polling loop with nothing to do: ``shortest`` after work, doubling
+    while idle up to ``longest``. Each wakeup of an idle loop costs a context switch and a
+    round of polls; at a fixed 0.5 ms an idle replay server used 7% of a core. ``busy()``
+    after any work keeps the next message's wait short (at most ``longest`` after a lull)."""
+
+    def __init__(self, shortest: float = 0.0005, longest: float = 0.002):
+        if not 0 < shortest <= longest:
+            raise ValueError(f"need 0 < shortest <= longest, got {shortest} and {longest}")
+        self.shortest, self.longest = shortest, longest
+        self._next = shortest
+
+    def busy(self) -> None:
+        self._next = self.shortest
+
+    def idle(self) -> None:
+        time.sleep(self._next)
+        self._next = min(self.longest, 2 * self._next)
+
+
 class StatsPublisher:
     """A service's ``stats``, published at most every ``every`` seconds.
 

@@ -82,7 +82,7 @@ class QLearner:
         # The plain MLP on a CPU trains through hand-written numpy gradients (the same loss,
         # a third of the time: learner/mlp_gradients.py); everything else through autograd.
         self.gradients = (mlp_gradients.MLPGradients(self.online, self.target, config.double_dqn, config.grad_clip)
-                          if mlp_gradients.supports(self.online, device) else None)
+                          if config.hand_gradients and mlp_gradients.supports(self.online, device) else None)
         if self.gradients is not None:
             mlp_gradients.check_fusable(self.optimizer)
 

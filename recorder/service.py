@@ -37,6 +37,7 @@ comes back.
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import os
 import time
@@ -159,8 +160,8 @@ class Recorder:
         if message["episode"] % self.rrd_every == 0:
             rrd_writer = self._rrd_writer(source, start, message["episode"], message["frames"].shape[1:])
             rrd, rrd_step = rrd_writer.path, rrd_writer.write(meta, message)
-        append_index(self.index_path, dict(meta, mcap=os.path.relpath(writer.path, self.root),
-                                           rrd=os.path.relpath(rrd, self.root) if rrd else None, rrd_step=rrd_step))
+        append_index(self.index_path, dict(meta, mcap=_relative(writer.path, self.root),
+                                           rrd=_relative(rrd, self.root) if rrd else None, rrd_step=rrd_step))
         self.written[key] = None
         while len(self.written) > MAX_REMEMBERED:
             self.written.popitem(last=False)
@@ -232,6 +233,12 @@ class Recorder:
                 self.write_or_drop(message)
         finally:
             self.close()
+
+
+@functools.lru_cache(maxsize=4 * MAX_OPEN_FILES)
+def _relative(path: str, root: str) -> str:
+    """``os.path.relpath``, once per file: it took a twentieth of an episode's write."""
+    return os.path.relpath(path, root)
 
 
 def _episode_id(entry: dict) -> tuple:

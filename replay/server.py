@@ -7,7 +7,8 @@
   limiter allows it, else with ``refused`` (``min_size`` or ``rate_limited``); the learner
   retries;
 * publishes ``flow`` (the insert credit actors obey, and the run's environment-step clock)
-  whenever it changes, and ``stats`` every half second;
+  when it changes, at most every ``FLOW_EVERY_S`` (and at least every 0.25 s), and ``stats``
+  every half second;
 * snapshots buffer and counters to ``<run-dir>/replay-snapshot.npz`` every
   ``replay_snapshot_every`` seconds and at stop, and restores the newest one at start
   (``replay/snapshot.py``: what is kept, what can be lost);
@@ -28,7 +29,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import StatsPublisher, refuse_configuration
+from common.service import IdleWait, StatsPublisher, refuse_configuration
 from replay import snapshot
 from replay.buffer import OrphanChunk, ReplayBuffer
 from replay.rate_limiter import SampleToInsertRatio
@@ -36,6 +37,12 @@ from replay.rate_limiter import SampleToInsertRatio
 log = logging.getLogger(__name__)
 MAX_TRACKED_ACTORS = 1024
 
+
+# A message costs ~0.2-0.5 ms of CPU across sender, hub and receivers on a 2-core machine, and
+# each flow goes to every actor and the learner: at one per change (up to 200/s) flow was the
+# bus's second busiest key. 50/s still gives an actor fresh credit long before its share of the
+# limiter's slack (thousands of inserts) is spent.
+FLOW_EVERY_S = 0.02
 
 # Chunks of transitions waiting to be inserted; a full inbox holds the actors back.
 TRANSITIONS_INBOX = 512
@@ -156,7 +163,7 @@ class ReplayServer:
     def publish_flow(self, force: bool = False) -> None:
         flow = (self.limiter.inserts, self.buffer.env_steps, self.limiter.insert_credit(), self.active_actors())
         now = time.monotonic()
-        if force or (flow != self._last_flow and now - self._last_flow_time > 0.005) or now - self._last_flow_time > 0.25:
+        if force or (flow != self._last_flow and now - self._last_flow_time > FLOW_EVERY_S) or now - self._last_flow_time > 0.25:
             self.bus.send(self.bus.keys.flow, "flow", inserts=flow[0], env_steps=flow[1], credit=flow[2], actors=flow[3])
             self._last_flow, self._last_flow_time = flow, now
 
@@ -177,6 +184,7 @@ class ReplayServer:
     def run(self, stop, check_control=lambda: False) -> None:
         every = self.config.replay_snapshot_every
         last_snapshot = time.monotonic()
+        idle = IdleWait()
         try:
             while not stop.is_set() and not check_control():
                 busy = False
@@ -201,8 +209,10 @@ class ReplayServer:
                 if every > 0 and time.monotonic() - last_snapshot >= every:
                     self.save_snapshot()
                     last_snapshot = time.monotonic()
-                if not busy:
-                    time.sleep(0.0005)
+                if busy:
+                    idle.busy()
+                else:
+                    idle.idle()
             for _, message in self.inbox.poll(TRANSITIONS_INBOX):  # what had arrived goes into the snapshot
                 self.insert(message)
         finally:

@@ -656,3 +656,18 @@ def test_a_joined_host_relinks_its_router_when_the_run_stays_unheard():
     unheard = 10 * RELINK_AFTER_S
     Launcher.relink_if_unheard(launcher, reach)
     assert restarted == []
+
+
+def test_an_idle_loop_sleeps_longer_the_longer_it_is_idle_and_short_again_after_work(monkeypatch):
+    from common import service
+
+    slept = []
+    monkeypatch.setattr(service.time, "sleep", slept.append)
+    idle = service.IdleWait(0.0005, 0.002)
+    for _ in range(4):
+        idle.idle()
+    idle.busy()
+    idle.idle()
+    assert slept == [0.0005, 0.001, 0.002, 0.002, 0.0005]
+    with pytest.raises(ValueError, match="0.003 and 0.001"):
+        service.IdleWait(0.003, 0.001)

@@ -63,17 +63,14 @@ def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
     """The CPU's hand-written MLP update (learner/mlp_gradients.py) is the torch loss's
     update: the same loss, TD errors and clipped gradients on one batch, and the same weights
     after many Adam steps with importance weights, mirroring and target syncs."""
-    config = TrainConfig(double_dqn=double_dqn, mirror=True, target_update_every=7, lr=3e-3, grad_clip=0.5,
-                         prioritized=True).resolve()
     learners = []
-    for backend in ("numpy", "torch"):
+    for hand_gradients in (True, False):  # (the config's switch: --hand-gradients false trains through autograd)
+        config = TrainConfig(double_dqn=double_dqn, mirror=True, target_update_every=7, lr=3e-3, grad_clip=0.5,
+                             prioritized=True, hand_gradients=hand_gradients).resolve()
         torch.manual_seed(0)
-        learner = QLearner(QNetwork((16, 16), 3, goal_conditioned, hidden=(64, 32), pool=4), config,
-                              torch.device("cpu"))
-        if backend == "torch":
-            learner.gradients = None
-        learners.append(learner)
-    assert learners[0].gradients is not None
+        learners.append(QLearner(QNetwork((16, 16), 3, goal_conditioned, hidden=(64, 32), pool=4), config,
+                                 torch.device("cpu")))
+    assert learners[0].gradients is not None and learners[1].gradients is None
     rng = np.random.default_rng(1)
     batch = fixed_batch(rng, n=32)
     batch["weights"] = rng.uniform(0.2, 1.0, 32).astype(np.float32)
