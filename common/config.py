@@ -176,7 +176,11 @@ class TrainConfig:
         on them one after another (rows i, i+k, i+2k, ... make batch i, so each batch spans
         the whole of a stratified prioritized draw). Fewer round trips and decodes per update;
         the rate limiter counts every row, and priorities of a request's later batches are
-        up to k-1 updates older.
+        up to k-1 updates older. Default 8 with the fast preset and 16 with the paper's
+        (1,024 and 512 rows; at most what the wire carries): a request and its reply cost
+        the machine ~1 ms of CPU across learner, hub and replay whatever their size, and
+        against 4 whole runs were 1.09x (fast) and 1.52x (paper) as fast with the same test
+        SR per step within the noise (docs/BENCHMARKS.md).
     checkpoint_every: learner updates between checkpoints.
     device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
     hand_gradients: the plain MLP on a CPU trains through hand-written numpy gradients
@@ -240,7 +244,7 @@ class TrainConfig:
     send_every: int = 32
     episode_log_cache: int = 1024
     publish_every: int = 50
-    batches_per_request: int = 4
+    batches_per_request: int | None = None
     checkpoint_every: int = 2000
     device: str = "auto"
     hand_gradients: bool = True
@@ -475,6 +479,8 @@ def _fill_preset_defaults(c: TrainConfig) -> None:
         c.replay_capacity = max(c.anneal_steps, 10 * c.batch_size, c.min_replay)
     if c.rate_error_buffer is None:
         c.rate_error_buffer = c.samples_per_insert * max(2000, 4 * c.actors * c.send_every)
+    if c.batches_per_request is None:
+        c.batches_per_request = max(1, min(8 if fast else 16, wire.MAX_BATCH // max(1, c.batch_size)))
 
 
 def _check_ranges(c: TrainConfig) -> None:
