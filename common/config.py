@@ -177,10 +177,11 @@ class TrainConfig:
         the whole of a stratified prioritized draw). Fewer round trips and decodes per update;
         the rate limiter counts every row, and priorities of a request's later batches are
         up to k-1 updates older. Default 8 with the fast preset and 16 with the paper's
-        (1,024 and 512 rows; at most what the wire carries): a request and its reply cost
-        the machine ~1 ms of CPU across learner, hub and replay whatever their size, and
-        against 4 whole runs were 1.09x (fast) and 1.52x (paper) as fast with the same test
-        SR per step within the noise (docs/BENCHMARKS.md).
+        (1,024 and 512 rows; at most what the wire carries): a request and its reply are two
+        messages through the hub, each costing the machine a few tenths of a millisecond of
+        wakeups whatever its size; against 4 per request, whole runs were 1.10x (fast, 5
+        seeds) and 1.52x (paper, 3 seeds) as fast, with the same test SR per step within
+        the noise (docs/BENCHMARKS.md).
     checkpoint_every: learner updates between checkpoints.
     device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
     hand_gradients: the plain MLP on a CPU trains through hand-written numpy gradients

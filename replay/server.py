@@ -7,7 +7,7 @@
   limiter allows it, else with ``refused`` (``min_size`` or ``rate_limited``); the learner
   retries;
 * publishes ``flow`` (the insert credit actors obey, and the run's environment-step clock)
-  when it changes, at most every ``FLOW_EVERY_S`` (and at least every 0.25 s), and ``stats``
+  when it changes, at most every ``FLOW_EVERY_S`` (and at least every ``FLOW_AT_LEAST_EVERY_S``), and ``stats``
   every half second;
 * snapshots buffer and counters to ``<run-dir>/replay-snapshot.npz`` every
   ``replay_snapshot_every`` seconds and at stop, and restores the newest one at start
@@ -38,11 +38,12 @@ log = logging.getLogger(__name__)
 MAX_TRACKED_ACTORS = 1024
 
 
-# A message costs ~0.2-0.5 ms of CPU across sender, hub and receivers on a 2-core machine, and
-# each flow goes to every actor and the learner: at one per change (up to 200/s) flow was the
-# bus's second busiest key. 50/s still gives an actor fresh credit long before its share of the
-# limiter's slack (thousands of inserts) is spent.
+# A message costs a few tenths of a millisecond of CPU across sender, hub and receivers on a
+# 2-core machine (bench.message_cost), and each flow goes to every actor and the learner: at one
+# per change (up to 200/s) flow was the bus's second busiest key. 50/s still gives an actor fresh
+# credit long before its share of the limiter's slack (thousands of inserts) is spent.
 FLOW_EVERY_S = 0.02
+FLOW_AT_LEAST_EVERY_S = 0.25  # unchanged, flow still goes out: an actor's flow age says it hears the run
 
 # Chunks of transitions waiting to be inserted; a full inbox holds the actors back.
 TRANSITIONS_INBOX = 512
@@ -163,7 +164,7 @@ class ReplayServer:
     def publish_flow(self, force: bool = False) -> None:
         flow = (self.limiter.inserts, self.buffer.env_steps, self.limiter.insert_credit(), self.active_actors())
         now = time.monotonic()
-        if force or (flow != self._last_flow and now - self._last_flow_time > FLOW_EVERY_S) or now - self._last_flow_time > 0.25:
+        if force or (flow != self._last_flow and now - self._last_flow_time > FLOW_EVERY_S) or now - self._last_flow_time > FLOW_AT_LEAST_EVERY_S:
             self.bus.send(self.bus.keys.flow, "flow", inserts=flow[0], env_steps=flow[1], credit=flow[2], actors=flow[3])
             self._last_flow, self._last_flow_time = flow, now
 
