@@ -20,6 +20,7 @@ import argparse
 import collections
 import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -28,7 +29,7 @@ import time
 import psutil
 import zenoh
 
-from bench.common import ROOT, free_port, machine
+from bench.common import ROOT, end_process, free_port, machine
 from common.bus import make_config, open_bus
 
 
@@ -51,8 +52,7 @@ def idle_replay_cores(seconds: float) -> float:
     finally:
         for child in (replay, hub):
             if child is not None:
-                child.terminate()
-                child.wait(15)
+                end_process(child)
 
 
 def traffic(seconds: float, skip: float, flags: list[str]) -> tuple[dict, dict, float]:
@@ -95,12 +95,7 @@ def traffic(seconds: float, skip: float, flags: list[str]) -> tuple[dict, dict, 
         rate = (last - first) / (window + 1.0) if first is not None and last is not None else float("nan")
         return ({k: c / window for k, c in counts.items()}, {k: sizes[k] / c for k, c in counts.items()}, rate)
     finally:
-        launcher.send_signal(2)
-        try:
-            launcher.wait(60)
-        except subprocess.TimeoutExpired:
-            launcher.kill()
-            launcher.wait()
+        end_process(launcher, signal.SIGINT, 60)
 
 
 def main(argv=None) -> None:

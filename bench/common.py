@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import platform
+import signal
 import subprocess
 import tempfile
 import time
@@ -29,6 +30,16 @@ def cpu_model() -> str:
 def machine() -> str:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     return f"commit {commit}; {cpu_model()}; {os.cpu_count()} cores; python {platform.python_version()}"
+
+
+def end_process(process: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 15.0) -> None:
+    """Signal a child this benchmark started and wait for it; SIGKILL if it outlives ``timeout``."""
+    process.send_signal(sig)
+    try:
+        process.wait(timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def calls_per_second(call, n: int, warmup: int = 0) -> float:

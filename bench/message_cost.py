@@ -24,7 +24,7 @@ import time
 
 import psutil
 
-from bench.common import ROOT, free_port, machine
+from bench.common import ROOT, end_process, free_port, machine
 
 SUBSCRIBER = """
 import sys, time
@@ -82,12 +82,7 @@ def measure(rate: float, seconds: float) -> dict[str, float]:
         return {name: (after[name] - before[name]) / (seconds - 1.0) for name in processes}
     finally:
         for child in reversed(children):
-            child.terminate()
-            try:
-                child.wait(10)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+            end_process(child, timeout=10)
 
 
 def main(argv=None) -> None:
