@@ -24,7 +24,7 @@ import time
 
 import psutil
 
-from bench.common import free_port, machine
+from bench.common import end_process, free_port, machine
 from common.bus import Bus, open_bus
 
 # How to recognise each role's process among the launcher's children.
@@ -139,8 +139,7 @@ def main(argv=None) -> None:
     finally:
         bus.close()
         if launcher.poll() is None:
-            launcher.send_signal(signal.SIGINT)
-            launcher.wait(timeout=120)
+            end_process(launcher, signal.SIGINT, 120)
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
     print("| role | SIGKILL -> back at work |\n|---|---|")
     for role, seconds in rows:

@@ -21,7 +21,7 @@ import signal
 import tempfile
 import time
 
-from bench.common import free_port, machine
+from bench.common import end_process, free_port, machine
 from bench.recovery import find_child, start_launcher, wait_for_first_epoch
 from common.bus import open_bus
 from recorder.episode_files import read_index
@@ -47,8 +47,7 @@ def one_try(total_steps: int, gap: float, flags: list[str]) -> dict:
     finally:
         bus.close()
         if launcher.poll() is None:
-            launcher.send_signal(signal.SIGINT)
-            launcher.wait(timeout=60)
+            end_process(launcher, signal.SIGINT, 60)
     entries = read_index(os.path.join(run_dir, "episodes", "index.jsonl"))
     by_process: dict[tuple[str, int], list[int]] = {}
     for e in entries:

@@ -39,6 +39,7 @@ seconds the role was away) in ``restarts``.
 from __future__ import annotations
 
 import dataclasses
+import subprocess
 import time
 from typing import Callable
 
@@ -173,7 +174,7 @@ class Supervisor:
         child.proc.terminate()  # (a router that closes says so to the routers it links to)
         try:
             child.proc.wait(timeout=5)
-        except Exception:  # subprocess.TimeoutExpired
+        except subprocess.TimeoutExpired:
             child.proc.kill()
             child.proc.wait(timeout=10)
         now = self.clock()
