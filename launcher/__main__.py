@@ -86,6 +86,9 @@ LAST_TO_STOP = ("web",)
 # How long a joined launcher keeps its router up at its end for the run's home to confirm that
 # it heard this launcher's last heartbeat (``heard_ended``).
 HOME_CONFIRM_WAIT_S = 5.0
+# Such a launcher re-sends its last heartbeat every 0.5 s until it reads it was heard: one quiet
+# for this long has read it (or is gone), and the home may let its router go.
+CONFIRMED_QUIET_S = 0.75
 # A joined launcher with a router of its own (--router-link) that has not heard the run for this
 # long restarts that router: a fresh link. After a router's restart under load, Zenoh's routing
 # between routers did not always recover (the link up, nothing routed for minutes: the mesh
@@ -542,7 +545,9 @@ class Launcher:
         ``ended``), sending ``last_beat()`` (this launcher's last heartbeat: whether the run
         is complete) and then the run's stop again every 2 s. The stop is one message: a host
         whose link was down when it went out would otherwise never hear it, and give up on
-        the run only after its run-lost timeout, with exit 1."""
+        the run only after its run-lost timeout, with exit 1. Then, while a launcher that said
+        it ended still repeats its last beat (it has not read that it was heard), this one's
+        last beat again, up to ``HOME_CONFIRM_WAIT_S``."""
         if not self.stops_run:
             return
         started, said, resend_at, interrupts = time.monotonic(), False, 0.0, self.interrupts
@@ -578,6 +583,18 @@ class Launcher:
         elif said:
             self.say(f"every host has heard the run's stop ({time.monotonic() - started:.0f} s)")
         self.unconfirmed_hosts = waiting
+        # The beat naming the hosts that ended may be the last before this router goes, and lost
+        # with it (seen once: a joined host waited its whole HOME_CONFIRM_WAIT_S for it). So while
+        # any of them still repeats its last beat, it has not read this one: send it again.
+        deadline = time.monotonic() + HOME_CONFIRM_WAIT_S
+        while time.monotonic() < deadline and self.interrupts == interrupts:
+            monitor.poll()
+            now = time.monotonic()
+            if not any(now - monitor.seen_at[key] < CONFIRMED_QUIET_S
+                       for key, fields in other_launchers(monitor, self.stats_id).items() if fields.get("ended")):
+                break
+            last_beat()
+            time.sleep(0.2)
 
     def wait_for_the_home_to_hear_the_end(self, monitor: Monitor, last_beat) -> bool:
         """On a launcher that does not stop the run: before its router goes (with its last

@@ -556,6 +556,19 @@ def test_the_runs_home_keeps_sending_the_stop_until_every_joined_host_has_ended(
     started = time.monotonic()
     Launcher.wait_for_joined_hosts(actors_only, FakeMonitor(polls_until_ended=-1), bus, lambda: None)
     assert time.monotonic() - started < 0.5
+    # A host that ended but still repeats its last beat has not read that it was heard (the beat
+    # saying so can go with this router): the home's last beat again until that host is quiet.
+    class StillRepeating(FakeMonitor):
+        def poll(self):
+            super().poll()
+            self.stats["launcher/b"] = {"ended": True}
+            if self.polls <= 6:  # it reads the confirmation after ~1 s and stops repeating
+                self.seen_at["launcher/b"] = time.monotonic()
+
+    home.args.hosts_stop_wait, beats[:] = 10.0, []
+    started = time.monotonic()
+    Launcher.wait_for_joined_hosts(home, StillRepeating(polls_until_ended=-1), bus, lambda: beats.append(time.monotonic()))
+    assert 0.9 < time.monotonic() - started < 3.0 and home.unconfirmed_hosts == [] and len(beats) >= 4
 
 
 def test_a_joined_launcher_keeps_its_router_up_until_the_home_confirms_it_heard_the_end(monkeypatch):
