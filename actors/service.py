@@ -31,7 +31,7 @@ from common.contract import DataContract, frame_pool
 from common.environment_loop import EnvironmentLoop, publish_episode
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
-from common.service import IdleWait, StatsPublisher
+from common.service import IdleWait, StatsPublisher, run_turns
 
 log = logging.getLogger(__name__)
 
@@ -81,10 +81,13 @@ class ActorService:
         self.heartbeat = StatsPublisher(bus, role, self.source)
 
     # -- flow control ---------------------------------------------------------------------------
-    def _take_flow(self) -> None:
+    def _take_flow(self) -> bool:
+        """The newest flow message, if one came; True when it did."""
         message = self.flow_inbox.latest()
-        if message is not None:
-            self.flow, self.steps_since_flow, self.flow_at = message, 0, time.monotonic()
+        if message is None:
+            return False
+        self.flow, self.steps_since_flow, self.flow_at = message, 0, time.monotonic()
+        return True
 
     @property
     def global_step(self) -> int:
@@ -100,26 +103,27 @@ class ActorService:
         return self.steps_since_flow < share and not self._budget_done()
 
     def _wait_for_credit(self, stop, check_control) -> bool:
-        """Block until the replay server lets this actor insert; False when told to stop."""
+        """Block until the replay server lets this actor insert; False when told to stop or
+        when the run's budget is in replay."""
         started = time.monotonic()
-        idle = IdleWait(0.0005, 0.002)
         warn_after = 5.0  # then doubling: a run that is over (or not yet up) is said, not waited on in silence
-        while not stop.is_set() and not check_control():
+
+        def listen() -> bool:
+            nonlocal warn_after
             self._take_flow()
-            self.heartbeat.beat(self.stats)
-            if self.flow is not None:
-                if self._budget_done():
-                    return False  # the run's budget is in replay
-                if self._may_step():
-                    self.throttled_s += time.monotonic() - started
-                    return True
             waited = time.monotonic() - started
             if waited > warn_after and (self.flow is None or time.monotonic() - self.flow_at > warn_after):
                 log.info("waiting for the replay server on %s for %.0f s (%s)", self.bus.keys.flow, waited,
                          "it has not answered yet" if self.flow is None else "it has not been heard since")
                 warn_after *= 2
-            idle.idle()
-        return False
+            return False
+
+        answered = run_turns(stop, check_control, listen, lambda: self.heartbeat.beat(self.stats), IdleWait(),
+                             finished=lambda: self.flow is not None and (self._budget_done() or self._may_step()))
+        if not answered or self._budget_done():
+            return False
+        self.throttled_s += time.monotonic() - started
+        return True
 
     # -- acting ---------------------------------------------------------------------------------
     def epsilon(self) -> float:
@@ -128,10 +132,9 @@ class ActorService:
     def run(self, stop, check_control=lambda: False) -> None:
         self._act(stop, check_control)
         if self.stay:  # the budget is spent: wait for the run's stop, beating, instead of exiting
-            while not stop.is_set() and not check_control():
-                self._take_flow()  # (its age in stats says this actor still hears the run)
-                self.heartbeat.beat(self.stats)
-                stop.wait(0.2)
+            # (listening to the flow: its age in stats says this actor still hears the run)
+            run_turns(stop, check_control, self._take_flow, lambda: self.heartbeat.beat(self.stats),
+                      IdleWait(0.2, 0.2))
         self.close()
 
     def _act(self, stop, check_control) -> None:

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import re
+import textwrap
 import tomllib
 from typing import Any
 
@@ -31,121 +32,166 @@ CHOICES = {"reward": REWARD_MODES, "agent": AGENTS, "preset": PRESETS, "network"
 REMOVED_FIELDS = {"egocentric_rows": False}
 
 
+def described(default, help: str) -> Any:
+    """A ``TrainConfig`` field: its default and what it means. ``help`` is written as in a
+    docstring (reStructuredText ``literal`` quotes, wrapped lines); ``--help`` shows it as one
+    paragraph without the quotes."""
+    return dataclasses.field(default=default, metadata={"help": " ".join(help.split())})
+
+
 @dataclasses.dataclass
 class TrainConfig:
-    """Hyperparameters and budget of one run.
+    """Hyperparameters and budget of one run: each field's ``help`` (its metadata, shown
+    by ``--help`` and appended to this docstring) says what it is and why its default."""
 
-    task: ``stacking-N`` (the paper's N-block targets, N in 2..4), ``stacking:SET`` for any
-        named target set (e.g. ``stacking:random-4``), or ``grid-N`` (the N x N grid world).
-    reward: stacking reward: ``sparse`` (+1 on exact reproduction), ``overlap`` or
+    task: str = described("stacking-2", """
+        ``stacking-N`` (the paper's N-block targets, N in 2..4), ``stacking:SET`` for any
+        named target set (e.g. ``stacking:random-4``), or ``grid-N`` (the N x N grid world).""")
+    reward: str | None = described(None, """
+        stacking reward: ``sparse`` (+1 on exact reproduction), ``overlap`` or
         ``distance`` (the paper's shaping, plus the completion reward). Default ``overlap``
         with the fast preset (sparse rewards learn nothing within minutes here), ``sparse``
-        with the paper preset. Grid world: sparse.
-    agent: ``gdqn`` (Q(s, g, a), the goal image is a second input) or ``dqn`` (Q(s, a)).
-    preset: ``fast`` (3-step returns and double DQN: what learned fastest on these CPUs) or
-        ``paper`` (1-step DQN targets, the paper's protocol).
-    network: ``mlp`` (ReLU layers of ``hidden`` units; the paper's are 2 of 64) or ``cnn`` (Nature DQN).
-    hidden: hidden layer sizes of the MLP. Default 128, 128 for stacking with the fast preset
+        with the paper preset. Grid world: sparse.""")
+    agent: str = described("gdqn", "``gdqn`` (Q(s, g, a), the goal image is a second input) or ``dqn`` (Q(s, a)).")
+    preset: str = described("fast", """
+        ``fast`` (3-step returns and double DQN: what learned fastest on these CPUs) or
+        ``paper`` (1-step DQN targets, the paper's protocol).""")
+    network: str = described("mlp", """
+        ``mlp`` (ReLU layers of ``hidden`` units; the paper's are 2 of 64) or ``cnn`` (Nature DQN).""")
+    hidden: tuple[int, ...] | None = described(None, """
+        hidden layer sizes of the MLP. Default 128, 128 for stacking with the fast preset
         (it reached a test SR of 0.9 at 2 blocks in 3 of 3 seeds where 64, 64 did in 1, and 0.8
         at 3 blocks in 3 of 3 where 64, 64 did in 2; docs/BENCHMARKS.md), the paper's 64, 64
-        with the paper preset and in the grid world.
-    egocentric: the MLP sees state and goal shifted sideways so that the moving block's left
+        with the paper preset and in the grid world.""")
+    egocentric: bool = described(False, """
+        the MLP sees state and goal shifted sideways so that the moving block's left
         column is always the same input (the outside of the scene marked as wall): one set of
         weights for every column, which is what lets a policy reach targets it never trained on
-        (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).
-    remaining_goal: GDQN's MLP also sees what is left to build, the goal's cells that hold no
+        (docs/RESULTS.md, generalisation). Stacking only; off by default (the paper's network).""")
+    remaining_goal: bool = described(False, """
+        GDQN's MLP also sees what is left to build, the goal's cells that hold no
         placed block yet, as a third image beside state and goal (in the egocentric view when
-        that is on). Stacking GDQN with the MLP only; off by default.
-    mirror: the learner trains on every sampled transition mirrored left to right with
+        that is on). Stacking GDQN with the MLP only; off by default.""")
+    mirror: bool = described(False, """
+        the learner trains on every sampled transition mirrored left to right with
         probability 1/2 (state, goal and next state flipped, ``left`` and ``right`` swapped).
         The task is symmetric (random spawn column, kinematic moves, the stability check and
         both shapings are mirror-invariant; tests/test_envs.py checks it step by step), so a
         mirrored transition is one the environment could have produced: twice the targets and
-        positions for the same experience. Stacking only; off by default.
-    pool: the MLP averages the image over ``pool`` x ``pool`` pixel squares first (4 brings a
+        positions for the same experience. Stacking only; off by default.""")
+    pool: int | None = described(None, """
+        the MLP averages the image over ``pool`` x ``pool`` pixel squares first (4 brings a
         64x64 view back to the 16x16 grid, one input per grid cell). Default 4 for stacking,
-        1 for the grid world.
-    image_size: side of the stacking observation in pixels.
-    steps_per_block: a stacking episode's step limit, per block of the largest target (32: a
+        1 for the grid world.""")
+    image_size: int = described(64, "side of the stacking observation in pixels.")
+    steps_per_block: int = described(32, """
+        a stacking episode's step limit, per block of the largest target (32: a
         block spawned at the top needs ~15 moves down plus its moves sideways). The paper's
         episodes have no limit; an episode cut off here is truncated (the learner bootstraps
-        from its last state) and the paper's SR leaves it out (common/results.py).
-    gamma: discount factor (the paper does not give one). Default 0.95 for stacking: at 0.99
+        from its last state) and the paper's SR leaves it out (common/results.py).""")
+    gamma: float | None = described(None, """
+        discount factor (the paper does not give one). Default 0.95 for stacking: at 0.99
         a step spent moving sideways at the top costs 1% of the value, less than the
         network's error, and greedy agents looped left/right until the step limit
         (docs/RESULTS.md); 0.9 for the grid world, where the success measure is the shortest
-        path and a steeper discount separates it from detours.
-    n_step: length of the multi-step return the actors' adder computes (1 = plain DQN).
-    double_dqn: pick the bootstrap action with the online network, value it with the target.
-    her: hindsight relabelling (stacking), HER's "future" strategy: the actors also store
+        path and a steeper discount separates it from detours.""")
+    n_step: int | None = described(None, """
+        length of the multi-step return the actors' adder computes (1 = plain DQN).""")
+    double_dqn: bool | None = described(None, """
+        pick the bootstrap action with the online network, value it with the target.""")
+    her: bool = described(False, """
+        hindsight relabelling (stacking), HER's "future" strategy: the actors also store
         every step under up to ``her_goals`` structures the episode built later (the
         structure right after a later placement), rewards from the environment's
         ``compute_reward`` and that placement terminal (actors/adder.py). Relabelled
         transitions count as inserts for the rate limiter, so the learner trains more per
-        environment step; the budget, epoch boundaries and epsilon follow environment steps.
-    her_goals: k, the most relabelled goals per step (HER's 4: every later structure at up to
-        5 blocks).
-    lr: Adam learning rate (at the start of the run).
-    lr_final: the learning rate at the end of the budget: it falls linearly from ``lr`` with
+        environment step; the budget, epoch boundaries and epsilon follow environment steps.""")
+    her_goals: int = described(4, """
+        k, the most relabelled goals per step (HER's 4: every later structure at up to
+        5 blocks).""")
+    lr: float = described(5e-4, "Adam learning rate (at the start of the run).")
+    lr_final: float | None = described(None, """
+        the learning rate at the end of the budget: it falls linearly from ``lr`` with
         the run's environment steps (the replay server's clock), so that late updates move the
         policy less and the end-of-training agent stays near the best one. Default ``lr`` / 10
         for stacking with the fast preset (over two seeds at 2, 3 and 4 blocks the last three
         test epochs came within 0.02-0.05 of the best one, against 0.04-0.14 at a constant
         rate, and the final agent scored as well or better: docs/RESULTS.md, steady
         measurement); ``lr`` (constant, as DQN has it) with the paper preset and in the grid
-        world.
-    batch_size: transitions per learner update. Default 128 for stacking with the fast
+        world.""")
+    batch_size: int | None = described(None, """
+        transitions per learner update. Default 128 for stacking with the fast
         preset: at 8 samples per insert that is one update per 16 environment steps, which
         made whole runs 2.2-2.5x as fast as batch 32 with the same test SR per environment
         step within the noise, over four pairs of runs (docs/BENCHMARKS.md); 32 with the
-        paper preset (DQN's batch) and for the grid world.
-    target_update_every: learner updates between target-network syncs. Default: every
+        paper preset (DQN's batch) and for the grid world.""")
+    target_update_every: int | None = described(None, """
+        learner updates between target-network syncs. Default: every
         8,000 environment steps for stacking (near Nature DQN's 10,000; 2,000 steps was less
         stable here, docs/RESULTS.md), every 2,000 for the grid world, whose runs are
         20-60k steps; in updates, steps x samples_per_insert / batch_size (500 at batch 128,
-        2,000 at batch 32).
-    grad_clip: gradient norm clip.
-    samples_per_insert: replay rate limit: sampled transitions allowed per inserted one
-        (batch 32 at 8 per insert = one update every 4 environment steps).
-    prioritized: prioritized replay (Schaul et al., distributed as in Ape-X): replay samples
+        2,000 at batch 32).""")
+    grad_clip: float = described(10.0, "gradient norm clip.")
+    samples_per_insert: float = described(8.0, """
+        replay rate limit: sampled transitions allowed per inserted one
+        (batch 32 at 8 per insert = one update every 4 environment steps).""")
+    prioritized: bool = described(False, """
+        prioritized replay (Schaul et al., distributed as in Ape-X): replay samples
         transition i with probability p_i^α / Σ p^α, p its last |TD error| (first the actor's,
         from its own Q-values, then the learner's after each update, sent back over the bus),
-        and the learner weighs its loss by importance weights (replay/priorities.py).
-    priority_exponent: α of prioritized replay (0 = uniform; Ape-X and Schaul: 0.6).
-    importance_exponent: β of the importance weights (N P(i))^-β, normalised by the batch's
-        largest (1 = full correction; Ape-X: 0.4).
-    min_replay: transitions in replay before the learner may sample.
-    replay_capacity: replay ring size; default the epsilon annealing length (the paper).
-    rate_error_buffer: slack of the rate limiter, in samples (Reverb's ``error_buffer``).
-    replay_snapshot_every: seconds between replay snapshots (``<run-dir>/replay-snapshot.npz``;
+        and the learner weighs its loss by importance weights (replay/priorities.py).""")
+    priority_exponent: float = described(0.6, "α of prioritized replay (0 = uniform; Ape-X and Schaul: 0.6).")
+    importance_exponent: float = described(0.4, """
+        β of the importance weights (N P(i))^-β, normalised by the batch's
+        largest (1 = full correction; Ape-X: 0.4).""")
+    min_replay: int = described(1000, "transitions in replay before the learner may sample.")
+    replay_capacity: int | None = described(None, """
+        replay ring size; default the epsilon annealing length (the paper).""")
+    rate_error_buffer: float | None = described(None, """
+        slack of the rate limiter, in samples (Reverb's ``error_buffer``).""")
+    replay_snapshot_every: float = described(30.0, """
+        seconds between replay snapshots (``<run-dir>/replay-snapshot.npz``;
         one is also written at stop); a restarted replay server restores the newest and
-        loses at most this much. 0 = at stop only.
-    epsilon_start, epsilon_end: epsilon-greedy exploration, annealed linearly ...
-    epsilon_anneal_fraction: ... over this fraction of ``total_steps`` (paper: 0.2).
-    apex_epsilons: give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
-        instead of the annealed one.
-    eval_epsilon: exploration during test epochs (default 0.05 for stacking, as DQN tested,
+        loses at most this much. 0 = at stop only.""")
+    epsilon_start: float = described(1.0, """
+        exploration's epsilon at the start of the run; it falls linearly to ``epsilon_end``
+        over ``epsilon_anneal_fraction`` of ``total_steps``.""")
+    epsilon_end: float = described(0.1, "exploration's epsilon once annealed, to the end of the run.")
+    epsilon_anneal_fraction: float = described(0.2, """
+        the fraction of ``total_steps`` over which epsilon falls from ``epsilon_start`` to
+        ``epsilon_end`` (paper: 0.2).""")
+    apex_epsilons: bool = described(False, """
+        give actor i the fixed epsilon 0.4 ** (1 + 7 i / (N - 1)) (Ape-X)
+        instead of the annealed one.""")
+    eval_epsilon: float | None = described(None, """
+        exploration during test epochs (default 0.05 for stacking, as DQN tested,
         which breaks greedy left/right loops; 0 (greedy) for the grid world, where any random
         step can spoil a shortest path: at 0.05 a 4-step path succeeds at most ~86% of the time).
         A stacking agent can also be tested greedily with a loop breaker: in the final test
         (``final_test_greedy``) or offline, ``python -m evaluator.evaluate RUN/final.pt
-        --epsilon 0 --break-loops``.
-    total_steps: environment steps of the run, over all actors (default: 100 epochs with the
-        paper preset, 40 with the fast one).
-    epoch_steps: training epoch length in environment steps (paper: 10,000 stacking; 1,000
-        and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.
-    test_steps: environment steps of a test epoch (paper: 1,000 stacking, 100 grid world);
-        used when ``test_episodes`` is 0.
-    test_episodes: 0 = a test epoch is ``test_steps`` steps with random targets (the paper's
+        --epsilon 0 --break-loops``.""")
+    total_steps: int | None = described(None, """
+        environment steps of the run, over all actors (default: 100 epochs with the
+        paper preset, 40 with the fast one).""")
+    epoch_steps: int | None = described(None, """
+        training epoch length in environment steps (paper: 10,000 stacking; 1,000
+        and 3,000 for the 5x5 and 7x7 grid worlds). A test epoch runs at each boundary.""")
+    test_steps: int | None = described(None, """
+        environment steps of a test epoch (paper: 1,000 stacking, 100 grid world);
+        used when ``test_episodes`` is 0.""")
+    test_episodes: int = described(0, """
+        0 = a test epoch is ``test_steps`` steps with random targets (the paper's
         protocol; 10-25 episodes at 1,000 stacking steps, so SR moves by 0.2-0.4 between
         epochs); E > 0 = each test set gets the same number of episodes of every one of its
         targets, ceil(E / targets), in a fixed order, each run to its end (grid world: E
-        episodes). See evaluator/testing.py.
-    heldout_targets: a second target set the evaluator tests on at every test epoch beside
+        episodes). See evaluator/testing.py.""")
+    heldout_targets: str | None = described(None, """
+        a second target set the evaluator tests on at every test epoch beside
         the training targets (e.g. ``random-3-heldout``), reported as ``heldout``; it never
         chooses the best agent. Default: ``random-N-heldout`` when training on ``random-N`` or
-        ``random-N-more``, else ``none``.
-    practice_targets: more target sets the actors also train on, comma-separated (e.g.
+        ``random-N-more``, else ``none``.""")
+    practice_targets: str = described("none", """
+        more target sets the actors also train on, comma-separated (e.g.
         ``paper-2,paper-3`` with ``stacking-4``): a curriculum within one run. Each actor
         episode draws its target uniformly from the task's targets and these together, so the
         smaller structures give a sparse-reward agent successes to learn from long before it
@@ -153,26 +199,30 @@ class TrainConfig:
         held-out set) only, so the best agent and every reported SR are about the task. Their
         step limit is the one of the largest target. Measured at 4 blocks, sparse, egocentric:
         no gain over two seeds (docs/RESULTS.md). Stacking only; ``none`` (the default) = the
-        task's targets alone.
-    final_test_episodes: after the final test epoch the evaluator tests the final agent and
+        task's targets alone.""")
+    final_test_episodes: int = described(200, """
+        after the final test epoch the evaluator tests the final agent and
         the best one on at least this many episodes of each test set, spread evenly over the
-        targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.
-    final_test_greedy: the final test also tests the final agent greedily (epsilon 0) and
+        targets, with 95% intervals (``<run-dir>/final_test.json``); 0 = no final test.""")
+    final_test_greedy: bool = described(False, """
+        the final test also tests the final agent greedily (epsilon 0) and
         greedily with the loop breaker (evaluator/testing.py ``LoopBreaker``: a per-episode
         memory that stops it repeating an action in a state it came back to), as
         ``python -m evaluator.evaluate RUN/final.pt --epsilon 0 [--break-loops]`` would;
         stacking only (the grid world tests greedily already). Two more tests of the final
-        agent, the greedy one the slower (its looping episodes run to the step limit).
-    actors: number of actor processes the launcher starts.
-    send_every: an actor publishes its transitions in chunks of this many.
-    episode_log_cache: finished episodes each actor (and the evaluator) keeps for the
+        agent, the greedy one the slower (its looping episodes run to the step limit).""")
+    actors: int = described(2, "number of actor processes the launcher starts.")
+    send_every: int = described(32, "an actor publishes its transitions in chunks of this many.")
+    episode_log_cache: int = described(1024, """
+        finished episodes each actor (and the evaluator) keeps for the
         recorder's logs, so that a restarted recorder, or one cut off while the hub
         restarted, still writes the ones that finished meanwhile (Zenoh advanced publisher
         cache, asked again when a gap shows; with frames at cell resolution an episode log of
         40 steps is ~12 KB: ~12 MB an actor at 1,024, which is ~20 s of an actor's short
-        early episodes; 64 lost episodes in a restart that took a few seconds).
-    publish_every: learner updates between weight broadcasts.
-    batches_per_request: batches the learner asks replay for in one sample request; it trains
+        early episodes; 64 lost episodes in a restart that took a few seconds).""")
+    publish_every: int = described(50, "learner updates between weight broadcasts.")
+    batches_per_request: int | None = described(None, """
+        batches the learner asks replay for in one sample request; it trains
         on them one after another (rows i, i+k, i+2k, ... make batch i, so each batch spans
         the whole of a stratified prioritized draw). Fewer round trips and decodes per update;
         the rate limiter counts every row, and priorities of a request's later batches are
@@ -181,76 +231,23 @@ class TrainConfig:
         messages through the hub, each costing the machine a few tenths of a millisecond of
         wakeups whatever its size; against 4 per request, whole runs were 1.10x (fast, 5
         seeds) and 1.52x (paper, 3 seeds) as fast, with the same test SR per step within
-        the noise (docs/BENCHMARKS.md).
-    checkpoint_every: learner updates between checkpoints.
-    device: learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.
-    hand_gradients: the plain MLP on a CPU trains through hand-written numpy gradients
+        the noise (docs/BENCHMARKS.md).""")
+    checkpoint_every: int = described(2000, "learner updates between checkpoints.")
+    device: str = described("auto", "learner device: ``auto`` (CUDA if present), ``cpu`` or ``cuda``.")
+    hand_gradients: bool = described(True, """
+        the plain MLP on a CPU trains through hand-written numpy gradients
         (learner/mlp_gradients.py: autograd's loss and gradients, checked against it in
         tests/test_learner.py, ~3x faster at the paper's batch); false: through autograd,
         as every other network does (to check that learning per step is the same either way:
-        docs/BENCHMARKS.md).
-    init_weights: a saved agent (``best.pt``, ``final.pt`` or a learner checkpoint) whose
+        docs/BENCHMARKS.md).""")
+    init_weights: str = described("", """
+        a saved agent (``best.pt``, ``final.pt`` or a learner checkpoint) whose
         network the learner starts from instead of random weights: a curriculum (the 2-block
         agent starts a 3-block run; measured so far, it gained nothing: docs/RESULTS.md) or
         fine-tuning on new targets. The network must be the same one (its architecture is
         checked); the optimizer, update count, replay and exploration schedule start fresh. A
-        run resuming from its own checkpoint ignores it. Empty = random weights.
-    seed: base seed; actor i uses seed + 1000 (i + 1), the evaluator seed + 999.
-    """
-
-    task: str = "stacking-2"
-    reward: str | None = None
-    agent: str = "gdqn"
-    preset: str = "fast"
-    network: str = "mlp"
-    hidden: tuple[int, ...] | None = None
-    egocentric: bool = False
-    remaining_goal: bool = False
-    mirror: bool = False
-    pool: int | None = None
-    image_size: int = 64
-    steps_per_block: int = 32
-    gamma: float | None = None
-    n_step: int | None = None
-    double_dqn: bool | None = None
-    her: bool = False
-    her_goals: int = 4
-    lr: float = 5e-4
-    lr_final: float | None = None
-    batch_size: int | None = None
-    target_update_every: int | None = None
-    grad_clip: float = 10.0
-    samples_per_insert: float = 8.0
-    prioritized: bool = False
-    priority_exponent: float = 0.6
-    importance_exponent: float = 0.4
-    min_replay: int = 1000
-    replay_capacity: int | None = None
-    rate_error_buffer: float | None = None
-    replay_snapshot_every: float = 30.0
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.1
-    epsilon_anneal_fraction: float = 0.2
-    apex_epsilons: bool = False
-    eval_epsilon: float | None = None
-    total_steps: int | None = None
-    epoch_steps: int | None = None
-    test_steps: int | None = None
-    test_episodes: int = 0
-    heldout_targets: str | None = None
-    practice_targets: str = "none"
-    final_test_episodes: int = 200
-    final_test_greedy: bool = False
-    actors: int = 2
-    send_every: int = 32
-    episode_log_cache: int = 1024
-    publish_every: int = 50
-    batches_per_request: int | None = None
-    checkpoint_every: int = 2000
-    device: str = "auto"
-    hand_gradients: bool = True
-    init_weights: str = ""
-    seed: int = 0
+        run resuming from its own checkpoint ignores it. Empty = random weights.""")
+    seed: int = described(0, "base seed; actor i uses seed + 1000 (i + 1), the evaluator seed + 999.")
 
     # -- derived views ------------------------------------------------------------------------
     @property
@@ -385,6 +382,12 @@ class TrainConfig:
             raise ValueError(f"unknown config fields {unknown}")
         return cls(**{name: _typed(fields[name], value) for name, value in data.items()})
 
+
+
+# help(TrainConfig) and the API docs explain every field too, from the same texts.
+TrainConfig.__doc__ += "\n\n" + "\n".join(
+    textwrap.fill(f.metadata["help"], 96, initial_indent=f"    {f.name}: ", subsequent_indent=" " * 8)
+    for f in dataclasses.fields(TrainConfig))
 
 
 # -- the steps of TrainConfig.resolve, in order; each changes or checks ``c`` in place -----------
@@ -560,19 +563,8 @@ def _typed(field: dataclasses.Field, value):
 
 
 def _field_help() -> dict[str, str]:
-    """Field descriptions, parsed from the class docstring (one source of truth), as plain text
-    (reStructuredText's ``literal`` quotes dropped)."""
-    helps, current = {}, None
-    for line in (TrainConfig.__doc__ or "").splitlines():
-        match = re.match(r"    (\w+(?:, \w+)*): (.*)", line)
-        if match:
-            current = match.group(1).split(", ")
-            for name in current:
-                helps[name] = match.group(2)
-        elif current and line.startswith("        "):
-            for name in current:
-                helps[name] += " " + line.strip()
-    return {name: text.replace("``", "") for name, text in helps.items()}
+    """Each field's help as plain text (reStructuredText's ``literal`` quotes dropped)."""
+    return {f.name: f.metadata["help"].replace("``", "") for f in dataclasses.fields(TrainConfig)}
 
 
 def _parse_bool(text: str) -> bool:

@@ -3,7 +3,9 @@
 A service is a class with ``run(stop, check_control)`` (``common.interfaces.Service``) where
 ``stop`` is a ``threading.Event`` set by SIGINT/SIGTERM or by a ``control`` stop message.
 ``main()`` of each service parses the shared flags, opens the bus, declares the liveliness
-token, runs, and always closes the bus.
+token, runs, and always closes the bus. A service that polls (replay, recorder, evaluator, an
+actor waiting for credit) runs its loop through ``run_turns``; the actor's acting loop and the
+learner's request pipeline block on their own work instead.
 """
 from __future__ import annotations
 
@@ -297,6 +299,25 @@ class IdleWait:
         time.sleep(self._next)
         self._next = min(self.longest, 2 * self._next)
 
+
+
+def run_turns(stop: threading.Event, check_control: Callable[[], bool], turn: Callable[[], bool],
+              beat: Callable[[], object], idle: IdleWait, finished: Callable[[], bool] = lambda: False) -> bool:
+    """The loop of a service that polls: ``turn()`` (True when it found work), ``beat()`` (the
+    heartbeat: a service whose beats stop is restarted as hung), then ``idle``'s sleep after a
+    turn that found nothing. Until a stop signal (``stop``), the run's stop message
+    (``check_control``) or the service's own end (``finished()``, asked after each turn):
+    True when it was ``finished``."""
+    while not stop.is_set() and not check_control():
+        worked = turn()
+        beat()
+        if finished():
+            return True
+        if worked:
+            idle.busy()
+        else:
+            idle.idle()
+    return False
 
 class StatsPublisher:
     """A service's ``stats``, published at most every ``every`` seconds.

@@ -44,7 +44,7 @@ from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.files import atomic_write
 from common.policy import Policy
 from common.results import FINAL_TEST_FILE, describe_test_epoch, final_test_done, rank, read_evaluations, trained
-from common.service import StatsPublisher
+from common.service import IdleWait, StatsPublisher, run_turns
 from evaluator.testing import agent_loop, episodes_per_target_for, run_test, summarize, target_names
 
 log = logging.getLogger(__name__)
@@ -234,27 +234,29 @@ class Evaluator:
         final = self.config.final_epoch
         if final in self.done_epochs:
             log.info("the final test epoch (%d) is already in %s: the run is over", final, self.results_path)
+            over = True
+        else:
+            over = run_turns(stop, check_control, self._turn, lambda: self.heartbeat.beat(self.stats),
+                             IdleWait(0.02, 0.02), finished=lambda: final in self.done_epochs)
+        if over:
             self.finish()
-            self.close()
-            return
-        while not stop.is_set() and not check_control():
-            flow = self.flow_inbox.latest()
-            if flow is not None:
-                steps = flow["env_steps"]
-                epoch = self.boundary(steps)
-                if epoch >= 1 and epoch not in self.done_epochs:
-                    skipped = [e for e in range(max(self.done_epochs, default=0) + 1, epoch)]
-                    if skipped:
-                        log.warning("skipped test epochs %s: training outran evaluation", skipped)
-                    self.record(self.test_epoch(epoch, steps))
-                    self.done_epochs.add(epoch)
-                    if epoch >= final:
-                        self.finish()
-                        break
-            self.heartbeat.beat(self.stats)
-            time.sleep(0.02)
         self.close()
 
+    def _turn(self) -> bool:
+        """A test epoch when training has reached the next boundary; True when it ran one."""
+        flow = self.flow_inbox.latest()
+        if flow is None:
+            return False
+        steps = flow["env_steps"]
+        epoch = self.boundary(steps)
+        if epoch < 1 or epoch in self.done_epochs:
+            return False
+        skipped = [e for e in range(max(self.done_epochs, default=0) + 1, epoch)]
+        if skipped:
+            log.warning("skipped test epochs %s: training outran evaluation", skipped)
+        self.record(self.test_epoch(epoch, steps))
+        self.done_epochs.add(epoch)
+        return True
 
 @dataclasses.dataclass
 class TestSet:

@@ -46,7 +46,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import StatsPublisher
+from common.service import IdleWait, StatsPublisher, run_turns
 from recorder.gaps import EpisodeGaps
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
                                     save_blueprint, unused_path)
@@ -215,25 +215,26 @@ class Recorder:
 
     def run(self, stop, check_control=lambda: False) -> None:
         try:
-            while not stop.is_set() and not check_control():
-                busy = False
-                for _, message in self.inbox.poll(16):
-                    self.write_or_drop(message)
-                    busy = True
-                now = time.monotonic()
-                if now - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
-                    self.flush_rrd()
-                if now >= self._next_gap_check:
-                    self.check_gaps(now)
-                    self._next_gap_check = now + 1.0
-                self.heartbeat.beat(self.stats)
-                if not busy:
-                    stop.wait(0.005)
+            run_turns(stop, check_control, self._turn, lambda: self.heartbeat.beat(self.stats), IdleWait(0.005, 0.005))
             for _, message in self.inbox.poll(EPISODE_INBOX):  # what had arrived is written, not lost
                 self.write_or_drop(message)
         finally:
             self.close()
 
+    def _turn(self) -> bool:
+        """The episodes that arrived written; the Rerun file flushed and the gaps asked for
+        when due; True when an episode came in."""
+        busy = False
+        for _, message in self.inbox.poll(16):
+            self.write_or_drop(message)
+            busy = True
+        now = time.monotonic()
+        if now - self._last_rrd_flush >= RRD_FLUSH_SECONDS:
+            self.flush_rrd()
+        if now >= self._next_gap_check:
+            self.check_gaps(now)
+            self._next_gap_check = now + 1.0
+        return busy
 
 @functools.lru_cache(maxsize=4 * MAX_OPEN_FILES)
 def _relative(path: str, root: str) -> str:

@@ -29,7 +29,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
-from common.service import IdleWait, StatsPublisher, refuse_configuration
+from common.service import IdleWait, StatsPublisher, refuse_configuration, run_turns
 from replay import snapshot
 from replay.buffer import OrphanChunk, ReplayBuffer
 from replay.rate_limiter import SampleToInsertRatio
@@ -61,6 +61,7 @@ class ReplayServer:
         self.rng = np.random.default_rng(config.seed + 7)
         self.snapshot_path = os.path.join(run_dir, snapshot.FILE) if run_dir else None
         self.snapshot_info: dict = {}
+        self._last_snapshot = time.monotonic()
         self._restore()
         # transitions/<source>: the source is the key's (a chunk whose payload names another is
         # dropped by the inbox, sender_mismatch), and so is the per-source episode tracking.
@@ -96,6 +97,7 @@ class ReplayServer:
 
     def save_snapshot(self) -> None:
         """Write a snapshot; a failure (a full disk) is logged and counted, and serving goes on."""
+        self._last_snapshot = time.monotonic()
         if self.snapshot_path is None:
             return
         started = time.perf_counter()
@@ -183,42 +185,38 @@ class ReplayServer:
         }
 
     def run(self, stop, check_control=lambda: False) -> None:
-        every = self.config.replay_snapshot_every
-        last_snapshot = time.monotonic()
-        idle = IdleWait()
         try:
-            while not stop.is_set() and not check_control():
-                busy = False
-                for _, message in self.inbox.poll(64):
-                    self.insert(message)
-                    busy = True
-                for _, message in self.priority_inbox.poll(16):
-                    self.update_priorities(message)
-                    busy = True
-                for _ in range(64):
-                    query = self.queries.try_recv()
-                    if query is None:
-                        break
-                    self.serve(query)
-                    del query  # the reply is final when the query object is released
-                    busy = True
-                while (query := self.config_queries.try_recv()) is not None:
-                    query.reply(self.bus.keys.config, self._config_reply)
-                    del query
-                self.publish_flow()
-                self.heartbeat.beat(self.stats)
-                if every > 0 and time.monotonic() - last_snapshot >= every:
-                    self.save_snapshot()
-                    last_snapshot = time.monotonic()
-                if busy:
-                    idle.busy()
-                else:
-                    idle.idle()
+            run_turns(stop, check_control, self._turn, lambda: self.heartbeat.beat(self.stats), IdleWait())
             for _, message in self.inbox.poll(TRANSITIONS_INBOX):  # what had arrived goes into the snapshot
                 self.insert(message)
         finally:
             self.save_snapshot()
 
+    def _turn(self) -> bool:
+        """What has arrived (transitions, priorities, sample and config queries), the flow
+        message when due, a snapshot when due; True when anything came in."""
+        busy = False
+        for _, message in self.inbox.poll(64):
+            self.insert(message)
+            busy = True
+        for _, message in self.priority_inbox.poll(16):
+            self.update_priorities(message)
+            busy = True
+        for _ in range(64):
+            query = self.queries.try_recv()
+            if query is None:
+                break
+            self.serve(query)
+            del query  # the reply is final when the query object is released
+            busy = True
+        while (query := self.config_queries.try_recv()) is not None:
+            query.reply(self.bus.keys.config, self._config_reply)
+            del query
+        self.publish_flow()
+        every = self.config.replay_snapshot_every
+        if every > 0 and time.monotonic() - self._last_snapshot >= every:
+            self.save_snapshot()
+        return busy
 
 class _Rates:
     """Inserts/s and samples/s over the last few seconds."""

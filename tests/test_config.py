@@ -222,17 +222,17 @@ def test_help_lists_the_choices_and_reads_as_plain_text():
     assert "``" not in text
 
 
-def test_every_field_has_its_help_from_the_config_docstring():
-    """The class docstring is the one place each field is explained (flag help is read from
-    it): a field it does not explain, or one it explains that is not a field, is a mistake."""
+def test_every_field_explains_itself_in_help_and_docstring():
+    """Each field's help is its metadata (``described``): a field declared without one is a
+    mistake, and the class docstring (help(TrainConfig)) carries every field's text."""
     import dataclasses
 
     from common.config import TrainConfig, _field_help
 
     helps = _field_help()
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    assert {name for name in fields if len(helps.get(name, "")) < 10} == set()
-    assert set(helps) - fields == set()
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    assert [name for name in fields if len(helps.get(name, "")) < 10] == []
+    assert [name for name in fields if f"\n    {name}: " not in TrainConfig.__doc__] == []
 
 
 def test_a_config_file_counts_as_configuration_given(tmp_path):
