@@ -12,6 +12,7 @@ With an identity of its own in a secure run (--zenoh-config <ID>.json5 made by
 publish under its own id only, so a different --id is refused at start.
 """
 import argparse
+import os
 import zlib
 
 import torch
@@ -50,7 +51,7 @@ def main(argv=None) -> None:
             check_sender("actor", args.id)  # what receivers would refuse, refused here
         except WireError as error:
             raise SystemExit(f"error: --id {args.id!r}: {error}") from None
-    config, run, _ = setup(args, "actor")
+    config, run, run_dir = setup(args, "actor")
     if not config_given(args):
         config = None  # take the run's own from the bus
     if args.index is None:
@@ -65,7 +66,8 @@ def main(argv=None) -> None:
         refuse_configuration(f"this actor's id is {source!r} but its credentials ({args.zenoh_config}) are {own!r}'s, "
                              f"which may publish under {own!r} only: start it with --id {own} (or neither --id nor --index)")
     serve(args, run, "actor", source, lambda bus, c: ActorService(c, bus, args.index, source, not args.no_episode_logs,
-                                                                  stay=args.stay), config)
+                                                                  stay=args.stay, spool_dir=os.path.join(run_dir, "spool")),
+          config)
 
 
 if __name__ == "__main__":

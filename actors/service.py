@@ -28,7 +28,8 @@ from actors.adder import NStepAdder
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract, frame_pool
-from common.environment_loop import EnvironmentLoop, publish_episode
+from common.environment_loop import EnvironmentLoop
+from common.episode_spool import EpisodeSender
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.policy import Policy
 from common.service import IdleWait, StatsPublisher, run_turns
@@ -55,7 +56,7 @@ class ChunkPublisher:
 
 class ActorService:
     def __init__(self, config: TrainConfig, bus: Bus, index: int, source: str | None = None,
-                 log_episodes: bool = True, role: str = "actor", stay: bool = False):
+                 log_episodes: bool = True, role: str = "actor", stay: bool = False, spool_dir: str | None = None):
         self.config, self.bus, self.index = config, bus, index
         self.stay = stay  # after the budget, wait for the run's stop instead of returning
         self.source = source or f"actor-{index}"
@@ -71,8 +72,12 @@ class ActorService:
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(key, "transitions", contract=contract,
                                                                    **chunk(self.source)), config.send_every)
         self.episode_log = EpisodeBuffer(pixels_per_cell(self.env)) if log_episodes else None
+        start = time.time_ns()
         self.loop = EnvironmentLoop(self.env, self.policy, np.random.default_rng(config.actor_seed(index)),
-                                    [chunks, self.episode_log], source_start=time.time_ns())
+                                    [chunks, self.episode_log], source_start=start)
+        # spool_dir: the episode logs also on this host's disk, for the recorder to ask a restarted actor for
+        self.episodes = EpisodeSender(bus, role, self.source, config.episode_log_cache,
+                                      spool_dir if log_episodes else None, start)
         self.flow_inbox = bus.subscribe(bus.keys.flow, "flow", latest_only=True)
         self.flow: dict | None = None
         self.flow_at: float | None = None  # when the newest flow message came (its age is in stats)
@@ -111,6 +116,7 @@ class ActorService:
         def listen() -> bool:
             nonlocal warn_after
             self._take_flow()
+            self.episodes.answer()
             waited = time.monotonic() - started
             if waited > warn_after and (self.flow is None or time.monotonic() - self.flow_at > warn_after):
                 log.info("waiting for the replay server on %s for %.0f s (%s)", self.bus.keys.flow, waited,
@@ -133,9 +139,12 @@ class ActorService:
         self._act(stop, check_control)
         if self.stay:  # the budget is spent: wait for the run's stop, beating, instead of exiting
             # (listening to the flow: its age in stats says this actor still hears the run)
-            run_turns(stop, check_control, self._take_flow, lambda: self.heartbeat.beat(self.stats),
-                      IdleWait(0.2, 0.2))
+            run_turns(stop, check_control, self._stay_turn, lambda: self.heartbeat.beat(self.stats), IdleWait(0.2, 0.2))
         self.close()
+
+    def _stay_turn(self) -> bool:
+        self.episodes.answer()
+        return self._take_flow()
 
     def _act(self, stop, check_control) -> None:
         if not self._wait_for_credit(stop, check_control):
@@ -150,7 +159,8 @@ class ActorService:
             self.steps_since_flow += 1
             if result is not None:
                 result.extra["global_step"] = self.global_step
-                publish_episode(self.bus, self.role, self.source, result, self.episode_log, self.config.episode_log_cache)
+                self.episodes.send(result, self.episode_log)
+                self.episodes.answer()
                 self.loop.reset()
             self._take_flow()
             self.heartbeat.beat(self.stats)
@@ -164,4 +174,5 @@ class ActorService:
         }
 
     def close(self) -> None:
+        self.episodes.close()
         self.env.close()

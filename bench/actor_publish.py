@@ -2,11 +2,13 @@
 
     python -m bench.actor_publish [--seconds 6] [--repeats 3]
 
-Three variants of the real ``ActorService`` loop, rounds interleaved:
+Four variants of the real ``ActorService`` loop, rounds interleaved:
   local       the bus replaced by a stand-in that accepts everything and sends nothing;
   publish     a real Zenoh session, transitions to a real replay server (its rate limiter
               wide open, so the actor is never throttled);
-  publish+log as publish, plus each finished episode to a real recorder process.
+  publish+log as publish, plus each finished episode to a real recorder process;
+  publish+log+spool  as publish+log, plus each episode log appended to the actor's spool on
+              disk (common/episode_spool.py), as a launcher's actors do.
 Goal: publishing costs at most 10%; logging at most 10% more.
 """
 from __future__ import annotations
@@ -53,7 +55,7 @@ class LocalBus:
     def send(self, key, kind, **fields):
         pass
 
-    def send_cached(self, key, kind, cache, **fields):
+    def put_cached(self, key, payload, cache):
         pass
 
     def drop(self, reason, detail=""):
@@ -63,8 +65,8 @@ class LocalBus:
         return None
 
 
-def steps_per_second(config, bus, log_episodes: bool, seconds: float) -> float:
-    actor = ActorService(config, bus, 0, "actor-0", log_episodes=log_episodes)
+def steps_per_second(config, bus, log_episodes: bool, seconds: float, spool_dir: str | None = None) -> float:
+    actor = ActorService(config, bus, 0, "actor-0", log_episodes=log_episodes, spool_dir=spool_dir)
     stop = threading.Event()
     threading.Timer(seconds + 1.0, stop.set).start()
     start_steps, started = None, None  # the first second warms up; count the rest
@@ -105,6 +107,9 @@ def main(argv=None) -> None:
             results["local"].append(steps_per_second(config, LocalBus(), False, args.seconds))
             results["publish"].append(steps_per_second(config, bus, False, args.seconds))
             results["publish+log"].append(steps_per_second(config, bus, True, args.seconds))
+            spool = tempfile.mkdtemp(prefix="tgs-spool-")  # fresh each round: no predecessors to answer for
+            results["publish+log+spool"].append(steps_per_second(config, bus, True, args.seconds, spool))
+            shutil.rmtree(spool, ignore_errors=True)
             print("  round: " + ", ".join(f"{k} {v[-1]:,.0f}" for k, v in results.items()), flush=True)
         base = statistics.median(results["local"])
         for name, values in results.items():

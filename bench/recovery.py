@@ -35,9 +35,10 @@ ROLES = {
 }
 TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/0", "recorder": "recorder/0",
           "actor-0": "actor/actor-0", "hub": None, "actor-1": "actor/actor-1"}
-# actor-0 before the recorder: an episode is lost if its source dies before a restarted
-# recorder has fetched it from that source's cache (docs/RELIABILITY.md).
-KILLED_IN_TURN = ("learner", "replay", "evaluator", "actor-0", "recorder", "hub")
+# "recorder+actor-0": actor-0 dies a second after the recorder, while it is away: what the
+# recorder had not fetched from its cache comes back from the successor's spool
+# (common/episode_spool.py; docs/RELIABILITY.md).
+KILLED_IN_TURN = ("learner", "replay", "evaluator", "recorder+actor-0", "hub")
 
 
 def find_child(launcher_pid: int, role: str) -> psutil.Process | None:
@@ -65,14 +66,26 @@ def _port_open(port: int) -> bool:
 
 
 def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int, timeout: float = 90.0,
-                  how: int = signal.SIGKILL) -> float:
+                  how: int = signal.SIGKILL, gap: float = 1.0) -> float:
     """SIGKILL ``role``'s process (or freeze it: ``how=SIGSTOP``, for the supervisor to find it
-    hung); seconds until its successor is back (see the module doc)."""
+    hung); seconds until its successor is back (see the module doc). ``"a+b"``: kill a, then b
+    ``gap`` seconds later while a is still away; seconds until both are back."""
+    kills = []
+    for i, name in enumerate(role.split("+")):
+        if i:
+            time.sleep(gap)
+        kills.append(_kill(launcher, name, bus, how, time.monotonic() + timeout))
+    started = kills[0][3]
+    for kill in kills:
+        _wait_back(launcher, hub_port, *kill)
+    return time.monotonic() - started
+
+
+def _kill(launcher, role: str, bus: Bus, how: int, deadline: float):
     victim = find_child(launcher.pid, role)
     assert victim is not None, f"no {role} process to kill"
     watcher = bus.watch_alive()
     token = TOKENS[role]
-    deadline = time.monotonic() + timeout
     while token is not None and token not in watcher.poll():  # its token, before the kill
         assert time.monotonic() < deadline, f"{role} holds no liveliness token"
         time.sleep(0.05)
@@ -80,20 +93,27 @@ def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int
     victim.send_signal(how)
     if how == signal.SIGKILL:
         victim.wait(timeout=10)
+    return role, victim, watcher, started, deadline
+
+
+def _wait_back(launcher, hub_port: int, role: str, victim, watcher, started: float, deadline: float) -> None:
+    token = TOKENS[role]
     gone = token is None
     while time.monotonic() < deadline:
         assert launcher.poll() is None, f"the launcher ended (code {launcher.returncode}) after {role} was killed"
         successor = find_child(launcher.pid, role)
         if token is None:
             if successor is not None and successor.pid != victim.pid and _port_open(hub_port):
-                return time.monotonic() - started
+                return
         else:
             alive = watcher.poll()
-            gone = gone or token not in alive
+            # (a SIGKILLed session's token goes within a few ms: one seen half a second after the
+            # kill is its successor's, though this watcher was not polled in between)
+            gone = gone or token not in alive or (not victim.is_running() and time.monotonic() - started > 0.5)
             if gone and token in alive and successor is not None and successor.pid != victim.pid:
-                return time.monotonic() - started
+                return
         time.sleep(0.02)
-    raise AssertionError(f"{role} was not back within {timeout:.0f} s of its SIGKILL")
+    raise AssertionError(f"{role} was not back within {deadline - started:.0f} s of its kill")
 
 
 def start_launcher(run_dir: str, port: int, flags: list[str], log_path: str) -> subprocess.Popen:
@@ -114,13 +134,15 @@ def wait_for_first_epoch(launcher: subprocess.Popen, run_dir: str, timeout: floa
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--roles", default=",".join(KILLED_IN_TURN), help="roles to kill, in order")
+    parser.add_argument("--roles", default=",".join(KILLED_IN_TURN),
+                        help="roles to kill, in order; a+b: b a second after a, while a is away")
     parser.add_argument("--total-steps", type=int, default=200_000)
     args, flags = parser.parse_known_args(argv)
     roles = args.roles.split(",")
     for role in roles:
-        if role not in ROLES:
-            parser.error(f"unknown role {role!r}; allowed: {', '.join(ROLES)}")
+        for name in role.split("+"):
+            if name not in ROLES:
+                parser.error(f"unknown role {name!r}; allowed: {', '.join(ROLES)} (a+b: b killed a second after a)")
     run_dir = tempfile.mkdtemp(prefix="tgs-recovery-")
     port = free_port()
     launcher = start_launcher(run_dir, port, ["--total-steps", str(args.total_steps), *flags], os.path.join(run_dir, "launcher.out"))

@@ -42,7 +42,7 @@ def weights_message(config: TrainConfig) -> bytes:
 
 def episode_log_bytes_per_step(config: TrainConfig, episodes: int = 20) -> float:
     """Bytes of the ``episode_log`` messages of a random policy's episodes, per step, built as
-    ``common.environment_loop.publish_episode`` builds them."""
+    ``common.episode_spool.EpisodeSender`` builds them."""
     from types import SimpleNamespace
 
     from common.environment_loop import EpisodeResult

@@ -332,6 +332,10 @@ class Bus:
         that missed some (the hub restarted between them) notices the gap in the publisher's
         sequence numbers, from its next message or its heartbeat (``MISS_HEARTBEAT_S``,
         sent when something new went out), and asks for what it missed."""
+        self.put_cached(key, wire.encode(kind, **fields), cache)
+
+    def put_cached(self, key: str, payload: bytes, cache: int) -> None:
+        """``send_cached`` of a message already encoded."""
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = zenoh.ext.declare_advanced_publisher(
@@ -344,7 +348,7 @@ class Bus:
                 publisher_detection=True,
             )
             self._publishers[key] = publisher
-        publisher.put(wire.encode(kind, **fields))
+        publisher.put(payload)
 
     # -- receiving -----------------------------------------------------------------------------
     def subscribe(self, key: str, kind, latest_only: bool = False, capacity: int = 256, history: int = 0,
@@ -461,6 +465,17 @@ class Inbox:
         self._asked.append(self.bus.session.get(
             f"{key}/@adv/pub/**?_sn={first}..{last}", zenoh.handlers.FifoChannel(min(last - first + 1, 1024)),
             # Every message of the range, not the newest per key (they all share the key).
+            consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout))
+
+    def ask_spool(self, key: str, start: int, first: int, last: int, timeout: float = 10.0) -> None:
+        """Ask the source of ``key`` for episodes ``first`` to ``last`` of its earlier process
+        ``start`` from its spool (common/episode_spool.py): for a process that is gone, whose
+        cache went with it. What it still holds arrives through ``poll``, on ``key``."""
+        if not 0 <= first <= last:
+            raise ValueError(f"need 0 <= first <= last, got first={first}, last={last}")
+        self._asked.append(self.bus.session.get(
+            f"{key}/@spool", zenoh.handlers.FifoChannel(min(last - first + 1, 1024)),
+            payload=wire.encode("spool_ask", start=start, first=first, last=last),
             consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout))
 
     def _count_misses(self) -> None:

@@ -101,12 +101,3 @@ class EnvironmentLoop:
         self.finished += 1
         return result
 
-
-def publish_episode(bus, role: str, source: str, result: EpisodeResult, episode_log=None, cache: int = 64) -> None:
-    """An ended episode on the bus: its result on ``episodes``; with an episode log, the whole
-    episode on ``episode_logs`` for the recorder (cached: a restarted recorder can ask)."""
-    header = dict(role=role, source=source, episode=result.number, fields=result.fields())
-    bus.send(bus.keys.episodes_of(role, source), "episode", **header)
-    if episode_log is not None:
-        bus.send_cached(bus.keys.episode_logs_of(role, source), "episode_log", cache, **header,
-                        **episode_log.message_fields())

@@ -133,6 +133,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "stats": {"role": str, "source": str, "fields": dict},  # fields: checked by role below
     "evaluation": {"fields": EVALUATION_FIELDS},
     "control": {"command": str},
+    # the recorder to a source: episodes first..last of its earlier process ``start``, from its spool
+    "spool_ask": {"start": int, "first": int, "last": int},
     "config": {"json": str},
 }
 # The batch's fields with one entry per sampled transition (``goals`` is a table they index).

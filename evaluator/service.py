@@ -39,7 +39,8 @@ import numpy as np
 from common import checkpoint
 from common.bus import Bus
 from common.config import TrainConfig
-from common.environment_loop import EnvironmentLoop, publish_episode
+from common.environment_loop import EnvironmentLoop
+from common.episode_spool import EpisodeSender
 from common.episode_buffer import EpisodeBuffer, pixels_per_cell
 from common.files import atomic_write
 from common.policy import Policy
@@ -67,9 +68,11 @@ class Evaluator:
         for i, name in enumerate(config.test_sets):
             env = config.make_env(target_set=None if config.is_grid else name)
             episode_log = EpisodeBuffer(pixels_per_cell(env)) if log_episodes else None
-            loop = EnvironmentLoop(env, self.policy, self.rng, [episode_log], source_start=time.time_ns())
-            self.tests["train" if i == 0 else "heldout"] = TestSet(name, env, loop, episode_log,
-                                                                   "evaluator" if i == 0 else "evaluator-heldout")
+            start, source = time.time_ns(), "evaluator" if i == 0 else "evaluator-heldout"
+            loop = EnvironmentLoop(env, self.policy, self.rng, [episode_log], source_start=start)
+            sender = EpisodeSender(bus, "evaluator", source, config.episode_log_cache,
+                                   os.path.join(run_dir, "spool") if log_episodes else None, start)
+            self.tests["train" if i == 0 else "heldout"] = TestSet(name, env, loop, episode_log, sender)
         self.results_path = os.path.join(run_dir, "evaluations.jsonl")
         self.final_test_path = os.path.join(run_dir, FINAL_TEST_FILE)
         self.best: dict | None = None
@@ -97,7 +100,10 @@ class Evaluator:
         return env_steps // c.epoch_steps
 
     def _beat(self) -> None:
+        """The heartbeat, and the recorder's asks for a predecessor's spooled episodes."""
         self.heartbeat.beat(self.stats)
+        for test in self.tests.values():
+            test.sender.answer()
 
     def _test(self, test: "TestSet", episodes: int = 0, steps: int = 0, on_episode=None, loop=None,
               epsilon: float | None = None) -> dict:
@@ -143,7 +149,7 @@ class Evaluator:
                 result.extra["epoch"] = epoch
                 if role == "heldout":
                     result.extra["test_set"] = test.name
-                publish_episode(self.bus, "evaluator", test.source, result, test.episode_log, c.episode_log_cache)
+                test.sender.send(result, test.episode_log)
             sets[role] = self._test(test, c.test_episodes, 0 if c.test_episodes else c.test_steps, publish)
         result = {"epoch": epoch, "env_steps": env_steps, "weight_version": self.policy.version,
                   "learner_updates": self.policy.updates, **sets["train"], "time": time.time()}
@@ -222,6 +228,7 @@ class Evaluator:
 
     def close(self) -> None:
         for test in self.tests.values():
+            test.sender.close()
             test.env.close()
 
     def finish(self) -> None:
@@ -236,7 +243,7 @@ class Evaluator:
             log.info("the final test epoch (%d) is already in %s: the run is over", final, self.results_path)
             over = True
         else:
-            over = run_turns(stop, check_control, self._turn, lambda: self.heartbeat.beat(self.stats),
+            over = run_turns(stop, check_control, self._turn, self._beat,
                              IdleWait(0.02, 0.02), finished=lambda: final in self.done_epochs)
         if over:
             self.finish()
@@ -261,13 +268,13 @@ class Evaluator:
 @dataclasses.dataclass
 class TestSet:
     """A target set the evaluator tests on: its environment and acting loop, the episode log
-    observer, and the source name its logged episodes go under."""
+    observer, and the sender of its episodes (under a source name of its own)."""
 
     name: str
     env: object
     loop: EnvironmentLoop
     episode_log: EpisodeBuffer | None
-    source: str
+    sender: EpisodeSender
 
 
 def _brief(result: dict | None) -> dict | None:

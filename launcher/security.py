@@ -61,10 +61,12 @@ DECLARATIONS = [("declare_subscriber", "egress"), ("declare_queryable", "egress"
 
 # An advanced publisher answers history queries from a cache (queried under "@adv", the
 # replies carry the samples' own keys) and announces itself with a liveliness token; an
-# advanced subscriber watches those tokens and queries the caches.
+# advanced subscriber watches those tokens and queries the caches. An episode log's source
+# also answers for its predecessors' spool under "@spool" (common/episode_spool.py), with
+# replies on its own key; the recorder asks there.
 ADVANCED = {
-    "advanced_publish": [("answer", "/@adv/**"), ("answer", ""), ("token", "/@adv/**")],
-    "advanced_subscribe": [("ask", "/@adv/**"), ("ask", ""), ("watch", "/@adv/**")],
+    "advanced_publish": [("answer", "/@adv/**"), ("answer", "/@spool"), ("answer", ""), ("token", "/@adv/**")],
+    "advanced_subscribe": [("ask", "/@adv/**"), ("ask", "/@spool"), ("ask", ""), ("watch", "/@adv/**")],
 }
 
 
@@ -127,7 +129,7 @@ def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
                 ids.append(rule_id)
         rule_id = f"{user}:declarations"
         rules.append({"id": rule_id, "messages": [m for m, _ in DECLARATIONS], "flows": ["egress"], "permission": "allow",
-                      "key_exprs": [f"{keys.prefix}/**", f"{keys.prefix}/**/@adv/**"]})
+                      "key_exprs": [f"{keys.prefix}/**", f"{keys.prefix}/**/@adv/**", f"{keys.prefix}/**/@spool"]})
         ids.append(rule_id)
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"id": user, "rules": ids, "subjects": [user]})

@@ -91,6 +91,16 @@ class EpisodeGaps:
         elif state.open_since is None:
             state.open_since = now
 
+    def expect(self, source: str, start, first: int, last: int, now: float | None, role: str | None = None) -> None:
+        """A source's successor says that its earlier process ``start`` sent episodes
+        ``first``..``last`` (its spool holds them, common/episode_spool.py): those not seen are a
+        gap like any other, even where none of that process's episodes ever arrived (numbering
+        then starts at ``first``). A mark at ``last + 1`` closes the span; no episode of a
+        process that has ended can carry that number."""
+        if (source, start) not in self.sources:
+            self.sources[(source, start)] = _Source(first, set())
+        self.seen(source, start, last + 1, now, role)
+
     def gaps(self) -> dict[tuple, tuple[int, int]]:
         """Each source process with a gap: (first missing, last missing) of its lowest gap."""
         return {key: (s.next, min(s.above) - 1) for key, s in self.sources.items() if s.above}

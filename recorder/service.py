@@ -23,7 +23,10 @@ finished episode's log goes out once, in order, through one cached publisher per
 start time, since a restarted actor counts from 0 again), and those already in
 ``index.jsonl`` are skipped as repeats. An episode older than its source's last
 ``episode_log_cache`` when asked for is lost, counted (``episodes_lost`` in its stats) and
-logged.
+logged. A source that died took its cache with it, but not its spool
+(common/episode_spool.py): its restarted successor names what its predecessors spooled
+(``spooled`` in each episode log), what of it the recorder lacks is a gap, and a gap of a
+process that is not its source's newest is asked of the successor's spool instead.
 
 Who sent an episode is the key it came on, ``episode_logs/<role>/<source>`` (in a secure run,
 what the hub let that sender publish under): an episode whose payload names another role or
@@ -46,6 +49,7 @@ from common import wire
 from common.bus import Bus
 from common.config import TrainConfig
 from common.contract import DataContract
+from common.episode_spool import spooled_claims
 from common.service import IdleWait, StatsPublisher, run_turns
 from recorder.gaps import EpisodeGaps
 from recorder.episode_files import (McapEpisodeWriter, RerunEpisodeWriter, append_index, new_mcap_path, read_index,
@@ -72,6 +76,7 @@ class Recorder:
         self.written: collections.OrderedDict[tuple, None] = collections.OrderedDict(
             (_episode_id(e), None) for e in read_index(self.index_path, last=MAX_REMEMBERED))
         self.gaps = EpisodeGaps(GAP_WAIT_S, ASK_EVERY_S, MAX_ASKS)
+        self._newest_start: dict[str, int] = {}  # per source, its newest process's source_start
         for source, start, episode in self.written:
             if isinstance(episode, int):
                 self.gaps.known(source, start, episode)
@@ -141,9 +146,19 @@ class Recorder:
             return
         source, n = message["source"], len(message["actions"])
         f = message["fields"]
+        try:
+            spooled = spooled_claims(f, self.config.episode_log_cache)
+        except wire.WireError as error:
+            self.bus.drop(error.reason, f"an episode log from {source[:40]!r}: {error}")
+            return
         start = f.get("source_start") if isinstance(f.get("source_start"), int) else None
         key = (source, start, message["episode"])
-        self.gaps.seen(source, start, message["episode"], time.monotonic(), message["role"])
+        now = time.monotonic()
+        if start is not None:
+            self._newest_start[source] = max(start, self._newest_start.get(source, start))
+        for earlier, first, last in spooled:  # what its predecessors sent, in its spool: none may be missing
+            self.gaps.expect(source, earlier, first, last, now, message["role"])
+        self.gaps.seen(source, start, message["episode"], now, message["role"])
         if key in self.written:
             self.repeats += 1  # history a restarted recorder asked for: written before
             return
@@ -199,14 +214,19 @@ class Recorder:
             return
         asks = self.gaps.check(now)
         if asks:
-            log.warning("episodes missing for %.0f s or more; asking their sources' caches for them: %s",
+            log.warning("episodes missing for %.0f s or more; asking their sources (a cache, or for a process that "
+                        "is gone its successor's spool) for them: %s",
                         GAP_WAIT_S, "; ".join(map(str, asks[:5])) + (f"; and {len(asks) - 5} more" if len(asks) > 5 else ""))
         for ask in asks:
-            # The source's current process answers: for a gap of a process that is gone, that
-            # is another process's episodes (written under their own source_start, or skipped
-            # as repeats), and the gap is given up. The key names the role, not a wildcard: the
-            # secure profile's rules let a query through only on a key its source may answer on.
-            self.inbox.ask_cached(self.bus.keys.episode_logs_of(ask.role, ask.source), ask.first, ask.last)
+            # A gap of the source's newest process is asked of its publisher's cache; one of an
+            # earlier process (gone, its cache with it) of the spool its successor keeps. The key
+            # names the role, not a wildcard: the secure profile's rules let a query through
+            # only on a key its source may answer on.
+            key = self.bus.keys.episode_logs_of(ask.role, ask.source)
+            if ask.start is not None and ask.start < self._newest_start.get(ask.source, ask.start):
+                self.inbox.ask_spool(key, ask.start, ask.first, ask.last)
+            else:
+                self.inbox.ask_cached(key, ask.first, ask.last)
         if self.gaps.lost > self._lost_logged:
             ranges = ", ".join(f"{source} {first}-{last}" for source, _, first, last in self.gaps.lost_ranges[-5:])
             log.warning("%d episode(s) lost: no source held them any more after %d asks (latest: %s)",

@@ -66,3 +66,15 @@ def test_bad_arguments_named():
     import pytest
     with pytest.raises(ValueError, match="max_asks"):
         EpisodeGaps(max_asks=0)
+
+def test_a_successors_claim_opens_a_gap_to_the_end_of_its_predecessors_episodes():
+    g = EpisodeGaps(wait=0, ask_every=1, max_asks=1)
+    g.known("a", 1, 4)  # written before: 0-4
+    g.expect("a", 1, 0, 9, 0, "actor")  # the spool says 0-9 were sent
+    assert g.check(0) == [Ask("a", 1, 5, 9, "actor")]
+    for e in range(5, 10):
+        g.seen("a", 1, e, 1)
+    g.expect("a", 1, 0, 9, 2)  # the claim comes again with every later episode: nothing more to ask
+    assert g.gaps() == {} and g.check(5) == [] and g.lost == 0
+    g.expect("b", 7, 30, 39, 0)  # a process none of whose episodes arrived: from its spool's first
+    assert g.check(0) == [Ask("b", 7, 30, 39)]

@@ -227,6 +227,40 @@ def test_the_recorder_may_ask_an_actors_cache_by_number_and_an_actor_may_not(sec
             bus.close()
 
 
+def test_the_recorder_may_ask_an_actors_spool_and_an_actor_may_not(secure_hub, tmp_path):
+    """A restarted actor's answers for its predecessor's spooled episodes
+    (``Inbox.ask_spool``, common/episode_spool.py) under the secure profile's rules: the
+    recorder's ask is answered on the actor's own key; another actor's goes unanswered."""
+    from common.episode_spool import EpisodeSender
+    from tests.test_episode_spool import send_grid_episodes
+
+    secrets, _ = secure_hub
+    buses = {role: session(secrets, role) for role in ("recorder", "actor-0", "actor-1")}
+    try:
+        keys = buses["recorder"].keys
+        dead = session(secrets, "actor-0")  # the predecessor, its own process (its cache goes with it)
+        predecessor = EpisodeSender(dead, "actor", "actor-0", 16, str(tmp_path), start=1)
+        send_grid_episodes(predecessor, 1, range(3))
+        predecessor.close()
+        dead.close()
+        successor = EpisodeSender(buses["actor-0"], "actor", "actor-0", 16, str(tmp_path), start=2)
+        inboxes = {role: buses[role].subscribe(keys.episode_logs + "/**", "episode_log") for role in ("recorder", "actor-1")}
+        time.sleep(1.0)
+        for inbox in inboxes.values():
+            inbox.ask_spool(keys.episode_logs_of("actor", "actor-0"), 1, 0, 2)
+        got = {role: [] for role in inboxes}
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            successor.answer()
+            for role, inbox in inboxes.items():
+                got[role] += [(m["fields"]["source_start"], m["episode"]) for _, m in inbox.poll()]
+            time.sleep(0.05)
+        assert got["recorder"] == [(1, 0), (1, 1), (1, 2)]  # the positive control
+        assert got["actor-1"] == [], got
+    finally:
+        for bus in buses.values():
+            bus.close()
+
 def test_an_actor_with_an_identity_of_its_own_publishes_under_its_own_id_only(secure_hub):
     """actor-0's credentials: its own keys arrive (the positive control, key by key); the same
     messages under actor-1's keys, or under another role's, never do, and it cannot hold

@@ -40,11 +40,14 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "100", "--hang-timeout", "15",
     ], str(tmp_path / "launcher.out"))  # the default episode-log cache: what users run
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
+    actor_0 = bus.subscribe(bus.keys.stats_of("actor", "actor-0"), "stats", capacity=4096)
+    beats = []  # actor-0's finished episodes, heartbeat by heartbeat (a restart counts from 0 again)
     back = {}
     try:
         wait_for_first_epoch(launcher, run_dir, 180)
-        for role in KILLED_IN_TURN:  # learner, replay, evaluator, actor-0, recorder, hub
+        for role in KILLED_IN_TURN:  # learner, replay, evaluator, recorder and a second later actor-0, hub
             back[role] = kill_and_wait(launcher, role, bus, port)
+            beats += [m["fields"]["episodes"] for _, m in actor_0.poll()]
             time.sleep(1.0)
         # Frozen, not dead: found hung (no stats, then no token) and replaced.
         back["actor-1 (SIGSTOP)"] = kill_and_wait(launcher, "actor-1", bus, port, how=signal.SIGSTOP)
@@ -76,6 +79,12 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert len(by_process) >= 5  # actor-0 twice, actor-1 twice, the evaluator twice
     for process, episodes in by_process.items():
         assert sorted(episodes) == list(range(len(episodes))), (process, sorted(set(range(max(episodes) + 1)) - set(episodes)))
+    # ... and none is missing at the end of the actor-0 that died while the recorder was down:
+    # its last heartbeat's count is all there (they came from its successor's spool).
+    killed = next((i for i in range(1, len(beats)) if beats[i] < beats[i - 1]), None)
+    assert killed is not None, beats
+    first_actor_0 = min(start for source, start in by_process if source == "actor-0")
+    assert len(by_process[("actor-0", first_actor_0)]) >= beats[killed - 1], (beats[killed - 1], len(by_process[("actor-0", first_actor_0)]))
     recorder = summary["final_stats"].get("recorder/0", {})
     assert recorder.get("episodes_lost") == 0, recorder
 
