@@ -70,6 +70,7 @@ def valid_messages() -> dict[str, dict]:
                                                                     wait_s=0.0, dropped={})),
         "evaluation": dict(fields=EVALUATION),
         "control": dict(command="stop"),
+        "spool_ask": dict(start=1798150464527292509, first=3, last=9),
         "config": dict(json="{}"),
     }
 

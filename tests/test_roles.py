@@ -93,5 +93,7 @@ def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port,
     assert joiner_summary["failed"] is None and not joiner_summary["run_stopped_before_its_end"]
     assert joiner_summary["config"] == home_summary["config"]  # the run's, from the bus
     assert joiner_summary["restarts"] == [] and joiner_summary["final_stats"]["actor/actor-0"]["steps"] > 0
-    assert sorted(os.listdir(tmp_path / "actors")) == ["logs", "summary.json"]  # its logs and summary only
+    # its logs, its summary and its actors' episode spool (on the host they run on) only
+    assert sorted(os.listdir(tmp_path / "actors")) == ["logs", "spool", "summary.json"]
+    assert os.listdir(tmp_path / "actors" / "spool") == ["actor-actor-0"]
     assert "the run ended: final test epoch 3" in tail(joiner_log)
