@@ -32,6 +32,12 @@ from bench.common import free_port, machine
 from common.results import paper_sr, read_evaluations
 
 
+def minutes(seconds: float) -> str:
+    """``1.2 min (70 s)``: whole-run times are a minute or two, where a tenth of a minute is
+    too coarse for a ratio."""
+    return f"{seconds / 60:.1f} min ({seconds:.0f} s)"
+
+
 def window_means(results: list[dict], window: int, metric: str = "SR"):
     """(mean of ``metric`` over the ``window`` test epochs ending at each, that epoch's result)."""
     for i in range(window - 1, len(results)):
@@ -62,9 +68,9 @@ def from_runs(run_dirs: list[str], thresholds: list[float], window: int, metric:
         reached, best = first_reached(results, thresholds, window, started, metric)
         for threshold in thresholds:
             got = reached.get(threshold)
-            where = (f"epoch {got['epoch']} ({got['env_steps']:,} steps) | **{got['seconds'] / 60:.1f} min**" if got else
+            where = (f"epoch {got['epoch']} ({got['env_steps']:,} steps) | **{minutes(got['seconds'])}**" if got else
                      f"not in {len(results)} epochs ({results[-1]['env_steps']:,} steps) | "
-                     f"{(results[-1]['time'] - started) / 60:.1f} min run")
+                     f"{minutes(results[-1]['time'] - started)} run")
             print(f"| {run} | {threshold} | {where} | {best[0]:.2f} (epoch {best[1]}) |")
 
 
@@ -131,13 +137,13 @@ def main(argv=None) -> None:
             if got:
                 times[threshold].append(got["seconds"])
                 print(f"| seed {seed} | SR >= {threshold} | epoch {got['epoch']} ({got['env_steps']:,} steps) after "
-                      f"**{got['seconds'] / 60:.1f} min** (window mean {got['mean']:.2f}) |", flush=True)
+                      f"**{minutes(got['seconds'])}** (window mean {got['mean']:.2f}) |", flush=True)
             else:
-                print(f"| seed {seed} | SR >= {threshold} | not reached in {r['epochs']} test epochs ({r['wall'] / 60:.1f} min); "
+                print(f"| seed {seed} | SR >= {threshold} | not reached in {r['epochs']} test epochs ({minutes(r['wall'])}); "
                       f"best window mean {r['best_mean']:.2f} at epoch {r['best_epoch']} |", flush=True)
     for threshold, found in times.items():
         if found:
-            print(f"SR >= {threshold}: median {statistics.median(found) / 60:.1f} min over the {len(found)} of "
+            print(f"SR >= {threshold}: median {minutes(statistics.median(found))} over the {len(found)} of "
                   f"{len(args.seeds)} seeds that reached it")
 
 
