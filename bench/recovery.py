@@ -75,7 +75,7 @@ def kill_and_wait(launcher: subprocess.Popen, role: str, bus: Bus, hub_port: int
         if i:
             time.sleep(gap)
         kills.append(_kill(launcher, name, bus, how, time.monotonic() + timeout))
-    started = kills[0][3]
+    started = kills[0][3]  # the first kill (each: role, victim, watcher, when killed, deadline)
     for kill in kills:
         _wait_back(launcher, hub_port, *kill)
     return time.monotonic() - started
