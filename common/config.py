@@ -385,6 +385,8 @@ class TrainConfig:
 
 
 # help(TrainConfig) and the API docs explain every field too, from the same texts.
+if _undescribed := [f.name for f in dataclasses.fields(TrainConfig) if "help" not in f.metadata]:
+    raise TypeError(f"TrainConfig fields {_undescribed} say nothing of themselves: declare each with described(default, help)")
 TrainConfig.__doc__ += "\n\n" + "\n".join(
     textwrap.fill(f.metadata["help"], 96, initial_indent=f"    {f.name}: ", subsequent_indent=" " * 8)
     for f in dataclasses.fields(TrainConfig))
