@@ -460,22 +460,22 @@ class Inbox:
         2, ...). What they still hold arrives through ``poll``, checked like any other message
         (it may repeat messages seen before). For a gap Zenoh's recovery left open: a history
         reply cut off by a router restart is never asked again (recorder/gaps.py)."""
-        if not 0 <= first <= last:
-            raise ValueError(f"need 0 <= first <= last, got first={first}, last={last}")
-        self._asked.append(self.bus.session.get(
-            f"{key}/@adv/pub/**?_sn={first}..{last}", zenoh.handlers.FifoChannel(min(last - first + 1, 1024)),
-            # Every message of the range, not the newest per key (they all share the key).
-            consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout))
+        self._ask_range(f"{key}/@adv/pub/**?_sn={first}..{last}", first, last, None, timeout)
 
     def ask_spool(self, key: str, start: int, first: int, last: int, timeout: float = 10.0) -> None:
         """Ask the source of ``key`` for episodes ``first`` to ``last`` of its earlier process
         ``start`` from its spool (common/episode_spool.py): for a process that is gone, whose
         cache went with it. What it still holds arrives through ``poll``, on ``key``."""
+        self._ask_range(f"{key}/@spool", first, last, wire.encode("spool_ask", start=start, first=first, last=last),
+                        timeout)
+
+    def _ask_range(self, selector: str, first: int, last: int, payload: bytes | None, timeout: float) -> None:
+        """A query for messages ``first``..``last``, its replies read by ``poll`` before live ones."""
         if not 0 <= first <= last:
             raise ValueError(f"need 0 <= first <= last, got first={first}, last={last}")
         self._asked.append(self.bus.session.get(
-            f"{key}/@spool", zenoh.handlers.FifoChannel(min(last - first + 1, 1024)),
-            payload=wire.encode("spool_ask", start=start, first=first, last=last),
+            selector, zenoh.handlers.FifoChannel(min(last - first + 1, 1024)), payload=payload,
+            # Every message of the range, not the newest per key (they all share the key).
             consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout))
 
     def _count_misses(self) -> None:
