@@ -134,17 +134,36 @@ def kill_showing_stacks(proc, grace: float = 0.5) -> None:
     proc.wait()
 
 
+def set_on_signals(event: threading.Event, on_signal: Callable[[], None] | None = None) -> None:
+    """Set ``event`` on SIGINT/SIGTERM (``on_signal()`` first, if given: it must take no lock).
+
+    Not from the handler itself: Python runs a handler in the main thread between two of its
+    bytecodes, which may be inside ``event.set()`` (the loop honouring a ``stop`` command), and
+    that method's lock is not reentrant: the handler waited on its own thread for ever (seen:
+    an actor that a Ctrl-C arriving with the run's ``stop`` left hung). The handler only writes
+    a byte to a pipe, which takes no lock; a thread of ours reads it and sets the event."""
+    wake_read, wake_write = os.pipe()
+
+    def handler(signum, frame):
+        if on_signal is not None:
+            on_signal()
+        os.write(wake_write, b"\0")
+
+    def set_when_woken():
+        while os.read(wake_read, 1):
+            event.set()
+
+    threading.Thread(target=set_when_woken, name="signals", daemon=True).start()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT/SIGTERM, or when the launcher that started us is gone. Also
     makes ``STACKS_SIGNAL`` write every thread's stack to stderr."""
     stop = threading.Event()
     faulthandler.register(STACKS_SIGNAL, all_threads=True)
-
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    set_on_signals(stop)
     parent = os.environ.get(PARENT_ENV)
     if parent:
         def watch_parent():

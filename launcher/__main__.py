@@ -70,7 +70,7 @@ from common.bus import UNIX_SOCKET, Bus, ZenohConfigError, open_bus
 from common.cli import program_name
 from common.config import TrainConfig, add_config_arguments, config_from_args, config_given
 from common.service import (PARENT_ENV, StatsPublisher, add_zenoh_config_argument, config_from_bus, container_id,
-                            kill_showing_stacks, make_run_dir)
+                            kill_showing_stacks, make_run_dir, set_on_signals)
 from common.results import (best_evaluation, describe_best, describe_test_epoch, final_test_done, paper_sr,
                             read_evaluations, read_final_test, test_table)
 from common import roles
@@ -661,12 +661,10 @@ def main(argv=None) -> int:
         print("continuing the run in this directory: its learner checkpoint, replay snapshot and test epochs are picked up"
               + (f" (changed since: {', '.join(launcher.changed)})" if launcher.changed else ""), flush=True)
 
-    def interrupt(signum, frame):
+    def count_interrupt():
         launcher.interrupts += 1
-        launcher.stopping.set()
 
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
+    set_on_signals(launcher.stopping, count_interrupt)
     curves = monitor = bar = reach = heartbeat = None
     try:
         live_url = launcher.start_web() if args.web and launcher.home else None

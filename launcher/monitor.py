@@ -198,7 +198,6 @@ def main(argv=None) -> int:
     1 when the run stopped before it, 130 on Ctrl-C/SIGTERM."""
     import argparse
     import os
-    import signal
     import sys
     import threading
 
@@ -206,7 +205,7 @@ def main(argv=None) -> int:
 
     from common.bus import open_bus
     from common.results import read_evaluations
-    from common.service import add_zenoh_config_argument, bus_arguments, config_from_bus
+    from common.service import add_zenoh_config_argument, bus_arguments, config_from_bus, set_on_signals
 
     parser = argparse.ArgumentParser(description=__doc__ + "\n" + main.__doc__)
     parser.add_argument("--connect", default=None, help="hub endpoint(s)")
@@ -216,8 +215,7 @@ def main(argv=None) -> int:
     add_zenoh_config_argument(parser)
     args = parser.parse_args(argv)
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    set_on_signals(stop)
     bus = open_bus(args.run, stop, **bus_arguments(args), timeout=120)
     if bus is None:
         return 130

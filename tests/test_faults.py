@@ -18,7 +18,7 @@ from common.service import CONFIG_ERROR_EXIT_CODE, STACKS_SIGNAL, kill_showing_s
 from launcher.supervisor import Supervisor
 from replay.buffer import ReplayBuffer
 from replay.server import ReplayServer
-from tests.helpers import wait_for
+from tests.helpers import ROOT, wait_for
 from tests.test_replay import episode_chunks
 
 
@@ -436,6 +436,18 @@ def test_a_service_killed_for_hanging_first_writes_where_each_thread_was(tmp_pat
     assert proc.returncode == -signal.SIGKILL
     text = (tmp_path / "service.log").read_text()
     assert "Current thread" in text and 'File "<string>", line 1' in text, text
+
+
+def test_a_signal_arriving_inside_the_stop_events_own_set_stops_the_service_not_hangs_it():
+    """A stop command and a Ctrl-C at once: the signal's handler runs while the main thread
+    is inside ``stop.set()``, holding the event's lock (an actor hung so in CI)."""
+    script = ("import os, signal; from common.service import stop_on_signals; stop = stop_on_signals()\n"
+              "with stop._cond:\n"  # where the main thread is, inside stop.set()
+              "    os.kill(os.getpid(), signal.SIGINT)\n"
+              "    sum(range(100000))\n"  # bytecodes: the handler runs among them
+              "print('stopped' if stop.wait(10) else 'not stopped', flush=True)")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert done.stdout.strip() == "stopped", (done.stdout, done.stderr)
 
 
 def test_an_actor_that_ends_a_moment_before_the_launcher_learns_the_budget_is_spent_is_finished_not_failed():
