@@ -157,7 +157,24 @@ def load_zenoh_config(path: str) -> dict:
         raise ZenohConfigError(f"the Zenoh config {path} is not valid json5: {error}") from None
     if not isinstance(tree, dict):
         raise ZenohConfigError(f"the Zenoh config {path} must hold an object, not {type(tree).__name__}")
+    # A file named by a relative path in it is the one beside it (zenohd, which does not do
+    # this, takes it from its working directory): a profile's directory can be copied anywhere.
+    for section, keys in FILE_KEYS.items():
+        values = tree
+        for chunk in section.split("/"):
+            values = values.get(chunk) if isinstance(values, dict) else None
+        for key in keys if isinstance(values, dict) else ():
+            if isinstance(values.get(key), str) and not os.path.isabs(values[key]):
+                values[key] = os.path.join(os.path.dirname(os.path.abspath(path)), values[key])
     return tree
+
+
+# The Zenoh config's keys that name files.
+FILE_KEYS = {
+    "transport/auth/usrpwd": ["dictionary_file"],
+    "transport/link/tls": ["root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+                           "connect_private_key"],
+}
 
 
 def _insert(config: zenoh.Config, key: str, value, source: str) -> None:

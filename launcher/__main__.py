@@ -204,19 +204,22 @@ def parse(argv):
         if "replay" in args.roles:
             parser.error("--router-link is for a launcher that joins a run (without replay); the run's home runs the main "
                          "router (--listen) that the others link to")
-        if args.secure:
-            parser.error("--router-link with --secure is not supported yet: the secure profile has no identity for a "
-                         "router; join a secure run with --connect (actors: docs/SECURITY.md)")
-        if not args.router_link.startswith(("tcp/", "tls/")):
-            parser.error(f"--router-link {args.router_link!r}: a router on another host is reached at tcp/HOST:PORT")
+        if args.secure and not args.secrets:
+            parser.error("--router-link with --secure runs this host's edge router of the run's secure profile: give its "
+                         "directory, --secrets DIR (`python -m launcher.security --edge NAME:ACTOR-IDS` writes "
+                         "edge-NAME/; docs/SECURITY.md)")
+        if not args.router_link.startswith(("tls/",) if args.secure else ("tcp/", "tls/")):
+            parser.error(f"--router-link {args.router_link!r}: a router on another host is reached at "
+                         + ("tls/HOST:PORT with --secure" if args.secure else "tcp/HOST:PORT"))
     if "replay" not in args.roles:  # joining a run: its configuration is the bus's
         if args.run is None and args.run_dir is None:
             parser.error("a launcher without replay joins a run: name it with --run NAME")
         if config_given(argparse.Namespace(**dict(vars(args), actors=None))):
             parser.error("a launcher without replay takes the run's configuration from the bus (its replay serves it); "
                          "give run flags, --actors aside, to the launcher of replay")
-        if args.secure:
-            parser.error("--secure with a launcher that joins a run is not supported: join a secure run with "
+        if args.secure and args.router_link is None:
+            parser.error("--secure with a launcher that joins a run needs a router of its own here (--router-link "
+                         "tls/HOST:PORT and --secrets with this host's edge directory), or join with "
                          "`python -m actors --zenoh-config <its identity>` (docs/SECURITY.md)")
     if args.secrets and not args.secure:
         parser.error("--secrets goes with --secure")
@@ -381,18 +384,17 @@ class Launcher:
 
     def prepare_secrets(self) -> None:
         """A profile with an identity of its own for every actor (the hub lets actor-K publish
-        under actor-K's keys only); one made before (a continued run, --secrets) must have one
-        for each actor, or the shared actor identity."""
+        under actor-K's keys only); one made before (a continued run, --secrets, an edge
+        router's directory on a host that joins) must have one for each actor, or the shared
+        actor identity."""
         if os.path.exists(os.path.join(self.secrets, "router.json5")):
-            missing = [a for a in self.actor_ids() if not os.path.exists(os.path.join(self.secrets, f"{a}.json5"))]
-            if missing and not os.path.exists(os.path.join(self.secrets, "actor.json5")):
-                raise SystemExit(f"error: the secure profile in {self.secrets} has no identity for {', '.join(missing)} "
-                                 f"(nor the shared actor.json5): make a new one with `python -m launcher.security "
-                                 f"--actors {self.config.actors}` (docs/SECURITY.md: rotating secrets), or run fewer actors")
+            if self.config is not None and "actor" in self.roles:  # (on a host that joins: once it came, in start)
+                self.check_actor_identities()
             return
         if self.args.secrets:
             raise SystemExit(f"error: --secrets {self.secrets} holds no secure profile (router.json5); "
-                             "make one with `python -m launcher.security`")
+                             "make one with `python -m launcher.security`"
+                             + (" --edge NAME:ACTOR-IDS and give this host its edge-NAME/ directory" if self.joined else ""))
         from launcher.security import generate
 
         host, port = _host_port(self.args.connect or self.args.listen)
@@ -400,6 +402,16 @@ class Launcher:
                  connect=f"tls/{_reachable(host)}:{port}", listen=self.args.listen, actors=self.actor_ids())
         self.say(f"secure profile: TLS, a password per role and per actor, and access control; secrets in {self.secrets} "
                  "(owner-only)")
+
+    def check_actor_identities(self) -> None:
+        """Refuse, naming them, actors of this launcher that its secure profile has no identity for."""
+        missing = [a for a in self.actor_ids() if not os.path.exists(os.path.join(self.secrets, f"{a}.json5"))]
+        if missing and not os.path.exists(os.path.join(self.secrets, "actor.json5")):
+            remedy = (f"generate the profile with `--edge NAME:{','.join(self.actor_ids())}` for this host" if self.joined
+                      else f"make a new one with `python -m launcher.security --actors {self.config.actors}`")
+            raise SystemExit(f"error: the secure profile in {self.secrets} has no identity for {', '.join(missing)} "
+                             f"(nor the shared actor.json5): {remedy} (docs/SECURITY.md: rotating secrets), or run "
+                             "fewer actors")
 
     def start(self) -> Bus | None:
         """Hub, bus, then the services; actors once the others are up. None if interrupted."""
@@ -436,6 +448,8 @@ class Launcher:
             self.config = config_from_bus(bus, self.stopping)  # as a remote actor takes it
             if self.config is None:
                 return None
+            if self.secrets and "actor" in self.roles:  # now that the run's actor count is known
+                self.check_actor_identities()
         needed = {role.only for role in roles.ROSTER if role.before_actors}  # here or on other hosts
         for role in roles.ROSTER:
             if role.single and role.name in self.roles and not (role.name == "recorder" and self.args.no_episode_logs):

@@ -2,6 +2,7 @@
 
     python -m launcher.security --out runs/RUN/secrets --run RUN [--host NAME ...]
                                 [--connect tls/HOST:7447] [--listen tls/[::]:7447] [--mount DIR]
+                                [--actors N] [--edge NAME:ID[,ID...] ...]
 
 Writes, into a directory only its owner can read (files 0600):
 
@@ -21,6 +22,15 @@ Writes, into a directory only its owner can read (files 0600):
   shared ``actor.json5`` (any actor id: for replicas whose ids are known only once they start,
   such as ``--scale``d compose containers) is written when no actor id is given, or with
   ``--shared-actor``.
+- ``edge-<name>/`` for each ``--edge NAME:ID[,ID...]``: a router for another host, linked to
+  the main one (a mesh: that host's services attach to it, their traffic among themselves
+  stays there). Its ``router.json5`` listens on ``--edge-listen`` (TLS, a certificate of its
+  own), authenticates to the main router as ``router-<name>``, which the main router lets do
+  only what the identities behind it do; it holds those identities' passwords (the actor ids
+  given, and ``launcher-<name>``, that host's launcher), checks them itself, and trusts the
+  main router by the name on its certificate. Beside it, a client file per identity
+  (``launcher.json5``, ``<id>.json5``). The main router's dictionary holds none of them: a
+  password stolen on an edge host works only there.
 
 Nothing secret is printed. Sessions in client mode send everything through the router,
 so the router's access control sees every message: a role can only publish, subscribe,
@@ -58,6 +68,12 @@ MESSAGES = {
 # those declarations; a client publishes only where it knows of a subscriber). That tells
 # it names of keys, never data.
 DECLARATIONS = [("declare_subscriber", "egress"), ("declare_queryable", "egress")]
+ALL_MESSAGES = list(dict.fromkeys(message for pairs in MESSAGES.values() for message, _ in pairs))
+
+# The main router's certificate names it so (common name); an edge router trusts the router
+# it links to by that name. An edge router's own is EDGE_ROUTER_NAME.format(name).
+MAIN_ROUTER_NAME = "target-stacking main router"
+EDGE_ROUTER_NAME = "target-stacking edge router {}"
 
 # An advanced publisher answers history queries from a cache (queried under "@adv", the
 # replies carry the samples' own keys) and announces itself with a liveliness token; an
@@ -75,16 +91,46 @@ def _key(keys, name: str) -> str:
     return getattr(keys, attribute) + slash + rest
 
 
-def users(actors=(), shared_actor: bool = True) -> dict[str, tuple[str, str]]:
-    """Every user of a profile: username -> (role, id its "{id}" rules stand for). One per
-    role (the shared actor's only with ``shared_actor``), then one per actor id."""
-    out = {role: (role, "*") for role in ROLES if role != "actor" or shared_actor}
-    for ident in actors:
+def users(actors=(), shared_actor: bool = True, edges: dict[str, list[str]] | None = None) -> dict[str, tuple[str, str]]:
+    """Every identity of a profile, on whichever router it connects to: username -> (role,
+    id its "{id}" rules stand for). One per role (the shared actor's only with
+    ``shared_actor``), then one per actor id, then each edge router's members (``edges``:
+    name -> the actor ids and role names that run behind it) and its host's launcher,
+    ``launcher-<name>``. A role named in an edge has its identity there, not at the main router."""
+    edges = edges or {}
+    moved = {member for members in edges.values() for member in members if member in ROLES}
+    out = {role: (role, "*") for role in ROLES if (role != "actor" or shared_actor) and role not in moved}
+    for ident in [*actors, *(m for members in edges.values() for m in members if m not in ROLES)]:
         check_actor_id(ident)
         if ident in out:
             raise ValueError(f"actor id {ident!r} is given twice")
         out[ident] = ("actor", ident)
+    for name, members in edges.items():
+        check_edge_name(name)
+        for role in (m for m in members if m in ROLES):
+            if role in ("launcher", "actor"):
+                raise ValueError(f"edge {name!r}: {role!r} cannot be moved behind an edge router (an edge has a launcher "
+                                 f"of its own, launcher-{name}; name its actors by id)")
+            out[role] = (role, "*")
+        out[f"launcher-{name}"] = ("launcher", "*")
     return out
+
+
+def check_edge_name(name: str) -> None:
+    if not name or len(name) > 32 or not all(c.isascii() and (c.isalnum() or c == "-") for c in name):
+        raise ValueError(f"edge router name {name!r}: 1-32 letters, digits or '-'")
+
+
+def parse_edge(text: str) -> tuple[str, list[str]]:
+    """``NAME:MEMBER[,MEMBER...]`` (``--edge``) as (name, members)."""
+    name, colon, rest = text.partition(":")
+    members = [m for m in rest.split(",") if m]
+    if not colon or not members:
+        raise ValueError(f"--edge {text!r}: give NAME:MEMBER[,MEMBER...], the actor ids (and roles) behind that router")
+    check_edge_name(name)
+    if len(set(members)) != len(members):
+        raise ValueError(f"--edge {text!r}: a member is named twice")
+    return name, members
 
 
 def check_actor_id(ident: str) -> None:
@@ -103,16 +149,11 @@ def check_actor_id(ident: str) -> None:
         raise ValueError(f"actor id {ident!r} cannot be a user name (no ':' or white space: passwords.txt is user:password)")
 
 
-def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
-    """Zenoh's ``access_control`` section: deny by default, then one rule per user and
-    permission kind, for that user only (``users``: a role's, or one actor's, whose rules
-    name its own id)."""
-    from common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, Keys
-
-    keys = Keys(run)
-    rules, subjects, policies = [], [], []
-    for user, (role, ident) in users(actors, shared_actor).items():
-        kinds: dict[str, list[str]] = {}
+def _kinds_of(grants: list[tuple[str, str]]) -> dict[str, list[str]]:
+    """Permission kind -> key names, merged over (role, id) grants, "{id}" filled in and the
+    advanced publisher's and subscriber's keys spelled out."""
+    kinds: dict[str, list[str]] = {}
+    for role, ident in grants:
         for kind, names in PERMISSIONS[role].items():
             names = [name.replace("{id}", ident) for name in names]
             if kind in ADVANCED:
@@ -120,8 +161,23 @@ def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
                     kinds.setdefault(base_kind, []).extend(k + suffix for k in names)
             else:
                 kinds.setdefault(kind, []).extend(names)
+    return {kind: list(dict.fromkeys(names)) for kind, names in kinds.items()}
+
+
+def access_control(run: str, grants: dict[str, list[tuple[str, str]]], trusted_router: str | None = None) -> dict:
+    """Zenoh's ``access_control`` section: deny by default, then one rule per user and
+    permission kind, for that user only (``grants``: username -> the (role, id) pairs whose
+    permissions it holds: a role's, one actor's, or an edge router's link, which holds those
+    of every identity behind it). ``trusted_router``: the certificate common name of the
+    router this one links to (an edge's main router), whose messages pass both ways."""
+    from common.bus import Keys
+
+    keys = Keys(run)
+    everything = [f"{keys.prefix}/**", f"{keys.prefix}/**/@adv/**", f"{keys.prefix}/**/@spool"]
+    rules, subjects, policies = [], [], []
+    for user, pairs in grants.items():
         ids = []
-        for kind, keys_of_kind in kinds.items():
+        for kind, keys_of_kind in _kinds_of(pairs).items():
             for message, flow in MESSAGES[kind]:
                 rule_id = f"{user}:{kind}-{message}-{flow}"  # (no user name holds a ':')
                 rules.append({"id": rule_id, "messages": [message], "flows": [flow], "permission": "allow",
@@ -129,49 +185,73 @@ def access_control(run: str, actors=(), shared_actor: bool = True) -> dict:
                 ids.append(rule_id)
         rule_id = f"{user}:declarations"
         rules.append({"id": rule_id, "messages": [m for m, _ in DECLARATIONS], "flows": ["egress"], "permission": "allow",
-                      "key_exprs": [f"{keys.prefix}/**", f"{keys.prefix}/**/@adv/**", f"{keys.prefix}/**/@spool"]})
+                      "key_exprs": everything})
         ids.append(rule_id)
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"id": user, "rules": ids, "subjects": [user]})
+    if trusted_router is not None:
+        # Matched by the certificate it presents (its key never leaves its host; the CA's is
+        # not kept): a client of this router, which shows none, cannot pass for it.
+        rules.append({"id": ":main-router", "messages": ALL_MESSAGES, "flows": ["ingress", "egress"],
+                      "permission": "allow", "key_exprs": everything})
+        subjects.append({"id": ":main-router", "cert_common_names": [trusted_router]})
+        policies.append({"id": ":main-router", "rules": [":main-router"], "subjects": [":main-router"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def _certificates(hosts: list[str]) -> tuple[bytes, bytes, bytes]:
-    """A CA certificate, and a router certificate and key it signed for ``hosts`` (PEM)."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+class _Authority:
+    """A certificate authority made for one run; its key lives only as long as this object
+    (rotating means generating a new profile)."""
 
-    now = datetime.datetime.now(datetime.timezone.utc)
-    valid = dict(not_before=now - datetime.timedelta(minutes=5), not_after=now + datetime.timedelta(days=365))
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "target-stacking run CA")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
-          .serial_number(x509.random_serial_number())
-          .not_valid_before(valid["not_before"]).not_valid_after(valid["not_after"])
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
-                                       key_encipherment=False, data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
-    names = []
-    for host in hosts:
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(host)))
-        except ValueError:
-            names.append(x509.DNSName(host))
-    router_key = ec.generate_private_key(ec.SECP256R1())
-    router = (x509.CertificateBuilder()
-              .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hosts[0])]))
-              .issuer_name(ca_name).public_key(router_key.public_key()).serial_number(x509.random_serial_number())
-              .not_valid_before(valid["not_before"]).not_valid_after(valid["not_after"])
-              .add_extension(x509.SubjectAlternativeName(names), critical=False)
-              .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-              .sign(ca_key, hashes.SHA256()))
-    pem = serialization.Encoding.PEM
-    return (ca.public_bytes(pem), router.public_bytes(pem),
-            router_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    def __init__(self):
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import NameOID
+
+        now = datetime.datetime.now(datetime.timezone.utc)
+        self.valid = dict(not_before=now - datetime.timedelta(minutes=5), not_after=now + datetime.timedelta(days=365))
+        self.key = ec.generate_private_key(ec.SECP256R1())
+        self.name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "target-stacking run CA")])
+        self.certificate = (
+            x509.CertificateBuilder().subject_name(self.name).issuer_name(self.name).public_key(self.key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(self.valid["not_before"]).not_valid_after(self.valid["not_after"])
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                         key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                         encipher_only=False, decipher_only=False), critical=True)
+            .sign(self.key, hashes.SHA256()))
+
+    def pem(self) -> bytes:
+        from cryptography.hazmat.primitives import serialization
+
+        return self.certificate.public_bytes(serialization.Encoding.PEM)
+
+    def router(self, hosts: list[str], common_name: str) -> tuple[bytes, bytes]:
+        """A router's certificate for ``hosts`` (its names and addresses) and its key (PEM)."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+        names = []
+        for host in hosts:
+            try:
+                names.append(x509.IPAddress(ipaddress.ip_address(host)))
+            except ValueError:
+                names.append(x509.DNSName(host))
+        key = ec.generate_private_key(ec.SECP256R1())
+        certificate = (
+            x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+            .issuer_name(self.name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(self.valid["not_before"]).not_valid_after(self.valid["not_after"])
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+            .sign(self.key, hashes.SHA256()))
+        pem = serialization.Encoding.PEM
+        return (certificate.public_bytes(pem),
+                key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
 
 
 def _write_private(path: str, data: bytes | str) -> None:
@@ -200,20 +280,23 @@ def image_user_id(image: str, user: str = "tgs") -> int:
 
 def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.0.0.1:7447",
              listen: str = "tls/127.0.0.1:7447", mount: str | None = None, owner: int | None = None,
-             actors=(), shared_actor: bool | None = None) -> str:
+             actors=(), shared_actor: bool | None = None, edges: dict[str, list[str]] | None = None,
+             edge_listen: str = "tls/127.0.0.1:7447") -> str:
     """Write the secure profile for ``run`` into ``out`` (see the module docstring); returns
     ``out``. ``mount``: where the services will see this directory (a container's mount
     point), if not at ``out`` itself; ``owner``: the user id to own the files (for compose,
     the image's user: ``image_user_id``); ``actors``: ids that get an identity of their own
     (``<id>.json5``); ``shared_actor``: also the shared ``actor.json5`` (default: only when
-    no actor id is given). Refuses to overwrite a directory that has secrets."""
+    no actor id is given); ``edges``: edge routers, name -> the actor ids (and role names)
+    behind each, each written as ``edge-<name>/`` (its router listening on ``edge_listen``).
+    Refuses to overwrite a directory that has secrets."""
     from common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, Keys
 
     Keys(run)  # the run name is valid
-    actors = list(actors)
+    actors, edges = list(actors), dict(edges or {})
     shared_actor = not actors if shared_actor is None else shared_actor
-    accounts = users(actors, shared_actor)  # the actor ids are valid
-    for endpoint in (connect, listen):
+    accounts = users(actors, shared_actor, edges)  # the actor ids and edges are valid
+    for endpoint in (connect, listen, edge_listen):
         if not endpoint.startswith("tls/"):
             raise ValueError(f"endpoint {endpoint!r}: the secure profile uses TLS only (tls/HOST:PORT)")
     if os.path.exists(os.path.join(out, "router.json5")):
@@ -222,13 +305,22 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
     os.makedirs(out, mode=0o700, exist_ok=True)
     os.chmod(out, 0o700)
     seen = os.path.abspath(mount or out)
-    hosts = list(dict.fromkeys([*hosts, "localhost", "127.0.0.1"]))
-    ca, router_cert, router_key = _certificates(hosts)
+    authority = _Authority()
+    ca = authority.pem()
+    router_cert, router_key = authority.router(list(dict.fromkeys([*hosts, "localhost", "127.0.0.1"])), MAIN_ROUTER_NAME)
     _write_private(os.path.join(out, "ca.pem"), ca)
     _write_private(os.path.join(out, "router.pem"), router_cert)
     _write_private(os.path.join(out, "router.key"), router_key)
-    passwords = {user: secrets.token_urlsafe(24) for user in accounts}
-    _write_private(os.path.join(out, "passwords.txt"), "".join(f"{r}:{p}\n" for r, p in passwords.items()))
+    passwords = {user: secrets.token_urlsafe(24) for user in [*accounts, *(f"router-{name}" for name in edges)]}
+    behind = {member: name for name, members in edges.items() for member in [*members, f"launcher-{name}"]}
+    here = [user for user in accounts if user not in behind]
+    grants = {user: [accounts[user]] for user in here}
+    grants.update({f"router-{name}": [accounts[m] for m in members + [f"launcher-{name}"]] for name, members in edges.items()})
+    _write_private(os.path.join(out, "passwords.txt"), "".join(f"{u}:{passwords[u]}\n" for u in grants))
+    transport = {  # as common/bus.py sets for the project's own hub: for zenohd, which reads only this file
+        "shared_memory": {"enabled": False},
+        "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS},
+    }
     router = {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -236,26 +328,56 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
             "link": {"tls": {"listen_certificate": f"{seen}/router.pem", "listen_private_key": f"{seen}/router.key",
                              "root_ca_certificate": f"{seen}/ca.pem"}},
             "auth": {"usrpwd": {"dictionary_file": f"{seen}/passwords.txt"}},
-            # As common/bus.py sets for the project's own hub: for zenohd, which reads only this file.
-            "shared_memory": {"enabled": False},
-            "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS},
+            **transport,
         },
-        "access_control": access_control(run, actors, shared_actor),
+        "access_control": access_control(run, grants),
         "plugins_loading": {"enabled": False},  # zenohd: no REST API, no storages
     }
     _write_private(os.path.join(out, "router.json5"), json.dumps(router, indent=1))
-    for user, password in passwords.items():
-        client = {
-            "mode": "client",
-            "connect": {"endpoints": [connect]},
-            # The CA inline: a role's file is all another machine needs to join.
-            "transport": {"link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca).decode()}},
-                          "auth": {"usrpwd": {"user": user, "password": password}}},
+
+    def client_files(where: str, names: list[str], endpoint: str) -> None:
+        for user in names:
+            client = {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint]},
+                # The CA inline: a role's file is all another machine needs to join.
+                "transport": {"link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca).decode()}},
+                              "auth": {"usrpwd": {"user": user, "password": passwords[user]}}},
+            }
+            # An edge host's launcher is the launcher there: its file has the role's name.
+            file_name = "launcher" if user.startswith("launcher-") else user
+            _write_private(os.path.join(where, f"{file_name}.json5"), json.dumps(client, indent=1))
+
+    client_files(out, here, connect)
+    for name, members in edges.items():
+        # Everything the edge's host needs, and nothing of another's: copy this directory there.
+        where = os.path.join(out, f"edge-{name}")
+        os.makedirs(where, mode=0o700, exist_ok=True)
+        local = [*members, f"launcher-{name}"]
+        cert, key = authority.router(["localhost", "127.0.0.1"], EDGE_ROUTER_NAME.format(name))
+        _write_private(os.path.join(where, "passwords.txt"), "".join(f"{u}:{passwords[u]}\n" for u in local))
+        edge = {
+            "mode": "router",
+            "listen": {"endpoints": [edge_listen]},
+            "connect": {"endpoints": [connect]},  # the main router
+            "transport": {
+                # Inline, and the dictionary beside this file: the directory can be copied anywhere.
+                "link": {"tls": {"listen_certificate_base64": base64.b64encode(cert).decode(),
+                                 "listen_private_key_base64": base64.b64encode(key).decode(),
+                                 "root_ca_certificate_base64": base64.b64encode(ca).decode()}},
+                "auth": {"usrpwd": {"user": f"router-{name}", "password": passwords[f"router-{name}"],
+                                    "dictionary_file": "passwords.txt"}},
+                **transport,
+            },
+            "access_control": access_control(run, {u: [accounts[u]] for u in local}, trusted_router=MAIN_ROUTER_NAME),
+            "plugins_loading": {"enabled": False},
         }
-        _write_private(os.path.join(out, f"{user}.json5"), json.dumps(client, indent=1))
+        _write_private(os.path.join(where, "router.json5"), json.dumps(edge, indent=1))
+        client_files(where, local, edge_listen)
     if owner is not None:
-        for name in [".", *os.listdir(out)]:
-            os.chown(os.path.join(out, name), owner, owner)
+        for folder, dirs, files in os.walk(out):
+            for name in [folder, *(os.path.join(folder, f) for f in files)]:
+                os.chown(name, owner, owner)
     return out
 
 
@@ -280,18 +402,29 @@ def main(argv=None) -> int:
     parser.add_argument("--shared-actor", action="store_true",
                         help="also the shared actor identity, actor.json5, for actors of any id (compose replicas); "
                              "written anyway when no actor id is given")
+    parser.add_argument("--edge", action="append", default=[], metavar="NAME:ID[,ID...]",
+                        help="an edge router, on a host of its own, linked to the main router with a credential of "
+                             "its own, and the actor ids (or roles, e.g. learner) behind it (repeatable): edge-NAME/")
+    parser.add_argument("--edge-listen", default="tls/127.0.0.1:7447",
+                        help="the endpoint each edge router listens on for its own host's services")
     args = parser.parse_args(argv)
     actors = [f"actor-{i}" for i in range(args.actors)] + args.actor
     try:
+        edges = dict(parse_edge(text) for text in args.edge)
+        if len(edges) != len(args.edge):
+            raise ValueError("an edge router name is given twice")
         owner_id = image_user_id(args.owner_of_image) if args.owner_of_image else args.owner
         generate(args.out, args.run, args.host, args.connect, args.listen, args.mount, owner_id, actors,
-                 True if args.shared_actor else None)
+                 True if args.shared_actor else None, edges, args.edge_listen)
     except (ValueError, FileExistsError, PermissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    files = [f"{user}.json5" for user in users(actors, args.shared_actor or not actors)]
+    here = [user for user in users(actors, args.shared_actor or not actors, edges)
+            if not any(user in members or user == f"launcher-{name}" for name, members in edges.items())]
     print(f"wrote the secure profile for run {args.run} to {args.out} (owner-only): router.json5 for the router, "
-          f"{', '.join(files)} for the services (--zenoh-config)")
+          f"{', '.join(f'{user}.json5' for user in here)} for the services (--zenoh-config)"
+          + "".join(f"; edge-{name}/ for the host of {', '.join(members)} (copy only that directory there)"
+                    for name, members in edges.items()))
     return 0
 
 

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from launcher.__main__ import ROLES, Launcher, parse
-from tests.helpers import ROOT, start, stop, tail, wait_for
+from tests.helpers import ROOT, free_port, start, stop, tail, wait_for
 
 
 def test_a_bad_role_is_named_with_the_allowed_ones(capsys):
@@ -37,6 +37,12 @@ def test_a_launcher_without_replay_takes_the_run_from_the_bus_and_writes_no_conf
     assert home.home and home.stats_id == "0" and home.stops_run and (tmp_path / "home" / "config.json").exists()
     joiner.config = home.config  # as it comes from the bus: --actors is this host's own count
     assert joiner.actor_ids() == ["actor-4", "actor-5", "actor-6"]
+    for flags, said in ((["--router-link", "tls/127.0.0.1:1", "--secure"], "--secrets DIR"),
+                        (["--router-link", "tcp/127.0.0.1:1", "--secure", "--secrets", "s"], "tls/HOST:PORT with --secure"),
+                        (["--connect", "tls/127.0.0.1:1", "--secure"], "needs a router of its own")):
+        with pytest.raises(SystemExit):
+            parse(["--roles", "actor", "--run", "r", *flags])
+        assert said in capsys.readouterr().err, flags
     with pytest.raises(SystemExit, match="give this launcher a --run-dir of its own"):
         Launcher(parse(["--roles", "actor", "--run-dir", str(tmp_path / "home")]))
 
@@ -48,23 +54,36 @@ TINY = ["--task", "stacking-2", "--total-steps", "24000", "--epoch-steps", "8000
         "--min-replay", "300", "--final-test-episodes", "20"]
 
 
-@pytest.mark.parametrize("join", ["--connect", "--router-link"])
+@pytest.mark.parametrize("join", ["--connect", "--router-link", "--router-link --secure"])
 def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port, join):
     """The run's home (hub, replay, learner, evaluator, recorder) and a second launcher with its
-    one actor, joined over TCP on loopback, either straight to the home's router (--connect) or
-    through a router of its own linked to it (--router-link, a router mesh): the run reaches its
-    end, both exit 0 on their own."""
-    endpoint = f"tcp/127.0.0.1:{port}"
+    one actor, joined on loopback, either straight to the home's router (--connect) or through
+    a router of its own linked to it (--router-link, a router mesh; with --secure, an edge
+    router of the run's secure profile, over TLS with credentials of its own): the run reaches
+    its end, both exit 0 on their own."""
+    secure = "--secure" in join
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
+    home_flags, joiner_flags, status_flags = [], [], []
+    if secure:
+        from launcher.security import generate
+
+        secrets = tmp_path / "secrets"
+        edge_endpoint = f"tls/127.0.0.1:{free_port()}"
+        generate(str(secrets), "run", connect=endpoint, listen=endpoint, shared_actor=False, edges={"b": ["actor-0"]},
+                 edge_listen=edge_endpoint)
+        home_flags = ["--secure", "--secrets", str(secrets)]
+        joiner_flags = ["--secure", "--secrets", str(secrets / "edge-b"), "--listen", edge_endpoint]
+        status_flags = ["--zenoh-config", str(secrets / "launcher.json5")]
     home_log, joiner_log = str(tmp_path / "home.log"), str(tmp_path / "joiner.log")
     home = start(["launcher", "--listen", endpoint, "--run-dir", str(tmp_path / "run"),
-                  "--roles", "replay,learner,evaluator,recorder", *TINY], home_log)
-    joiner = start(["launcher", join, endpoint, "--roles", "actor", "--actors", "1", "--run", "run",
-                    "--run-dir", str(tmp_path / "actors")], joiner_log)
+                  "--roles", "replay,learner,evaluator,recorder", *home_flags, *TINY], home_log)
+    joiner = start(["launcher", join.split()[0], endpoint, "--roles", "actor", "--actors", "1", "--run", "run",
+                    "--run-dir", str(tmp_path / "actors"), *joiner_flags], joiner_log)
     ended = {}
     try:
         wait_for(lambda: (tmp_path / "actors" / "logs" / "actor-0.log").exists(), 240, what="the joined launcher's actor")
         status = subprocess.run([sys.executable, "-m", "launcher.status", "--run", "run", "--connect", endpoint,
-                                 "--seconds", "3"], capture_output=True, text=True, timeout=90, cwd=ROOT)
+                                 "--seconds", "3", *status_flags], capture_output=True, text=True, timeout=90, cwd=ROOT)
         assert status.returncode == 0, status.stderr
         # Both launchers' lines: the home's, and the joined one's under its host and pid.
         for expected in ("replay:", "launcher: ", f"launcher/{socket.gethostname()}-{joiner.pid}: "):
@@ -89,7 +108,7 @@ def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port,
     assert home_summary["final_evaluation"]["epoch"] == 3 and (tmp_path / "run" / "final_test.json").exists()
     assert not list((tmp_path / "run" / "logs").glob("actor-*.log"))
     assert joiner_summary["actors"] == ["actor-0"] and joiner_summary["roles"] == ["actor"]
-    assert joiner_summary["hub"] == (join == "--router-link") and joiner_summary["run_unreachable"] == []
+    assert joiner_summary["hub"] == ("--router-link" in join) and joiner_summary["run_unreachable"] == []
     assert joiner_summary["failed"] is None and not joiner_summary["run_stopped_before_its_end"]
     assert joiner_summary["config"] == home_summary["config"]  # the run's, from the bus
     assert joiner_summary["restarts"] == [] and joiner_summary["final_stats"]["actor/actor-0"]["steps"] > 0

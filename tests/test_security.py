@@ -24,7 +24,7 @@ from common.config import TrainConfig
 from common.contract import DataContract
 from launcher.endpoint import ENDPOINT_FILE
 from launcher.security import PERMISSIONS, ROLES, generate
-from tests.helpers import ROOT, free_port, running_hub
+from tests.helpers import ROOT, free_port, running_hub, wait_for
 
 RUN = "sec"
 ACTORS = ["actor-0", "actor-1"]  # identities of their own in the test hub's profile, beside the shared one
@@ -103,6 +103,88 @@ def test_each_actor_id_given_gets_an_identity_of_its_own_and_bad_ids_are_refused
         refused = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(tmp_path / "x"), "--run", RUN,
                                   "--actor", bad], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert refused.returncode == 2 and "actor id" in refused.stderr, (bad, refused.stderr)
+
+
+def test_an_edge_router_links_with_a_credential_of_its_own_and_its_hosts_identities_do_only_their_part(tmp_path):
+    """A main router and an edge router of one profile (``--edge b:actor-2``), linked on
+    loopback. Positive controls first: actor-2, attached to the edge, publishes its own keys to
+    replay and the operator at the main router and gets the learner's weights back. Then: under
+    actor-0's keys or a role's, nothing arrives (the edge's own rules); the edge's link
+    credential, used as a client of the main router, may do only what actor-2 and the edge's
+    launcher do; actor-2's password opens nothing at the main router, whose dictionary holds
+    no identity of the edge's host."""
+    secrets = tmp_path / "secrets"
+    main, edge = f"tls/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+    generate(str(secrets), RUN, connect=main, listen=main, actors=["actor-0"], edges={"b": ["actor-2"]}, edge_listen=edge)
+    for bad, said in ((["--edge", "b"], "NAME:MEMBER"), (["--edge", "b:actor-0", "--actors", "1"], "given twice"),
+                      (["--edge", "b:x", "--edge", "b:y"], "given twice"), (["--edge", "b/c:x"], "edge router name"),
+                      (["--edge", "b:launcher"], "cannot be moved")):
+        refused = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(tmp_path / "x"), "--run", RUN, *bad],
+                                 cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 2 and said in refused.stderr, (bad, refused.stderr)
+    edge_dir = secrets / "edge-b"
+    assert stat.S_IMODE(os.stat(edge_dir).st_mode) == 0o700
+    assert all(stat.S_IMODE(os.stat(path).st_mode) == 0o600 for path in edge_dir.iterdir())
+    main_users = [line.split(":", 1)[0] for line in (secrets / "passwords.txt").read_text().split()]
+    edge_users = [line.split(":", 1)[0] for line in (edge_dir / "passwords.txt").read_text().split()]
+    assert "router-b" in main_users and "actor-2" not in main_users and "launcher-b" not in main_users
+    assert sorted(edge_users) == ["actor-2", "launcher-b"] and sorted(os.listdir(edge_dir)) == [
+        "actor-2.json5", "launcher.json5", "passwords.txt", "router.json5"]
+    hubs = [subprocess.Popen([sys.executable, "-m", "launcher.hub", "--zenoh-config", str(secrets / "router.json5")],
+                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)]
+    buses = {}
+    try:
+        assert "hub listening" in hubs[0].stdout.readline()
+        # From another directory: the edge's dictionary is found beside its file.
+        hubs.append(subprocess.Popen([sys.executable, "-m", "launcher.hub", "--zenoh-config", str(edge_dir / "router.json5")],
+                                     cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=ROOT),
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        assert "hub listening" in hubs[1].stdout.readline()
+        buses = {user: Bus(RUN, zenoh_config=str(secrets / f"{user}.json5")) for user in ("replay", "launcher", "learner")}
+        buses["actor-2"] = Bus(RUN, zenoh_config=str(edge_dir / "actor-2.json5"))
+        link = json.loads((edge_dir / "router.json5").read_text())["transport"]["auth"]["usrpwd"]
+        buses["router-b"] = Bus(RUN, zenoh_config=str(_client_file(tmp_path, secrets, main, link["user"], link["password"])))
+        keys = buses["replay"].keys
+        watchers = [buses["replay"].session.declare_subscriber(keys.transitions + "/*", zenoh.handlers.FifoChannel(64)),
+                    buses["launcher"].session.declare_subscriber(keys.stats + "/**", zenoh.handlers.FifoChannel(64))]
+        weights = buses["actor-2"].session.declare_subscriber(keys.weights, zenoh.handlers.FifoChannel(64))
+
+        def arrived(user: str, key: str) -> bool:
+            deadline = time.monotonic() + 5  # the edge's link and its declarations take a moment
+            while True:
+                buses[user].put(key, b"x")
+                time.sleep(0.3)
+                got = [sample for watcher in watchers for sample in iter(watcher.try_recv, None)]
+                if got or time.monotonic() > deadline or not positive:
+                    return bool(got)
+
+        positive = True
+        assert arrived("actor-2", keys.transitions_of("actor-2")) and arrived("actor-2", keys.stats_of("actor", "actor-2"))
+        assert wait_for(lambda: (buses["learner"].put(keys.weights, b"w"), weights.try_recv())[1] is not None, 10,
+                        what="the learner's weights at the edge's actor")
+        assert arrived("router-b", keys.transitions_of("actor-2"))  # the link's credential: what its host may do
+        positive = False
+        assert not arrived("actor-2", keys.transitions_of("actor-0"))
+        assert not arrived("actor-2", keys.stats_of("learner", "0"))
+        assert not arrived("router-b", keys.transitions_of("actor-0"))
+        assert not arrived("router-b", keys.stats_of("replay", "0"))
+        with pytest.raises(Unreachable):
+            password = json.loads((edge_dir / "actor-2.json5").read_text())["transport"]["auth"]["usrpwd"]["password"]
+            Bus(RUN, zenoh_config=str(_client_file(tmp_path, secrets, main, "actor-2", password)))
+    finally:
+        for bus in buses.values():
+            bus.close()
+        for hub in hubs:
+            hub.terminate()
+            hub.wait(timeout=10)
+
+
+def _client_file(tmp_path, secrets, endpoint: str, user: str, password: str):
+    path = tmp_path / f"as-{user}.json5"
+    path.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                "transport": {"link": {"tls": {"root_ca_certificate": str(secrets / "ca.pem")}},
+                                              "auth": {"usrpwd": {"user": user, "password": password}}}}))
+    return path
 
 
 def test_no_credentials_wrong_password_or_plain_tcp_cannot_open_a_session(secure_hub):
