@@ -111,6 +111,8 @@ def users(actors=(), shared_actor: bool = True, edges: dict[str, list[str]] | No
             if role in ("launcher", "actor"):
                 raise ValueError(f"edge {name!r}: {role!r} cannot be moved behind an edge router (an edge has a launcher "
                                  f"of its own, launcher-{name}; name its actors by id)")
+            if role in out:
+                raise ValueError(f"edge {name!r}: the {role} role is behind another edge router too")
             out[role] = (role, "*")
         out[f"launcher-{name}"] = ("launcher", "*")
     return out
@@ -143,8 +145,8 @@ def check_actor_id(ident: str) -> None:
         check_sender("actor", ident)
     except WireError as error:
         raise ValueError(f"actor id {ident!r} cannot be a user: {error}") from None
-    if ident in (*ROLES, "router", "ca"):
-        raise ValueError(f"actor id {ident!r} is the name of a role or of a profile file")
+    if ident in (*ROLES, "router", "ca") or ident.startswith(("router-", "launcher-")):
+        raise ValueError(f"actor id {ident!r} is the name of a role or of a profile file, or of an edge router's users")
     if ":" in ident or any(c.isspace() for c in ident):
         raise ValueError(f"actor id {ident!r} cannot be a user name (no ':' or white space: passwords.txt is user:password)")
 

@@ -122,6 +122,8 @@ def test_an_edge_router_links_with_a_credential_of_its_own_and_its_hosts_identit
         refused = subprocess.run([sys.executable, "-m", "launcher.security", "--out", str(tmp_path / "x"), "--run", RUN, *bad],
                                  cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert refused.returncode == 2 and said in refused.stderr, (bad, refused.stderr)
+    moved = generate(str(tmp_path / "moved"), RUN, edges={"gpu": ["learner"]})  # a role behind an edge
+    assert not os.path.exists(f"{moved}/learner.json5") and os.path.exists(f"{moved}/edge-gpu/learner.json5")
     edge_dir = secrets / "edge-b"
     assert stat.S_IMODE(os.stat(edge_dir).st_mode) == 0o700
     assert all(stat.S_IMODE(os.stat(path).st_mode) == 0o600 for path in edge_dir.iterdir())
