@@ -296,7 +296,8 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
 
     Keys(run)  # the run name is valid
     actors, edges = list(actors), dict(edges or {})
-    shared_actor = not actors if shared_actor is None else shared_actor
+    if shared_actor is None:  # only where no actor has an identity of its own, here or behind an edge
+        shared_actor = not actors and all(member in ROLES for members in edges.values() for member in members)
     accounts = users(actors, shared_actor, edges)  # the actor ids and edges are valid
     for endpoint in (connect, listen, edge_listen):
         if not endpoint.startswith("tls/"):
@@ -421,10 +422,9 @@ def main(argv=None) -> int:
     except (ValueError, FileExistsError, PermissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    here = [user for user in users(actors, args.shared_actor or not actors, edges)
-            if not any(user in members or user == f"launcher-{name}" for name, members in edges.items())]
+    written = sorted(f for f in os.listdir(args.out) if f.endswith(".json5") and f != "router.json5")
     print(f"wrote the secure profile for run {args.run} to {args.out} (owner-only): router.json5 for the router, "
-          f"{', '.join(f'{user}.json5' for user in here)} for the services (--zenoh-config)"
+          f"{', '.join(written)} for the services (--zenoh-config)"
           + "".join(f"; edge-{name}/ for the host of {', '.join(members)} (copy only that directory there)"
                     for name, members in edges.items()))
     return 0
