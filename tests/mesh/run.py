@@ -1,6 +1,6 @@
 """The mesh test: one run over three network hosts joined by a mesh of Zenoh routers (`make mesh-test`).
 
-    python tests/mesh/run.py
+    python tests/mesh/run.py [--secure]
 
 Three network namespaces stand for three hosts, made here and removed at the end (also when a
 check fails), joined by veth pairs whose addresses are assigned only inside them, from
@@ -28,6 +28,10 @@ their episodes reach A's recorder; no episode of any actor is missing from A's e
 after the run's recorder stopped, never reach it); C's summary shows the hub's restart; A
 heard every host say it ended (`hosts_not_confirming_the_stop` empty) and B and C read that
 it did. Needs root (namespaces); fails under TGS_CI without it.
+
+With ``--secure`` the same over the secure profile: TLS links only, A's router as the main
+router, B's and C's as its edge routers (credentials of their own, each host's actors' identities
+behind its own router).
 """
 from __future__ import annotations
 
@@ -154,8 +158,24 @@ def wait_until(predicate, timeout: float, what: str, procs) -> None:
     wait_for(done, timeout, interval=1.0, what=what)
 
 
+def secure_flags(work: str) -> dict[str, list[str]]:
+    """--secure: the run's secure profile, made here, with an edge router for B and for C; each
+    host's launcher flags for it (A's router reached at its two addresses)."""
+    from launcher.security import generate
+
+    secrets = os.path.join(work, "secrets")
+    generate(secrets, "mesh", hosts=["198.18.1.1", "198.18.2.1"], connect="tls/198.18.1.1:7447", listen="tls/0.0.0.0:7447",
+             edges={"b": ["actor-0", "actor-1"], "c": ["actor-2", "actor-3"]})
+    return {"a": ["--secure", "--secrets", secrets],
+            **{h: ["--secure", "--secrets", os.path.join(secrets, f"edge-{h}")] for h in "bc"}}
+
+
 def main() -> int:
-    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--secure", action="store_true",
+                        help="the secure profile: TLS links, B's and C's routers as its edge routers")
+    args = parser.parse_args()
+    scheme = "tls" if args.secure else "tcp"
     if os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("tc") is None:
         why = "needs root and the ip and tc tools (network namespaces)"
         if os.environ.get("TGS_CI"):
@@ -171,14 +191,15 @@ def main() -> int:
     try:
         hosts.make()
         say(f"namespaces {', '.join(hosts.names.values())}; B at 198.18.1.2, C at 198.18.2.2; files in {work}")
-        procs["a"] = hosts.start("a", ["launcher", "--listen", "tcp/0.0.0.0:7447", "--run", "mesh", "--run-dir", dirs["a"],
+        flags = secure_flags(work) if args.secure else {h: [] for h in "abc"}
+        procs["a"] = hosts.start("a", ["launcher", "--listen", f"{scheme}/0.0.0.0:7447", "--run", "mesh", "--run-dir", dirs["a"],
                                        "--roles", "replay,learner,evaluator,recorder", "--actors", "4",
                                        # room for C's link to come back and its router to relink
-                                       "--hosts-stop-wait", "90", *RUN], logs["a"])
+                                       "--hosts-stop-wait", "90", *flags["a"], *RUN], logs["a"])
         for host, first, k in (("b", 0, 1), ("c", 2, 2)):
             procs[host] = hosts.start(host, ["launcher", "--roles", "actor", "--actors", "2", "--first-actor", str(first),
                                              "--run", "mesh", "--run-dir", dirs[host],
-                                             "--router-link", f"tcp/198.18.{k}.1:7447"], logs[host])
+                                             "--router-link", f"{scheme}/198.18.{k}.1:7447", *flags[host]], logs[host])
 
         def sources_seen(*sources):
             return lambda: all(episodes_by_source(dirs["a"]).get(s) for s in sources)
@@ -262,7 +283,7 @@ def main() -> int:
                 assert not missing, (f"{source} (started {start}): episodes missing from A's index: {missing[:20]} "
                                      f"({len(missing)}); A's services dropped {summaries['a']['dropped']}")
         steps = {s: summaries["a"]["final_stats"].get(f"actor/{s}", {}).get("steps") for s in by_source}
-        say(f"passed in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
+        say(f"passed{' (secure)' if args.secure else ''} in {time.monotonic() - STARTED:.0f} s: exit 0 on every host; B's outages as B saw them {outages}; "
             f"C's {c_outages} (the last ended by the stop A sent again); C's restarts "
             f"{[(r['name'], r['reason']) for r in c_restarts]}; no episode missing; episodes per actor "
             f"{ {s: len(v) for s, v in sorted(by_source.items())} }; steps per actor as A last heard {steps}; "
