@@ -47,9 +47,10 @@ test: $(STAMP) compose-tool web-tool k8s-tool
 compose-test: $(STAMP) compose-tool
 	$(PY) tests/compose/run.py $(ARGS)
 
-# One run over three network namespaces joined by a mesh of routers (tests/mesh/run.py; root).
+# One run over three network namespaces joined by a mesh of routers (tests/mesh/run.py; root;
+# ARGS=--secure: the same over the secure profile's edge routers).
 mesh-test: $(STAMP)
-	$(PY) tests/mesh/run.py
+	$(PY) tests/mesh/run.py $(ARGS)
 
 # The secure compose variant's secrets (docker-compose.secure.yml), owner-only, for the image's
 # user (tgs; as root they are given to the id the built image gives it: build the image first).
