@@ -66,9 +66,9 @@ def checked_out(commit: str):
         subprocess.run(["git", "worktree", "remove", "--force", worktree], cwd=ROOT, capture_output=True)
 
 
-def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list[bytes]:
+def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0, source: str = "bench") -> list[bytes]:
     """Encoded ``transitions`` messages from real 2-block episodes with a random policy,
-    frames pooled on the wire as the actors do."""
+    frames pooled on the wire as the actors do, from the actor ``source``."""
     config = TrainConfig(task="stacking-2", reward="overlap").resolve()
     env = config.make_env()
     rng = np.random.default_rng(seed)
@@ -81,7 +81,7 @@ def realistic_chunks(n_chunks: int, send_every: int = 32, seed: int = 0) -> list
         obs, r, terminated, truncated, _ = env.step(int(rng.integers(3)))
         adder.add(0, r, obs["observation"], terminated, truncated)
         if terminated or truncated or adder.pending >= send_every:
-            out.append(wire.encode("transitions", contract=tag, **adder.chunk("bench")))
+            out.append(wire.encode("transitions", contract=tag, **adder.chunk(source)))
         if terminated or truncated:
             obs, _ = env.reset()
             adder.reset(obs["observation"], obs["desired_goal"])
