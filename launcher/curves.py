@@ -51,8 +51,8 @@ class TrainingCurves:
         self.path = os.path.join(run_dir, "training.rrd")
         self.tensorboard = SummaryWriter(logdir=os.path.join(run_dir, TENSORBOARD_DIR), flush_secs=10)
         # Batches flushed every 2 s, not Rerun's 0.2 s: its stream kept ~1.8 KB for every flush
-        # (a stream alone, 5 scalars at 10 Hz to a file: +0.53 MiB a minute, +0.08 at 2 s), half
-        # of what the launcher grew in a soak (docs/BENCHMARKS.md). Curves move by the second.
+        # (a stream alone, 5 scalars at 10 Hz to a file: +0.53 MiB a minute, +0.08 at 2 s;
+        # docs/BENCHMARKS.md, the soak). Curves move by the second anyway.
         self.rec = rr.RecordingStream("target-stacking", recording_id=f"{run}-training",
                                       batcher_config=rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=2)))
         sinks = [rr.FileSink(self.path)]
