@@ -14,6 +14,7 @@ router answers again.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import zenoh
@@ -39,6 +40,8 @@ def main(argv=None) -> None:
     zenoh.init_log_from_env_or("error")
     try:
         config, _ = make_config("router", listen=listen, connect=links, zenoh_config=args.zenoh_config)
+        found = json.loads(config.get_json("connect/endpoints"))  # the file's, if none is given here
+        links = [e for per_mode in found.values() for e in per_mode] if isinstance(found, dict) else list(found or [])
         session = zenoh.open(config)
     except ZenohConfigError as error:
         raise SystemExit(f"error: {error}") from None

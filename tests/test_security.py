@@ -141,7 +141,7 @@ def test_an_edge_router_links_with_a_credential_of_its_own_and_its_hosts_identit
         hubs.append(subprocess.Popen([sys.executable, "-m", "launcher.hub", "--zenoh-config", str(edge_dir / "router.json5")],
                                      cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=ROOT),
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-        assert "hub listening" in hubs[1].stdout.readline()
+        assert "linked to " + main in hubs[1].stdout.readline()  # the file's link, said
         buses = {user: Bus(RUN, zenoh_config=str(secrets / f"{user}.json5")) for user in ("replay", "launcher", "learner")}
         buses["actor-2"] = Bus(RUN, zenoh_config=str(edge_dir / "actor-2.json5"))
         link = json.loads((edge_dir / "router.json5").read_text())["transport"]["auth"]["usrpwd"]
