@@ -73,12 +73,12 @@ def episodes_missing(run_dir: str) -> dict[str, int]:
             for (source, start), seen in numbers.items()}
 
 
-
 def rss_mib(process: psutil.Process | None) -> str:
     try:
         return f"{process.memory_info().rss / 2**20:.0f}" if process is not None else "–"
     except psutil.Error:
         return "–"
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

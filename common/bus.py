@@ -177,6 +177,14 @@ FILE_KEYS = {
 }
 
 
+def endpoints_of(value) -> list[str]:
+    """A Zenoh config's ``connect/endpoints`` (or ``listen/endpoints``) as one list: it may be
+    a list, one list per mode, or absent."""
+    if isinstance(value, dict):
+        return [endpoint for per_mode in value.values() for endpoint in per_mode]
+    return list(value or [])
+
+
 def _insert(config: zenoh.Config, key: str, value, source: str) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
@@ -209,10 +217,7 @@ def make_config(mode: str | None = None, connect: list[str] = (), listen: list[s
     """
     tree = load_zenoh_config(zenoh_config) if zenoh_config else {}
     source = zenoh_config or "bus settings"
-    file_connect = (tree.get("connect") or {}).get("endpoints") or []
-    if isinstance(file_connect, dict):  # one list per mode
-        file_connect = [e for per_mode in file_connect.values() for e in per_mode]
-    reach = list(connect) or list(file_connect)
+    reach = list(connect) or endpoints_of((tree.get("connect") or {}).get("endpoints"))
     mode = mode or tree.get("mode") or ("client" if reach else "peer")
     config = zenoh.Config()
     _insert(config, "scouting/multicast/enabled", False, source)

@@ -19,7 +19,7 @@ import os
 
 import zenoh
 
-from common.bus import ZenohConfigError, make_config
+from common.bus import ZenohConfigError, endpoints_of, make_config
 from common.service import add_zenoh_config_argument, exit_when_done, stop_on_signals
 
 
@@ -40,8 +40,7 @@ def main(argv=None) -> None:
     zenoh.init_log_from_env_or("error")
     try:
         config, _ = make_config("router", listen=listen, connect=links, zenoh_config=args.zenoh_config)
-        found = json.loads(config.get_json("connect/endpoints"))  # the file's, if none is given here
-        links = [e for per_mode in found.values() for e in per_mode] if isinstance(found, dict) else list(found or [])
+        links = endpoints_of(json.loads(config.get_json("connect/endpoints")))  # the file's, if none is given here
         session = zenoh.open(config)
     except ZenohConfigError as error:
         raise SystemExit(f"error: {error}") from None

@@ -315,11 +315,15 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
     _write_private(os.path.join(out, "router.pem"), router_cert)
     _write_private(os.path.join(out, "router.key"), router_key)
     passwords = {user: secrets.token_urlsafe(24) for user in [*accounts, *(f"router-{name}" for name in edges)]}
-    behind = {member: name for name, members in edges.items() for member in [*members, f"launcher-{name}"]}
-    here = [user for user in accounts if user not in behind]
+    behind = {name: [*members, f"launcher-{name}"] for name, members in edges.items()}  # each edge's users
+    here = [user for user in accounts if not any(user in local for local in behind.values())]
     grants = {user: [accounts[user]] for user in here}
-    grants.update({f"router-{name}": [accounts[m] for m in members + [f"launcher-{name}"]] for name, members in edges.items()})
-    _write_private(os.path.join(out, "passwords.txt"), "".join(f"{u}:{passwords[u]}\n" for u in grants))
+    grants.update({f"router-{name}": [accounts[user] for user in local] for name, local in behind.items()})
+
+    def password_file(where: str, names) -> None:
+        _write_private(os.path.join(where, "passwords.txt"), "".join(f"{user}:{passwords[user]}\n" for user in names))
+
+    password_file(out, grants)
     transport = {  # as common/bus.py sets for the project's own hub: for zenohd, which reads only this file
         "shared_memory": {"enabled": False},
         "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS},
@@ -352,13 +356,12 @@ def generate(out: str, run: str, hosts: list[str] = (), connect: str = "tls/127.
             _write_private(os.path.join(where, f"{file_name}.json5"), json.dumps(client, indent=1))
 
     client_files(out, here, connect)
-    for name, members in edges.items():
+    for name, local in behind.items():
         # Everything the edge's host needs, and nothing of another's: copy this directory there.
         where = os.path.join(out, f"edge-{name}")
         os.makedirs(where, mode=0o700, exist_ok=True)
-        local = [*members, f"launcher-{name}"]
         cert, key = authority.router(["localhost", "127.0.0.1"], EDGE_ROUTER_NAME.format(name))
-        _write_private(os.path.join(where, "passwords.txt"), "".join(f"{u}:{passwords[u]}\n" for u in local))
+        password_file(where, local)
         edge = {
             "mode": "router",
             "listen": {"endpoints": [edge_listen]},

@@ -151,21 +151,22 @@ def test_an_edge_router_links_with_a_credential_of_its_own_and_its_hosts_identit
                     buses["launcher"].session.declare_subscriber(keys.stats + "/**", zenoh.handlers.FifoChannel(64))]
         weights = buses["actor-2"].session.declare_subscriber(keys.weights, zenoh.handlers.FifoChannel(64))
 
-        def arrived(user: str, key: str) -> bool:
-            deadline = time.monotonic() + 5  # the edge's link and its declarations take a moment
+        def arrived(user: str, key: str, patience: float = 0.0) -> bool:
+            """Whether a put of ``user`` on ``key`` reaches a watcher, putting again for up to
+            ``patience`` seconds (the positive controls: the edge's link and its declarations
+            take a moment)."""
+            deadline = time.monotonic() + patience
             while True:
                 buses[user].put(key, b"x")
                 time.sleep(0.3)
                 got = [sample for watcher in watchers for sample in iter(watcher.try_recv, None)]
-                if got or time.monotonic() > deadline or not positive:
+                if got or time.monotonic() > deadline:
                     return bool(got)
 
-        positive = True
-        assert arrived("actor-2", keys.transitions_of("actor-2")) and arrived("actor-2", keys.stats_of("actor", "actor-2"))
+        assert arrived("actor-2", keys.transitions_of("actor-2"), 5) and arrived("actor-2", keys.stats_of("actor", "actor-2"), 5)
         assert wait_for(lambda: (buses["learner"].put(keys.weights, b"w"), weights.try_recv())[1] is not None, 10,
                         what="the learner's weights at the edge's actor")
-        assert arrived("router-b", keys.transitions_of("actor-2"))  # the link's credential: what its host may do
-        positive = False
+        assert arrived("router-b", keys.transitions_of("actor-2"), 5)  # the link's credential: what its host may do
         assert not arrived("actor-2", keys.transitions_of("actor-0"))
         assert not arrived("actor-2", keys.stats_of("learner", "0"))
         assert not arrived("router-b", keys.transitions_of("actor-0"))
