@@ -50,11 +50,14 @@ class TrainingCurves:
             raise ValueError("live_episodes needs a viewer to stream to (connect_url)")
         self.path = os.path.join(run_dir, "training.rrd")
         self.tensorboard = SummaryWriter(logdir=os.path.join(run_dir, TENSORBOARD_DIR), flush_secs=10)
-        # Batches flushed every 2 s, not Rerun's 0.2 s: its stream kept ~1.8 KB for every flush
-        # (a stream alone, 5 scalars at 10 Hz to a file: +0.53 MiB a minute, +0.08 at 2 s;
-        # docs/BENCHMARKS.md, the soak). Curves move by the second anyway.
+        # An .rrd file sink keeps an index entry for every chunk it writes until the file is
+        # closed (the file's footer), and a chunk is written per curve per batcher flush: at
+        # Rerun's 0.2 s that was most of the launcher's memory growth (bench.launcher_memory;
+        # docs/BENCHMARKS.md, the soak). So the file's batches are flushed every 10 s, as
+        # TensorBoard's; every 2 s while a viewer watches live.
+        flush = datetime.timedelta(seconds=2 if connect_url else 10)
         self.rec = rr.RecordingStream("target-stacking", recording_id=f"{run}-training",
-                                      batcher_config=rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=2)))
+                                      batcher_config=rr.ChunkBatcherConfig(flush_tick=flush))
         sinks = [rr.FileSink(self.path)]
         if connect_url:
             sinks.append(rr.GrpcSink(connect_url))

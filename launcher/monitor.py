@@ -86,7 +86,9 @@ class Monitor:
         # put on stats/** from the thread that drains this inbox: Bus.subscribe). A heartbeat
         # lost to a flood is one of many before a service counts as hung; a lost evaluation is
         # read back from evaluations.jsonl (Launcher.final_epoch_in).
-        self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=8192, drop_oldest=True)
+        # (A ring's slots are allocated at once and become resident as its head first passes
+        # them: 2,048 of ~384 bytes, 0.75 MiB, is minutes of heartbeats; 8,192 took half an hour.)
+        self.stats_inbox = bus.subscribe(bus.keys.stats + "/**", "stats", capacity=2048, drop_oldest=True)
         self.eval_inbox = bus.subscribe(bus.keys.evaluation, "evaluation", drop_oldest=True)
         self.episode_inbox = bus.subscribe(bus.keys.episodes + "/actor/**", "episode", capacity=4096, drop_oldest=True)
         self.test_episode_inbox = None  # watch_test_episodes
