@@ -92,19 +92,21 @@ class NStepAdder:
         built = (achieved > 0).reshape(len(achieved), -1).sum(axis=1)
         placements = [int(p) for p in np.flatnonzero(built[1:] > built[:-1])  # step p placed a block
                       if not np.array_equal(achieved[p + 1] > 0, self.goal > 0)]
-        rewards, refs = {}, {}
-        for p in placements:  # each later structure is a goal; its rewards for steps 0..p, once
-            goal = achieved[p + 1]
-            refs[p] = len(self.hindsight_goals)
-            self.hindsight_goals.append(goal)
-            rewards[p] = self.relabel(achieved[1 : p + 2], np.broadcast_to(goal, achieved[1 : p + 2].shape),
-                                      self.infos[: p + 1])
+        chosen = []  # (t, p): step t is also stored under the structure that placement p made
         for t in range(len(self.rewards)):
             later = [p for p in placements if p >= t]
             if len(later) > self.her_goals:
                 later = sorted(self.rng.choice(later, self.her_goals, replace=False).tolist())
-            for p in later:
-                self.ready.append(self._transition(t, p + 1, rewards[p][t:], True, refs[p]))
+            chosen += [(t, p) for p in later]
+        rewards, refs = {}, {}
+        for p in sorted({p for _, p in chosen}):  # a goal goes out only if some step is stored under it
+            goal = achieved[p + 1]
+            refs[p] = len(self.hindsight_goals)
+            self.hindsight_goals.append(goal)
+            rewards[p] = self.relabel(achieved[1 : p + 2], np.broadcast_to(goal, achieved[1 : p + 2].shape),
+                                      self.infos[: p + 1])  # its rewards for steps 0..p, once
+        for t, p in chosen:
+            self.ready.append(self._transition(t, p + 1, rewards[p][t:], True, refs[p]))
 
     def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool,
             achieved_goal: np.ndarray | None = None, info: dict | None = None, q: np.ndarray | None = None) -> None:

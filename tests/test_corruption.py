@@ -378,3 +378,66 @@ def test_make_view_on_a_truncated_mcap_prints_a_message_not_a_traceback(logged_r
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
     assert shown.returncode != 0 and "Traceback" not in shown.stderr, shown.stderr
     assert "episode 2 of 'actor-0' is not in" in shown.stderr and "ends early" in shown.stderr, shown.stderr
+
+
+@pytest.fixture(scope="module")
+def episode_rrd(tmp_path_factory):
+    """An episode .rrd as the recorder writes it (six episodes, flushed after each), and how
+    many chunks Rerun's own reader finds in it whole."""
+    from recorder.episode_files import RerunEpisodeWriter
+
+    path = str(tmp_path_factory.mktemp("rrd") / "episodes-0.rrd")
+    writer = RerunEpisodeWriter(path, "r-actor-0-from-ep0", STACKING_ACTIONS, (16, 16))
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        T = 4 + episode
+        writer.write({"episode": episode, "source": "actor-0"},
+                     dict(frames=rng.integers(0, 255, (T + 1, 16, 16)).astype(np.uint8), goal=np.zeros((16, 16), np.uint8),
+                          actions=rng.integers(0, 3, T).astype(np.uint8), rewards=np.zeros(T, np.float32),
+                          q=rng.random((T, 3)).astype(np.float32)))
+        writer.flush()
+    writer.close()
+    with open(path, "rb") as f:
+        raw = f.read()
+    return raw, rrd_chunks(path)
+
+
+def rrd_chunks(path: str) -> int:
+    """Chunks the Rerun CLI reads from ``path`` (what its viewer would load); fails on an error."""
+    rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
+    env = dict(os.environ, HOME=os.environ.get("TGS_TEST_HOME", tempfile.gettempdir()))
+    shown = subprocess.run([rerun, "rrd", "print", path], capture_output=True, text=True, timeout=60, env=env)
+    assert shown.returncode == 0 and "panicked" not in shown.stderr, (path, shown.returncode, shown.stderr[-2000:])
+    return shown.stdout.count("Chunk")
+
+
+@settings(SETTINGS, max_examples=20)
+@given(data=st.data())
+def test_an_episode_rrd_cut_at_any_byte_still_opens_with_what_came_before_the_cut(episode_rrd, data):
+    """A recorder killed mid-write leaves an .rrd cut anywhere: Rerun reads it up to the cut
+    (what a SIGKILL costs is the unflushed tail, docs/RELIABILITY.md), never an error."""
+    raw, whole = episode_rrd
+    assert whole >= 6 * 3  # positive control: each episode's scene, target, reward, ... chunks
+    cut = data.draw(st.integers(0, len(raw) - 1))
+    with tempfile.TemporaryDirectory() as directory:
+        path = os.path.join(directory, "cut.rrd")
+        with open(path, "wb") as f:
+            f.write(raw[:cut])
+        read = rrd_chunks(path)
+        assert read <= whole
+        if cut >= len(raw) // 2:  # the episodes of the file's first half are still there
+            assert read >= whole // 3, (cut, read, whole)
+
+
+def test_a_run_directory_that_cannot_be_made_is_an_error_naming_it(tmp_path):
+    """(Root may write anywhere, so the place is made impossible: below a file.)"""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    run_dir = blocker / "run"
+    env = dict(os.environ, HOME=os.environ.get("TGS_TEST_HOME", tempfile.gettempdir()))
+    started = subprocess.run([sys.executable, "-m", "launcher", "--run-dir", str(run_dir), "--total-steps", "1000"],
+                             capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
+    assert started.returncode != 0 and "Traceback" not in started.stderr, started.stderr[-2000:]
+    assert f"cannot create the run directory {run_dir}" in started.stderr and "Not a directory" in started.stderr, \
+        started.stderr[-2000:]
+    assert not run_dir.exists()

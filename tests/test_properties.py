@@ -419,6 +419,80 @@ def test_the_contract_passes_valid_batches_and_refuses_any_single_corruption(dat
             check()
 
 
+@st.composite
+def episode_logs(draw, contract: DataContract):
+    """A valid ``episode_log`` under ``contract`` (its 16 x 16 observations at a frame scale
+    that divides them), of 0 to 8 steps."""
+    n = draw(st.integers(0, 8))
+    k = draw(st.sampled_from([1, 2, 4]))
+    side = contract.observation_shape[0] // k
+    cells = lambda m: np.frombuffer(draw(st.binary(min_size=m * side * side, max_size=m * side * side)),  # noqa: E731
+                                    np.uint8).reshape(m, side, side).copy()
+    return dict(role="actor", source=draw(st.sampled_from(["actor-0", "actor-12", "evaluator-heldout"])), episode=n,
+                fields=EPISODE, frames=cells(n + 1), goal=cells(1)[0], frame_scale=k,
+                actions=np.array([draw(st.integers(0, contract.n_actions - 1)) for _ in range(n)], np.uint8),
+                rewards=np.array([draw(st.floats(-10, 10, width=32)) for _ in range(n)], np.float32),
+                q=np.array([[draw(st.floats(-5, 5, width=32)) for _ in range(contract.n_actions)] for _ in range(n)],
+                           np.float32).reshape(n, contract.n_actions),
+                step_times=np.arange(n + 1, dtype=np.int64) * 1000)
+
+
+def _log_set(name, value):
+    return lambda c, f: dict(f, **{name: value(c, f)})
+
+
+# Each corruption of one field of a valid episode log, the reason it must be refused with and
+# a word its message must hold (so the recorder's log says what was wrong).
+EPISODE_LOG_CORRUPTIONS = {
+    "frames: one fewer": (_log_set("frames", lambda c, f: f["frames"][:-1]), "bad_episode_log", "frames"),
+    "rewards: one more": (_log_set("rewards", lambda c, f: np.append(f["rewards"], np.float32(0))),
+                          "bad_episode_log", "rewards"),
+    "step_times: one fewer": (_log_set("step_times", lambda c, f: f["step_times"][:-1]), "bad_episode_log", "step_times"),
+    "q: a row short": (_log_set("q", lambda c, f: np.zeros((max(len(f["actions"]) - 1, 0) if len(f["actions"]) else 1,
+                                                            c.n_actions), np.float32)), "bad_episode_log", "q"),
+    "frame_scale: 3": (_log_set("frame_scale", lambda c, f: 3), "wrong_shape", "frame_scale"),
+    "frames: the wrong size": (_log_set("frames", lambda c, f: np.zeros((len(f["frames"]), 5, 5), np.uint8)),
+                               "wrong_shape", "frames"),
+    "goal: the wrong size": (_log_set("goal", lambda c, f: np.zeros((5, 5), np.uint8)), "wrong_shape", "goal"),
+    "source: not a name": (_log_set("source", lambda c, f: "actor 0/../x"), "bad_name", "actor 0"),
+}
+EPISODE_LOG_STEP_CORRUPTIONS = {  # need at least one step
+    "q: a Q-value too many per step": (_log_set("q", lambda c, f: np.zeros((len(f["actions"]), c.n_actions + 1),
+                                                                          np.float32)), "bad_episode_log", "Q-values"),
+    "actions: out of range": (_log_set("actions", lambda c, f: np.full(len(f["actions"]), c.n_actions, np.uint8)),
+                              "bad_action", "action"),
+    "rewards: NaN": (_log_set("rewards", lambda c, f: np.full(len(f["rewards"]), np.nan, np.float32)),
+                     "not_finite", "rewards"),
+}
+
+
+@settings(SETTINGS, max_examples=60)
+@given(st.data(), st.sampled_from([None, *sorted(EPISODE_LOG_CORRUPTIONS), *sorted(EPISODE_LOG_STEP_CORRUPTIONS)]))
+def test_the_contract_passes_valid_episode_logs_and_refuses_each_bad_field_by_name(data, corruption):
+    contract = data.draw(contracts())
+    fields = data.draw(episode_logs(contract))
+    if corruption in EPISODE_LOG_STEP_CORRUPTIONS and not len(fields["actions"]):
+        fields = dict(data.draw(episode_logs(contract).filter(lambda f: len(f["actions"]))))
+    cases = {**EPISODE_LOG_CORRUPTIONS, **EPISODE_LOG_STEP_CORRUPTIONS}
+
+    def check(fields):
+        try:
+            contract.check_episode_log(wire.decode(wire.encode("episode_log", **fields), "episode_log"))
+        except wire.WireError as error:
+            return error
+        return None
+
+    if corruption is None:
+        assert check(fields) is None
+        message = wire.decode(wire.encode("episode_log", **fields), "episode_log")  # and it round-trips
+        assert _same({k: message[k] for k in fields}, fields)
+        return
+    corrupt, reason, word = cases[corruption]
+    refused = check(corrupt(contract, fields))
+    assert refused is not None, f"{corruption} passed"
+    assert refused.reason == reason and word in str(refused), (corruption, refused.reason, str(refused))
+
+
 # -- the n-step adder ---------------------------------------------------------------------------
 def reference_transitions(rewards, n, gamma, terminated):
     """Step t: k = min(n, T - t), R = sum_i gamma^i r_(t+i), discount gamma^k, 0 when the
@@ -469,6 +543,83 @@ def test_the_adders_returns_and_discounts_are_the_n_step_definitions(n, gamma, r
             assert priority == pytest.approx(abs(ret_ref + bootstrap - q[t][action]), rel=1e-4, abs=1e-4)
         if with_q and discount_ref == 0:
             assert priority != -1  # a terminal transition's priority needs no later Q-values
+
+
+def _toy_relabel(achieved, goals, infos):
+    """A compute_reward stand-in: 1 where the structure is the goal, else -0.1 per cell that
+    differs, plus the step's own ``bonus`` (so that the infos reach it in order)."""
+    differ = ((achieved > 0) != (goals > 0)).reshape(len(achieved), -1).sum(axis=1)
+    return np.where(differ == 0, 1.0, -0.1 * differ) + np.array([i["bonus"] for i in infos])
+
+
+def reference_hindsight(achieved, goal, infos, n, gamma, her_goals):
+    """HER's "future" transitions by brute force: for each step p that placed a block (the
+    structure grew) and did not complete the real goal, the structure after it is a goal; step
+    t <= p is stored under it with rewards recomputed up to p, p terminal. Every later goal of
+    a step when there are at most ``her_goals`` of them. Returns {(t, goal cells): (end, R, discount)}."""
+    built = [(a > 0).sum() for a in achieved]
+    placements = [p for p in range(len(infos)) if built[p + 1] > built[p]
+                  and not np.array_equal(achieved[p + 1] > 0, goal > 0)]
+    out = {}
+    for p in placements:
+        g = achieved[p + 1]
+        rewards = _toy_relabel(np.stack(achieved[1 : p + 2]), np.broadcast_to(g, (p + 1, *g.shape)), infos[: p + 1])
+        for t in range(p + 1):
+            if sum(q >= t for q in placements) > her_goals:
+                continue  # drawn at random among more than her_goals: checked by count only
+            end = min(t + n, p + 1)
+            ret = sum(gamma**i * float(rewards[t + i]) for i in range(end - t))
+            out[(t, (g > 0).tobytes())] = (end, ret, 0.0 if end == p + 1 else gamma ** (end - t))
+    return out, placements
+
+
+@settings(SETTINGS, max_examples=60)
+@given(n=st.integers(1, 4), gamma=st.floats(0.5, 1.0), steps=st.integers(1, 14), her_goals=st.integers(1, 6),
+       terminated=st.booleans(), seed=st.integers(0, 999))
+def test_the_adders_hindsight_transitions_are_her_future_goals_by_brute_force(n, gamma, steps, her_goals, terminated,
+                                                                              seed):
+    rng = np.random.default_rng(seed)
+    cells = rng.permutation(9)  # the order blocks are placed in, on a 3 x 3 grid
+    goal = np.zeros((3, 3), np.uint8)
+    goal.flat[rng.choice(9, int(rng.integers(1, 5)), replace=False)] = 1
+    achieved = [np.zeros((3, 3), np.uint8)]
+    placed, infos = 0, []
+    adder = NStepAdder(n, gamma, relabel=_toy_relabel, her_goals=her_goals, rng=np.random.default_rng(seed))
+    adder.reset(np.zeros((3, 3), np.uint8), goal * 255, achieved[0])
+    chunks = []
+    for t in range(steps):
+        if placed < 9 and rng.random() < 0.6:  # this step placed a block
+            placed += 1
+        now = np.zeros((3, 3), np.uint8)
+        now.flat[cells[:placed]] = 1
+        achieved.append(now)
+        infos.append({"bonus": float(rng.integers(0, 3))})
+        last = t == steps - 1
+        adder.add(int(rng.integers(0, 3)), 0.0, now * 255, terminated and last, not terminated and last,
+                  achieved_goal=now, info=infos[-1])
+        if rng.random() < 0.3 or last:
+            chunks.append(adder.chunk("actor-0"))
+    expected, placements = reference_hindsight(achieved, goal, infos, n, gamma, her_goals)
+    got, per_step = {}, {}
+    for c in chunks:
+        relabelled = c["goal_ref"] != -1
+        assert len(c["hindsight_goals"]) == (relabelled.any() and len(set(c["goal_ref"][relabelled].tolist())))
+        for t, end, ret, discount, ref in zip(c["obs_index"][relabelled], c["next_index"][relabelled],
+                                              c["rewards"][relabelled], c["discounts"][relabelled],
+                                              c["goal_ref"][relabelled]):
+            g = c["hindsight_goals"][ref]
+            key = (int(t), (g > 0).tobytes())
+            assert key not in got, f"step {t} twice under one goal"
+            got[key] = (int(end), float(ret), float(discount))
+            per_step[int(t)] = per_step.get(int(t), 0) + 1
+        assert (c["priorities"][relabelled] == -1).all()  # replay gives relabelled ones its largest
+    for t in range(steps):  # every step under min(her_goals, its later placements) goals
+        assert per_step.get(t, 0) == min(her_goals, sum(p >= t for p in placements)), (t, per_step, placements)
+    for key, (end, ret, discount) in expected.items():
+        assert key in got, f"missing: step {key[0]} under a later structure"
+        got_end, got_ret, got_discount = got[key]
+        assert got_end == end and got_ret == pytest.approx(ret, rel=1e-5, abs=1e-5)
+        assert got_discount == pytest.approx(discount, rel=1e-5, abs=1e-30)
 
 
 # -- the replay buffer --------------------------------------------------------------------------
@@ -726,3 +877,24 @@ def test_an_index_cut_anywhere_reads_as_its_whole_lines_before_the_cut(episode_f
     last = data.draw(st.integers(1, 6))
     tail = read_index(out, last=last)
     assert len(tail) <= last and tail == whole[len(whole) - len(tail):]
+
+
+def test_an_mcap_and_an_index_cut_at_every_offset_read_as_what_came_before_the_cut(episode_files, tmp_path_factory):
+    """Not a sample of offsets: every one, through the MCAP's first three episodes (its header,
+    channels and three episodes' records; the rest repeats them) and through the whole index."""
+    path, index, sizes, _ = episode_files
+    full = [e["meta"] for e in read_episodes(path)]
+    out = str(tmp_path_factory.getbasetemp() / "every-cut")
+    raw = open(path, "rb").read()
+    for cut in range(sizes[2] + 1):
+        with open(out, "wb") as f:
+            f.write(raw[:cut])
+        metas = [e["meta"] for e in read_episodes(out)]
+        assert metas == full[: len(metas)] and len(metas) >= sum(1 for s in sizes if s <= cut), cut
+    raw = open(index, "rb").read()
+    lines = raw.split(b"\n")
+    ends = np.cumsum([len(line) + 1 for line in lines]) - 1
+    for cut in range(len(raw) + 1):
+        with open(out, "wb") as f:
+            f.write(raw[:cut])
+        assert read_index(out) == [json.loads(line) for line, end in zip(lines, ends) if line and end <= cut], cut
