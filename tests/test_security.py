@@ -61,6 +61,17 @@ def client_config(endpoint: str, **settings) -> zenoh.Config:
     return config
 
 
+def answers_once_heard(bus, key: str, genuine: bytes, patience: float = 10.0) -> list[bytes]:
+    """The answers to a query on ``key``, asked until ``genuine`` is among them (the positive
+    control: every queryable declared before its answerer has had as long to be heard)."""
+    deadline = time.monotonic() + patience
+    while True:
+        answers = [r.ok.payload.to_bytes() for r in bus.session.get(key, timeout=2.0) if r.ok]
+        if genuine in answers or time.monotonic() > deadline:
+            return answers
+        time.sleep(0.2)
+
+
 def received(subscriber, wait: float = 0.6) -> list[bytes]:
     time.sleep(wait)
     return [sample.payload.to_bytes() for sample in iter(subscriber.try_recv, None)]
@@ -243,28 +254,20 @@ def test_each_role_may_do_only_its_own_part(secure_hub):
         buses["actor"].put(keys.control, b"stop from an actor")
         buses["launcher"].put(keys.control, b"stop from the operator")
         assert received(replay_control) == [b"stop from the operator"]
-        # Sample queries: an actor that answers them is never heard; the replay server is.
+        # Sample queries: the replay server's answer is heard (the positive control), and an
+        # actor's, declared before it, never is.
         impostor = buses["actor"].session.declare_queryable(keys.sample, lambda query: query.reply(keys.sample, b"fake batch"))
-        time.sleep(0.5)
-        replies = [r.ok.payload.to_bytes() for r in buses["learner"].session.get(keys.sample, timeout=1.0) if r.ok]
-        assert replies == []
         genuine = buses["replay"].session.declare_queryable(keys.sample, lambda query: query.reply(keys.sample, b"batch"))
-        time.sleep(0.5)
-        replies = [r.ok.payload.to_bytes() for r in buses["learner"].session.get(keys.sample, timeout=2.0) if r.ok]
-        assert replies == [b"batch"]
+        assert answers_once_heard(buses["learner"], keys.sample, b"batch") == [b"batch"]
         # ... and only the learner may ask: an actor's query reaches nobody (but itself).
         replies = [r.ok.payload.to_bytes() for r in buses["actor"].session.get(keys.sample, timeout=1.0) if r.ok]
         assert b"batch" not in replies
-        # The learner answers weights/latest; an actor that tries to is not heard.
+        # The learner answers weights/latest (the positive control); an actor that tries to is not heard.
         impostor_latest = buses["actor"].session.declare_queryable(keys.weights_latest,
                                                                    lambda query: query.reply(keys.weights_latest, b"fake"))
-        time.sleep(0.5)
-        assert [r for r in buses["evaluator"].session.get(keys.weights_latest, timeout=1.0) if r.ok] == []
         genuine_latest = buses["learner"].session.declare_queryable(keys.weights_latest,
                                                                     lambda query: query.reply(keys.weights_latest, b"real"))
-        time.sleep(0.5)  # the positive control: the learner's answer is heard, the actor's still not
-        assert [r.ok.payload.to_bytes() for r in buses["evaluator"].session.get(keys.weights_latest, timeout=2.0)
-                if r.ok] == [b"real"]
+        assert answers_once_heard(buses["evaluator"], keys.weights_latest, b"real") == [b"real"]
         # Transitions: only actors insert them.
         replay_inbox = buses["replay"].session.declare_subscriber(keys.transitions + "/*", zenoh.handlers.FifoChannel(16))
         time.sleep(0.5)
