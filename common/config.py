@@ -219,7 +219,9 @@ class TrainConfig:
         restarted, still writes the ones that finished meanwhile (Zenoh advanced publisher
         cache, asked again when a gap shows; with frames at cell resolution an episode log of
         40 steps is ~12 KB: ~12 MB an actor at 1,024, which is ~20 s of an actor's short
-        early episodes; 64 lost episodes in a restart that took a few seconds).""")
+        early episodes; 64 lost episodes in a restart that took a few seconds). Its spool on
+        disk keeps at least as many, and every episode of its last minute up to four times as
+        many (common/episode_spool.py).""")
     publish_every: int = described(50, "learner updates between weight broadcasts.")
     batches_per_request: int | None = described(None, """
         batches the learner asks replay for in one sample request; it trains

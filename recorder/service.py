@@ -17,16 +17,17 @@ when it starts (and when a publisher appears): at once, since a source's cache d
 It also watches each source's episode numbers (``recorder/gaps.py``): a gap that stays open
 (a hole Zenoh's recovery left, as when the router restarts in the middle of the history
 replies; or history cut short by Zenoh's 10 s query timeout) is asked for by number, from
-that source's cache alone. The publisher's sequence number is the episode number, since every
+that source's cache and its spool (common/episode_spool.py: the same episodes on the source's
+disk, at least its last ``episode_log_cache`` and every one of its last minute, up to four
+times as many). The publisher's sequence number is the episode number, since every
 finished episode's log goes out once, in order, through one cached publisher per process.
 ``(source, source_start, episode)`` identifies an episode (``source_start``: its process's
 start time, since a restarted actor counts from 0 again), and those already in
-``index.jsonl`` are skipped as repeats. An episode older than its source's last
-``episode_log_cache`` when asked for is lost, counted (``episodes_lost`` in its stats) and
-logged. A source that died took its cache with it, but not its spool
-(common/episode_spool.py): its restarted successor names what its predecessors spooled
+``index.jsonl`` are skipped as repeats. An episode neither holds any more when asked for is
+lost, counted (``episodes_lost`` in its stats) and logged. A source that died took its cache
+with it, but not its spool: its restarted successor names what its predecessors spooled
 (``spooled`` in each episode log), what of it the recorder lacks is a gap, and a gap of a
-process that is not its source's newest is asked of the successor's spool instead.
+process that is not its source's newest is asked of the successor's spool alone.
 
 Who sent an episode is the key it came on, ``episode_logs/<role>/<source>`` (in a secure run,
 what the hub let that sender publish under): an episode whose payload names another role or
@@ -214,19 +215,21 @@ class Recorder:
             return
         asks = self.gaps.check(now)
         if asks:
-            log.warning("episodes missing for %.0f s or more; asking their sources (a cache, or for a process that "
-                        "is gone its successor's spool) for them: %s",
+            log.warning("episodes missing for %.0f s or more; asking their sources (its cache and spool, or for a "
+                        "process that is gone its successor's spool) for them: %s",
                         GAP_WAIT_S, "; ".join(map(str, asks[:5])) + (f"; and {len(asks) - 5} more" if len(asks) > 5 else ""))
         for ask in asks:
-            # A gap of the source's newest process is asked of its publisher's cache; one of an
+            # A gap of the source's newest process is asked of its publisher's cache and of its
+            # spool (which reaches further back: what both send is written once); one of an
             # earlier process (gone, its cache with it) of the spool its successor keeps. The key
             # names the role, not a wildcard: the secure profile's rules let a query through
             # only on a key its source may answer on.
             key = self.bus.keys.episode_logs_of(ask.role, ask.source)
-            if ask.start is not None and ask.start < self._newest_start.get(ask.source, ask.start):
-                self.inbox.ask_spool(key, ask.start, ask.first, ask.last)
-            else:
+            newest = ask.start is None or ask.start >= self._newest_start.get(ask.source, ask.start)
+            if newest:
                 self.inbox.ask_cached(key, ask.first, ask.last)
+            if ask.start is not None:
+                self.inbox.ask_spool(key, ask.start, ask.first, ask.last)
         if self.gaps.lost > self._lost_logged:
             ranges = ", ".join(f"{source} {first}-{last}" for source, _, first, last in self.gaps.lost_ranges[-5:])
             log.warning("%d episode(s) lost: no source held them any more after %d asks (latest: %s)",
