@@ -487,7 +487,7 @@ class Launcher:
         evaluator writes it before it publishes it, so a lost message does not matter), or
         said by another launcher's heartbeat (``run_complete``: the home's, for a host that
         was cut off when the epoch went by)."""
-        if any(e["epoch"] >= self.config.final_epoch for e in monitor.evaluations):
+        if monitor.newest_epoch >= self.config.final_epoch:
             return True
         if any(fields.get("run_complete") for fields in other_launchers(monitor, self.stats_id).values()):
             return True
@@ -770,9 +770,14 @@ def main(argv=None) -> int:
         launcher.remove_endpoint()
     c = launcher.config  # None: a launcher that joined was stopped before the run's configuration came
     evaluator_here = "evaluator" in launcher.roles
-    # The test epochs: the evaluator's file where it runs, else those heard on the bus (a launcher that joined late heard fewer).
-    evaluations = (read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl")) if evaluator_here
-                   else list(monitor.evaluations) if monitor else [])
+    # The test epochs: the evaluator's file where it runs, else those heard on the bus (a launcher
+    # that joined late heard fewer; of those it keeps the best and the newest).
+    if evaluator_here:
+        evaluations = read_evaluations(os.path.join(launcher.run_dir, "evaluations.jsonl"))
+        epochs = [e["epoch"] for e in evaluations]
+    else:
+        evaluations = monitor.kept_evaluations() if monitor else []
+        epochs = list(monitor.epochs_heard) if monitor else []
     ended_early = launcher.stop_heard and not (monitor is not None and launcher.final_epoch_in(monitor))
     restarts = launcher.supervisor.summary()
     summary = {
@@ -782,8 +787,8 @@ def main(argv=None) -> int:
         "actors": launcher.actor_ids() if c is not None and "actor" in launcher.roles else [],  # this launcher's own
         "failed": launcher.failed, "run_stopped_before_its_end": ended_early, "env_steps": monitor.env_steps if monitor else 0,
         "config": json.loads(c.to_json()) if c else None, "final_evaluation": evaluations[-1] if evaluations else None,
-        "evaluations": len(evaluations), "epochs": [e["epoch"] for e in evaluations],
-        "skipped_epochs": (sorted(set(range(1, c.final_epoch + 1)) - {e["epoch"] for e in evaluations})
+        "evaluations": len(epochs), "epochs": epochs,
+        "skipped_epochs": (sorted(set(range(1, c.final_epoch + 1)) - set(epochs))
                            if evaluator_here else None),
         "restarts": restarts, "token_losses": launcher.supervisor.token_losses,
         "hosts_not_confirming_the_stop": launcher.unconfirmed_hosts,

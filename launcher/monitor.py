@@ -21,7 +21,7 @@ import time
 
 from common import roles
 from common.bus import Bus
-from common.results import paper_sr
+from common.results import paper_sr, rank, trained
 
 MAX_SOURCES = 512  # stats keys kept; beyond that, made-up senders are dropped
 RUN_UNREACHABLE_S = 5.0  # the run's home unheard this long (its stats come every second): unreachable
@@ -95,7 +95,11 @@ class Monitor:
         self.stats: dict[str, dict] = {}
         self.seen_at: dict[str, float] = {}
         self.heard_since: dict[str, float] = {}  # the start of each source's unbroken stretch of stats
-        self.evaluations: list[dict] = []
+        # Test epochs: every one's number, but only the summaries the launcher uses (the newest
+        # three and the best trained one): a long run tests thousands of epochs.
+        self.epochs_heard: list[int] = []
+        self.newest_evaluations: collections.deque = collections.deque(maxlen=3)
+        self.best_evaluation: dict | None = None
         self.recent = collections.deque(maxlen=100)  # recent training episodes
         self.training_episodes = 0
 
@@ -156,7 +160,10 @@ class Monitor:
                 and isinstance(fields.get("flow_age_s"), (int, float)) and fields["flow_age_s"] > DEAF_S}
 
     def _evaluation(self, fields: dict) -> None:
-        self.evaluations.append(fields)
+        self.epochs_heard.append(int(fields["epoch"]))
+        self.newest_evaluations.append(fields)
+        if trained(fields) and (self.best_evaluation is None or rank(fields) > rank(self.best_evaluation)):
+            self.best_evaluation = fields
         if self.curves is not None:
             self.curves.evaluation(fields)
 
@@ -167,14 +174,30 @@ class Monitor:
             self.curves.episode(fields)
 
     @property
+    def last_evaluation(self) -> dict | None:
+        return self.newest_evaluations[-1] if self.newest_evaluations else None
+
+    @property
+    def newest_epoch(self) -> int:
+        return max(self.epochs_heard, default=0)
+
+    def kept_evaluations(self) -> list[dict]:
+        """The best trained test epoch heard and the newest three, in the order heard: all that
+        the end of a run says of the epochs (``common.results.best_evaluation`` of it is the best)."""
+        newest = list(self.newest_evaluations)
+        best = self.best_evaluation
+        return ([best] if best is not None and all(e is not best for e in newest) else []) + newest
+
+    @property
     def env_steps(self) -> int:
-        evaluated = self.evaluations[-1]["env_steps"] if self.evaluations else 0
+        last = self.last_evaluation
+        evaluated = last["env_steps"] if last else 0
         return max(int(self.stats.get(roles.REPLAY, {}).get("env_steps", 0)), evaluated)
 
     def postfix(self) -> dict:
         learner = self.stats.get(roles.LEARNER, {})
         replay = self.stats.get(roles.REPLAY, {})
-        last = self.evaluations[-1] if self.evaluations else None
+        last = self.last_evaluation
         recent = list(self.recent)
         eps = [a["epsilon"] for k, a in self.stats.items() if k.startswith("actor/") and "epsilon" in a]
         out = {
@@ -231,7 +254,7 @@ def main(argv=None) -> int:
         results = os.path.join(args.run_dir, "evaluations.jsonl") if args.run_dir else None
 
         def over() -> bool:
-            if any(e["epoch"] >= final for e in monitor.evaluations):
+            if monitor.newest_epoch >= final:
                 return True
             return bool(results) and any(e["epoch"] >= final for e in read_evaluations(results))
 
@@ -272,8 +295,8 @@ def main(argv=None) -> int:
         if curves is not None:
             curves.close()
         bus.close()
-        if monitor is not None and monitor.evaluations:
-            print(json.dumps(monitor.evaluations[-1], indent=1))
+        if monitor is not None and monitor.last_evaluation:
+            print(json.dumps(monitor.last_evaluation, indent=1))
 
 
 if __name__ == "__main__":

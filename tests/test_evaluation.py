@@ -359,6 +359,29 @@ def test_an_epoch_that_tested_untrained_weights_is_never_the_best():
     assert best_evaluation([untrained]) is None
 
 
+def test_the_launchers_monitor_keeps_every_epoch_number_but_only_the_best_and_newest_summaries():
+    """(A joined launcher's end-of-run lines come from what it heard; a long run tests
+    thousands of epochs, and their summaries were its slowest growth.)"""
+    import collections
+
+    from common.results import best_evaluation
+    from launcher.monitor import Monitor
+
+    monitor = Monitor.__new__(Monitor)  # its bus-free part
+    monitor.curves, monitor.epochs_heard, monitor.best_evaluation = None, [], None
+    monitor.newest_evaluations = collections.deque(maxlen=3)
+    heard = [{"epoch": 1, "SR": 1.0, "OR": 1.0, "learner_updates": 0, "env_steps": 10}]  # untrained: never the best
+    heard += [{"epoch": e, "SR": sr, "OR": 0.5, "learner_updates": 9, "env_steps": 10 * e}
+              for e, sr in ((2, 0.3), (3, 0.7), (4, 0.7), (5, 0.2), (6, 0.4), (7, 0.1))]
+    for k, fields in enumerate(heard):
+        monitor._evaluation(fields)
+        kept = monitor.kept_evaluations()
+        assert best_evaluation(kept) is best_evaluation(heard[: k + 1])  # ties: the earlier epoch (3, not 4)
+        assert kept[-1] is heard[k] and len(kept) <= 4
+    assert monitor.epochs_heard == list(range(1, 8)) and monitor.newest_epoch == 7
+    assert [e["epoch"] for e in monitor.kept_evaluations()] == [3, 5, 6, 7] and monitor.last_evaluation is heard[-1]
+
+
 def test_a_file_that_is_not_a_saved_agent_is_named_so_without_torchs_advice(tmp_path):
     from common import checkpoint
 
