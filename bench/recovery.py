@@ -37,8 +37,10 @@ TOKENS = {"learner": "learner/0", "replay": "replay/0", "evaluator": "evaluator/
           "actor-0": "actor/actor-0", "hub": None, "actor-1": "actor/actor-1"}
 # "recorder+actor-0": actor-0 dies a second after the recorder, while it is away: what the
 # recorder had not fetched from its cache comes back from the successor's spool
-# (common/episode_spool.py; docs/RELIABILITY.md).
-KILLED_IN_TURN = ("learner", "replay", "evaluator", "recorder+actor-0", "hub")
+# (common/episode_spool.py; docs/RELIABILITY.md). "recorder+hub": the hub dies a second after
+# the recorder, so the recorder's successor starts while no router is there, and the recorder
+# dies after the hub's first restart (the order that once lost 8-50 episodes).
+KILLED_IN_TURN = ("learner", "replay", "evaluator", "recorder+actor-0", "hub", "recorder+hub")
 
 
 def find_child(launcher_pid: int, role: str) -> psutil.Process | None:

@@ -39,6 +39,31 @@ def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
 
 
 @contextlib.contextmanager
+def stopped_on_failure(proc: subprocess.Popen, timeout: float = 30.0):
+    """Run the body; if it fails, ``stop`` ``proc`` (SIGINT, SIGKILL after ``timeout``) before
+    the failure propagates, so that a failed assertion never leaves a run going on beside the
+    rest of the suite. On success ``proc`` is left to the test (which waits for its end)."""
+    try:
+        yield proc
+    except BaseException:
+        stop(proc, timeout)
+        raise
+
+
+class TimeBudget:
+    """One test's time, shared by its waits: each wait gets what is left of it (at most its own
+    cap), so that the waits together end before the test's own timeout does, with the reason."""
+
+    def __init__(self, seconds: float):
+        self.end = time.monotonic() + seconds
+
+    def left(self, at_most: float | None = None) -> float:
+        left = self.end - time.monotonic()
+        assert left > 0, "this test's time budget is spent"
+        return left if at_most is None else min(at_most, left)
+
+
+@contextlib.contextmanager
 def running_hub(tmp_path, endpoint: str):
     """The project's hub listening on ``endpoint`` for one test (its output in
     ``tmp_path/hub.log``), stopped afterwards, also when the test fails."""

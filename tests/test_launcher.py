@@ -39,15 +39,14 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     # The rate limiter held the learner to samples_per_insert / batch (8 / 128 for stacking,
     # 8 / 32 for the grid world) updates per environment step beyond min_replay, within its
     # slack (640 samples) plus the weights in flight (publish_every = 50 updates) and the
-    # chunks in flight (two of 32 transitions). The
-    # evaluator learns the update count from the weights it holds: an epoch tested before
-    # any trained weights reached it (seen once in CI, a cold first run: epoch 1 at 1,045
-    # steps with 0 updates) says nothing about the limiter, so it is not counted.
-    checked = [e for e in evaluations if e["learner_updates"] > 0]
-    assert len(checked) >= 2, evaluations
+    # chunks in flight (two of 32 transitions). The evaluator learns the update count from
+    # the weights it holds, and past min_replay it waits for trained ones before it tests:
+    # every epoch here tested trained weights (once, before that wait, a cold CI run tested
+    # epoch 1 with 0 updates).
+    assert all(e["learner_updates"] > 0 for e in evaluations), evaluations
     batch = json.loads((tmp_path / "run" / "config.json").read_text())["batch_size"]
     assert batch == (32 if task.startswith("grid") else 128)
-    for e in checked:
+    for e in evaluations:
         expected = (e["env_steps"] - 300) * 8 / batch
         slack = (640 + 2 * 32 * 8) / batch + 50
         assert abs(e["learner_updates"] - expected) <= slack, (e["env_steps"], e["learner_updates"], expected)

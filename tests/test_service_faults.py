@@ -15,7 +15,7 @@ from common import wire
 from common.bus import Bus, open_bus
 from common.checkpoint import newest_checkpoint
 from recorder.episode_files import read_index
-from tests.helpers import ROOT, free_port, running_hub, tail, wait_for
+from tests.helpers import ROOT, TimeBudget, free_port, running_hub, stopped_on_failure, tail, wait_for
 
 
 def finish(launcher, tmp_path, timeout):
@@ -31,37 +31,40 @@ def finish(launcher, tmp_path, timeout):
 
 
 def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path, port):
+    budget = TimeBudget(540)  # every wait below takes from it: under the per-test timeout, with the reason
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
-        # A budget that outlasts the seven kills and their recoveries (~2,500 steps/s between
+        # A budget that outlasts the nine kills and their recoveries (~2,500 steps/s between
         # them), in epochs (~16 s) longer than the evaluator's restart (~8 s): no boundary
         # passes unseen while it is away (at 10,000-step epochs one did, in CI).
-        "--task", "stacking-2", "--total-steps", "320000", "--epoch-steps", "40000", "--test-steps", "200",
+        "--task", "stacking-2", "--total-steps", "360000", "--epoch-steps", "40000", "--test-steps", "200",
         "--min-replay", "300", "--replay-snapshot-every", "2", "--checkpoint-every", "100", "--hang-timeout", "15",
     ], str(tmp_path / "launcher.out"))  # the default episode-log cache: what users run
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     actor_0 = bus.subscribe(bus.keys.stats_of("actor", "actor-0"), "stats", capacity=4096)
     beats = []  # actor-0's finished episodes, heartbeat by heartbeat (a restart counts from 0 again)
     back = {}
-    try:
-        wait_for_first_epoch(launcher, run_dir, 180)
-        for role in KILLED_IN_TURN:  # learner, replay, evaluator, recorder and a second later actor-0, hub
-            back[role] = kill_and_wait(launcher, role, bus, port)
-            beats += [m["fields"]["episodes"] for _, m in actor_0.poll()]
-            time.sleep(1.0)
-        # Frozen, not dead: found hung (no stats, then no token) and replaced.
-        back["actor-1 (SIGSTOP)"] = kill_and_wait(launcher, "actor-1", bus, port, how=signal.SIGSTOP)
-    finally:
-        bus.close()
-    summary, log = finish(launcher, tmp_path, 300)
+    with stopped_on_failure(launcher):
+        try:
+            wait_for_first_epoch(launcher, run_dir, budget.left(180))
+            for role in KILLED_IN_TURN:  # learner, replay, evaluator, recorder+actor-0, hub, recorder+hub
+                back[role] = kill_and_wait(launcher, role, bus, port, timeout=budget.left(90))
+                beats += [m["fields"]["episodes"] for _, m in actor_0.poll()]
+                time.sleep(1.0)
+            # Frozen, not dead: found hung (no stats, then no token) and replaced.
+            back["actor-1 (SIGSTOP)"] = kill_and_wait(launcher, "actor-1", bus, port, how=signal.SIGSTOP,
+                                                      timeout=budget.left(90))
+        finally:
+            bus.close()
+        summary, log = finish(launcher, tmp_path, budget.left(300))
     restarted = {r["name"] for r in summary["restarts"]}
     assert restarted == {"learner", "replay", "evaluator", "recorder", "actor-0", "hub", "actor-1"}, summary["restarts"]
     reasons = {r["name"]: r["reason"] for r in summary["restarts"]}
     assert reasons.pop("actor-1").startswith("hung: no"), summary["restarts"]
     assert all("killed by signal 9" in reason for reason in reasons.values()), reasons
-    assert summary["epochs"] == list(range(1, 9)) and summary["skipped_epochs"] == [], summary["epochs"]
-    assert summary["failed"] is None and summary["env_steps"] >= 320000
-    assert "restarts:       7" in log
+    assert summary["epochs"] == list(range(1, 10)) and summary["skipped_epochs"] == [], summary["epochs"]
+    assert summary["failed"] is None and summary["env_steps"] >= 360000
+    assert "restarts:       9" in log
     run = tmp_path / "run"
     assert (run / "best.pt").exists() and (run / "replay-snapshot.npz").exists() and newest_checkpoint(str(run / "checkpoints"))
     assert "restored" in (run / "logs" / "replay.log").read_text()  # the restarted replay took its snapshot back
@@ -85,6 +88,12 @@ def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path,
     assert killed is not None, beats
     first_actor_0 = min(start for source, start in by_process if source == "actor-0")
     assert len(by_process[("actor-0", first_actor_0)]) >= beats[killed - 1], (beats[killed - 1], len(by_process[("actor-0", first_actor_0)]))
+    # ... nor at the end of any actor's last process: the index holds at least what its last
+    # heartbeat counted (a recorder that never came back after the last kill would fail here).
+    for source in ("actor-0", "actor-1"):
+        last = max(start for s, start in by_process if s == source)
+        counted = summary["final_stats"][f"actor/{source}"]["episodes"]
+        assert len(by_process[(source, last)]) >= counted > 0, (source, len(by_process[(source, last)]), counted)
     recorder = summary["final_stats"].get("recorder/0", {})
     assert recorder.get("episodes_lost") == 0, recorder
 
@@ -152,7 +161,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     ]
     out = []
     keys = [k.transitions_of("actor-0"), k.priorities, k.weights, k.flow, k.episode_logs + "/actor/actor-0", k.episodes + "/actor/actor-0", k.evaluation,
-            k.stats_of("learner", "0"), k.control]
+            k.stats_of("learner", "0"), k.stats_of("launcher", "0"), k.episode_logs + "/evaluator/evaluator", k.control]
     for key, payload in well_formed:
         out.append((key, payload))
         out.append((key, payload[: len(payload) // 2]))  # truncated
@@ -165,18 +174,8 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     return out
 
 
-def alive_among(bus, expected: set[str], tries: int = 5) -> set[str]:
-    """Who is alive, asked up to ``tries`` times until all of ``expected`` answered: under the
-    loaded suite one liveliness query has missed a token whose holder was running throughout."""
-    seen: set[str] = set()
-    for _ in range(tries):
-        seen |= set(bus.alive(timeout=2.0))
-        if expected <= seen:
-            break
-    return seen
-
-
 def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_completes(tmp_path, port):
+    budget = TimeBudget(540)
     run_dir = str(tmp_path / "run")
     launcher = start_launcher(run_dir, port, [
         "--task", "stacking-2", "--total-steps", "16000", "--epoch-steps", "4000", "--test-steps", "200", "--min-replay", "300",
@@ -185,33 +184,34 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     bus = open_bus("run", connect=[f"tcp/127.0.0.1:{port}"], timeout=60)
     rng = np.random.default_rng(0)
     sent = 0
-    try:
-        wait_for_first_epoch(launcher, run_dir, 180)
-        services = {"replay/0", "learner/0", "evaluator/0", "recorder/0"}
-        actors = {"actor/actor-0", "actor/actor-1"}
-        # Under the loaded suite one actor's token has stayed out of several liveliness queries
-        # in a row while the actor ran throughout (its logs, no restart): ask for up to 30 s, and
-        # require every service and at least one actor. That nothing died is checked below from
-        # the launcher's own record (no restarts), which does not depend on liveliness.
-        alive_before = alive_among(bus, services | actors, tries=15)
-        assert services <= alive_before and alive_before & actors, alive_before
-        launcher_beats = bus.subscribe(bus.keys.stats_of("launcher", "0"), "stats", drop_oldest=True)
-        for _ in range(70):
-            for key, payload in hostile_messages(bus, rng):
-                bus.put(key, payload)
-                sent += 1
-        for _ in range(50):  # garbage sample requests and weight queries
-            for reply in bus.request(bus.keys.sample, rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), timeout=2.0):
+    everyone = {"replay/0", "learner/0", "evaluator/0", "recorder/0", "actor/actor-0", "actor/actor-1"}
+    with stopped_on_failure(launcher):
+        try:
+            wait_for_first_epoch(launcher, run_dir, budget.left(180))
+            # Who is alive, as `make status` answers it: a liveliness subscriber with history.
+            alive = bus.watch_alive()
+            wait_for(lambda: everyone <= alive.poll(), budget.left(30), what=f"every token of {sorted(everyone)}")
+            launcher_beats = bus.subscribe(bus.keys.stats_of("launcher", "0"), "stats", drop_oldest=True)
+            # Liveliness too: tokens of made-up services come and go (the launcher watches alive/**).
+            ghosts = [bus.declare_alive("actor", f"ghost-{i}") for i in range(200)]
+            for _ in range(70):
+                for key, payload in hostile_messages(bus, rng):
+                    bus.put(key, payload)
+                    sent += 1
+            for _ in range(50):  # garbage sample requests and weight queries
+                for reply in bus.request(bus.keys.sample, rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), timeout=2.0):
+                    pass
+            bus.undeclare(*ghosts)
+            assert everyone <= alive.poll(), f"tokens gone in the flood: {sorted(everyone - alive.alive)}"
+            # The launcher's own loop was not frozen by the flood (it once was, in a put inside
+            # its own subscription's callback): its heartbeat still comes, fresh, after it.
+            for _ in launcher_beats.poll():
                 pass
-        assert alive_before <= alive_among(bus, alive_before), "a service lost its liveliness token"
-        # The launcher's own loop was not frozen by the flood (it once was, in a put inside its
-        # own subscription's callback): its heartbeat still comes, fresh, after it.
-        for _ in launcher_beats.poll():
-            pass
-        assert launcher_beats.wait(15) is not None, "the launcher's heartbeat stopped after the flood"
-    finally:
-        bus.close()
-    summary, _ = finish(launcher, tmp_path, 300)
+            assert launcher_beats.wait(budget.left(15)) is not None, "the launcher's heartbeat stopped after the flood"
+        finally:
+            bus.close()
+        summary, _ = finish(launcher, tmp_path, budget.left(300))
+    assert summary["token_losses"] == [], summary["token_losses"]  # the launcher saw every token throughout
     assert summary["restarts"] == [], summary["restarts"]  # nothing died
     assert summary["epochs"][-1] == 4 and summary["failed"] is None
     dropped = summary["dropped"]

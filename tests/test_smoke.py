@@ -43,7 +43,9 @@ def test_transitions_flow_learner_updates_actor_loads_newer_weights(tmp_path, po
         wait_for(observed("actor/actor-0", lambda f: f["weight_version"] >= 2), 90, what="actor loading new weights")
         wait_for(observed("actor/actor-1", lambda f: f["steps"] >= 100), 90, what="the joining actor at work")
         assert "took the run's configuration from the bus" in (tmp_path / "joiner.log").read_text()
-        assert set(bus.alive()) >= {"replay/0", "learner/0", "actor/actor-0", "actor/actor-1"}
+        # Who is alive, as `make status` answers it (a liveliness subscriber with history).
+        alive, expected = bus.watch_alive(), {"replay/0", "learner/0", "actor/actor-0", "actor/actor-1"}
+        wait_for(lambda: expected <= alive.poll(), 10, what=f"the tokens of {sorted(expected)}")
         assert seen["replay/0"]["dropped"] == {}  # its transitions fit the run's contract
         assert seen["replay/0"]["actors"] == 2
         # Malformed messages on the replay's key: dropped and counted, and ingest goes on.
