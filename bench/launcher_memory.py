@@ -14,7 +14,7 @@ by what the grown pages hold, that growth is two things, neither of them a leak 
   grows with flushes, for as long as the file is open. Measured here: RSS per chunk, each
   log call made its own chunk (``flush_num_rows=1``), and the same rows 100 to a chunk.
 
-    python -m bench.launcher_memory [--ring 8192] [--rows 10000]
+    python -m bench.launcher_memory [--ring 8192] [--rows 50000]
 """
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def rrd(rows: int, rows_per_chunk: int) -> None:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ring", type=int, default=8192, help="ring capacity (the launcher's stats inbox: 8192)")
-    parser.add_argument("--rows", type=int, default=10000, help="scalars logged to the .rrd in each of its parts")
+    parser.add_argument("--rows", type=int, default=50000, help="scalars logged to the .rrd in each of its parts")
     parser.add_argument("--rows-per-chunk", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--only", choices=("ring", "rrd"), help=argparse.SUPPRESS)  # one mechanism, in this process
     args = parser.parse_args(argv)
@@ -110,9 +110,12 @@ def main(argv=None) -> None:
     print(machine())
     # Each in a fresh process, so that no case's pages count for another. The same rows in 100x
     # fewer chunks is the control: what is kept follows the chunks, not the data.
+    # Rerun's allocator (mimalloc) gives freed pages back after a delay; without one, RSS follows
+    # what Rerun keeps rather than what its allocator has not returned yet (far less noise).
+    env = dict(os.environ, MIMALLOC_PURGE_DELAY="0")
     for what, per_chunk in (("ring", 1), ("rrd", 1), ("rrd", 100)):
         subprocess.run([sys.executable, "-m", "bench.launcher_memory", "--only", what, "--ring", str(args.ring),
-                        "--rows", str(args.rows), "--rows-per-chunk", str(per_chunk)], check=True)
+                        "--rows", str(args.rows), "--rows-per-chunk", str(per_chunk)], check=True, env=env)
 
 
 if __name__ == "__main__":
