@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test venv bench targets frames view status reproduce evaluate compose-tool web-tool k8s-tool compose-test mesh-test compose-secrets wheelhouse clean
+.PHONY: run test test-fast venv bench targets frames view status reproduce evaluate compose-tool web-tool k8s-tool compose-test mesh-test compose-secrets wheelhouse clean
 
 $(STAMP): requirements.txt requirements-test.txt requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -42,6 +42,11 @@ web-tool:
 
 test: $(STAMP) compose-tool web-tool k8s-tool
 	$(PY) -m pytest -q tests $(ARGS)
+
+# The inner loop: the suite without its live runs (marked `live`: about two of its minutes
+# out of seven here); `make test` runs everything, and is what CI runs.
+test-fast: $(STAMP) compose-tool web-tool k8s-tool
+	$(PY) -m pytest -q tests -m "not live" $(ARGS)
 
 # `docker compose up` for real: an offline-built image, three compose runs (tests/compose/run.py).
 compose-test: $(STAMP) compose-tool

@@ -81,6 +81,7 @@ def test_compose_runs_each_role_of_the_roster_as_the_roster_says():
         assert services[name]["environment"]["TGS_ALIVE"] == (role.only if role.single else "actor/container"), name
 
 
+@pytest.mark.live
 def test_every_service_command_starts():
     from common import roles
 

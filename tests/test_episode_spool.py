@@ -95,6 +95,7 @@ def send_grid_episodes(sender: EpisodeSender, start: int, numbers) -> None:
         sender.send(EpisodeResult(n, 0.0, 2, False, None, "", "t", 0.1, 0, start), _GridLog())
 
 
+@pytest.mark.live
 def test_episodes_of_a_source_that_died_while_the_recorder_was_down_are_recorded(tmp_path):
     """The double failure the cache alone loses (docs/RELIABILITY.md): the recorder goes, the
     source sends 10 more episodes and dies with its cache, then both come back. The successor

@@ -292,6 +292,7 @@ def test_the_evaluation_command_names_what_is_wrong(tmp_path):
         evaluate.main([str(tmp_path / "other.pt")])
 
 
+@pytest.mark.live
 def test_a_run_tests_on_its_held_out_set_chooses_on_its_training_set_and_ends_with_a_final_test(tmp_path, port):
     code, log = wait_for_launcher(launch(tmp_path, port, "--task", "stacking-2", "--heldout-targets", "random-2-heldout",
                                          "--total-steps", "3000", "--epoch-steps", "1500", "--test-episodes", "10",

@@ -512,6 +512,7 @@ def test_an_outage_open_when_the_runs_stop_comes_through_is_over():
     assert reach.outages == [{"from_s": 1.0, "seconds": 19.0, "ended_by": "stop"}]
 
 
+@pytest.mark.live
 def test_the_runs_home_keeps_sending_the_stop_until_every_joined_host_has_ended():
     """A host cut off when the stop went out: the home keeps its router up and sends the stop
     again until that host's heartbeat says it ended; a host unheard for longer than the

@@ -11,6 +11,7 @@ from tests.helpers import (check_run_dir, launch, none_killed_at_stop, tail, ten
                            wait_for_launcher)
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("task", ["stacking-2", "grid-5"])
 def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, task):
     # A small rate-limiter slack (in samples), so that its effect is visible at this budget.
@@ -52,6 +53,7 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
         assert abs(e["learner_updates"] - expected) <= slack, (e["env_steps"], e["learner_updates"], expected)
 
 
+@pytest.mark.live
 def test_ctrl_c_stops_every_child_and_closes_every_file(tmp_path, port):
     proc = launch(tmp_path, port, "--task", "stacking-2", "--total-steps", "1000000", "--epoch-steps", "1000",
                   "--test-steps", "100", "--min-replay", "300", "--checkpoint-every", "100000")

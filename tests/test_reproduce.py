@@ -5,6 +5,8 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
 from common.results import best_evaluation, paper_sr, read_evaluations
 from tests.helpers import ROOT, wait_for
 
@@ -15,6 +17,7 @@ from tests.helpers import ROOT, wait_for
 TINY = "--total-steps 3000 --epoch-steps 300 --test-steps 60 --min-replay 100"
 
 
+@pytest.mark.live
 def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     out = tmp_path / "sweep"
     argv = [sys.executable, "-m", "reproduce", "--profile", "quick", "--only", "grid-5-gdqn", "--seeds", "0",
@@ -49,6 +52,7 @@ def test_tiny_cell_writes_its_row_and_plot_and_resumes(tmp_path):
     assert bad.returncode != 0 and "grid-9-gdqn" in bad.stderr
 
 
+@pytest.mark.live
 def test_sigterm_stops_the_sweep_cleanly_and_the_next_sweep_continues_the_run(tmp_path):
     """Even started in the background (SIGINT ignored), the sweep stops its runs and exits; run
     again, it continues the interrupted run from its checkpoints instead of starting it over."""

@@ -54,6 +54,7 @@ TINY = ["--task", "stacking-2", "--total-steps", "24000", "--epoch-steps", "8000
         "--min-replay", "300", "--final-test-episodes", "20"]
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("join", ["--connect", "--router-link", "--router-link --secure"])
 def test_two_launchers_split_the_roles_and_both_end_with_the_run(tmp_path, port, join):
     """The run's home (hub, replay, learner, evaluator, recorder) and a second launcher with its

@@ -349,6 +349,7 @@ def test_the_recorder_may_ask_an_actors_spool_and_an_actor_may_not(secure_hub, t
         for bus in buses.values():
             bus.close()
 
+@pytest.mark.live
 def test_an_actor_with_an_identity_of_its_own_publishes_under_its_own_id_only(secure_hub):
     """actor-0's credentials: its own keys arrive (the positive control, key by key); the same
     messages under actor-1's keys, or under another role's, never do, and it cannot hold
@@ -485,6 +486,7 @@ PROBE = ("import socket, sys\ns = socket.socket(socket.AF_UNIX)\ntry:\n    s.con
          "except OSError as e:\n    print(type(e).__name__)\n")
 
 
+@pytest.mark.live
 def test_a_default_run_is_reachable_by_its_own_user_only(tmp_path):
     """No network listener at all; the hub's Unix socket lies in an owner-only directory: this
     user's processes connect (the positive control), another user's cannot."""
@@ -520,6 +522,7 @@ def test_a_default_run_is_reachable_by_its_own_user_only(tmp_path):
     assert not (tmp_path / "run" / ENDPOINT_FILE).exists()
 
 
+@pytest.mark.live
 def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     port = free_port()
     code, seen, log, _ = run_and_watch_listeners(tmp_path, "--secure", "--listen", f"tcp/127.0.0.1:{port}")
@@ -544,6 +547,7 @@ def test_a_secure_run_trains_and_ends_cleanly_over_tls_only(tmp_path):
     assert not [name for name, text in outputs.items() if any(p in text for p in passwords)]
 
 
+@pytest.mark.live
 def test_an_actor_added_to_a_running_secure_run_plays_under_the_identity_made_for_it(tmp_path):
     """The router's users and rules are fixed when it starts, so an actor added later gets an
     identity made beforehand (`launcher.security --actor ID`): started once the run trains,

@@ -30,6 +30,7 @@ def finish(launcher, tmp_path, timeout):
     return json.loads((tmp_path / "run" / "summary.json").read_text()), log
 
 
+@pytest.mark.live
 def test_every_role_sigkilled_mid_run_comes_back_and_the_run_completes(tmp_path, port):
     budget = TimeBudget(540)  # every wait below takes from it: under the per-test timeout, with the reason
     run_dir = str(tmp_path / "run")
@@ -174,6 +175,7 @@ def hostile_messages(run_bus: Bus, rng) -> list[tuple[str, bytes]]:
     return out
 
 
+@pytest.mark.live
 def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_completes(tmp_path, port):
     budget = TimeBudget(540)
     run_dir = str(tmp_path / "run")
@@ -236,6 +238,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted_and_the_run_compl
     assert replay["priority_updates"] > 1000 and replay["stale_priority_updates"] > 0, replay
 
 
+@pytest.mark.live
 def test_an_unreachable_router_is_reported_by_name_and_the_launcher_gives_up(tmp_path):
     nobody = f"tcp/127.0.0.1:{free_port()}"
     started = time.monotonic()

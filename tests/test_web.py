@@ -45,6 +45,7 @@ def what_it_shows(shot: Image.Image) -> dict:
     return {"curve_pixels": int((spread > 80).sum()), "dark_pixels": int((views.max(axis=2) < 60).sum())}
 
 
+@pytest.mark.live
 def test_the_live_view_shows_the_curves_and_a_test_episode_while_the_run_trains(tmp_path):
     if find_chromium() is None:
         # CI (.ci/run sets TGS_CI) must look: a missing browser is a failure there.
@@ -115,6 +116,7 @@ def test_a_taken_port_or_a_second_viewer_is_refused_before_anything_is_written(t
         taken.close()
 
 
+@pytest.mark.live
 def test_a_test_episode_goes_to_the_live_view_as_one_column_of_frames_on_both_timelines(tmp_path):
     """The live view's newest test episode (launcher/curves.py), written to a file instead of a
     viewer: every frame once, at the run's env_steps and at its own step, pixels unchanged."""
