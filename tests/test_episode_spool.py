@@ -95,15 +95,20 @@ def send_grid_episodes(sender: EpisodeSender, start: int, numbers) -> None:
         sender.send(EpisodeResult(n, 0.0, 2, False, None, "", "t", 0.1, 0, start), _GridLog())
 
 
+def spool_bed(tmp_path):
+    """A hub's endpoint, a grid-5 run's configuration (its episode logs are small), and the
+    run, spool and index paths: what a recorder and its sources share in these tests."""
+    run_dir = str(tmp_path / "run")
+    return (f"tcp/127.0.0.1:{free_port()}", TrainConfig(task="grid-5").resolve(), run_dir, str(tmp_path / "spool"),
+            os.path.join(run_dir, "episodes", "index.jsonl"))
+
+
 @pytest.mark.live
 def test_episodes_of_a_source_that_died_while_the_recorder_was_down_are_recorded(tmp_path):
     """The double failure the cache alone loses (docs/RELIABILITY.md): the recorder goes, the
     source sends 10 more episodes and dies with its cache, then both come back. The successor
     names its predecessor's spool, the recorder asks it, and nothing is missing."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = TrainConfig(task="grid-5").resolve()
-    run_dir, spool_dir = str(tmp_path / "run"), str(tmp_path / "spool")
-    index = os.path.join(run_dir, "episodes", "index.jsonl")
+    endpoint, config, run_dir, spool_dir, index = spool_bed(tmp_path)
     buses, recorder = [], None
 
     def bus():
@@ -151,10 +156,7 @@ def test_a_live_sources_episodes_beyond_its_cache_come_back_from_its_spool(tmp_p
     """The recorder is away while a source sends five times what its cache holds (4 here).
     Back, it finds the gap and asks the source's cache and its spool (which keeps its last
     minute): nothing is missing, nothing counted lost."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = TrainConfig(task="grid-5").resolve()
-    run_dir, spool_dir = str(tmp_path / "run"), str(tmp_path / "spool")
-    index = os.path.join(run_dir, "episodes", "index.jsonl")
+    endpoint, config, run_dir, spool_dir, index = spool_bed(tmp_path)
     buses, recorder = [], None
 
     def bus():
