@@ -437,31 +437,27 @@ def episode_logs(draw, contract: DataContract):
                 step_times=np.arange(n + 1, dtype=np.int64) * 1000)
 
 
-def _log_set(name, value):
-    return lambda c, f: dict(f, **{name: value(c, f)})
-
-
 # Each corruption of one field of a valid episode log, the reason it must be refused with and
 # a word its message must hold (so the recorder's log says what was wrong).
 EPISODE_LOG_CORRUPTIONS = {
-    "frames: one fewer": (_log_set("frames", lambda c, f: f["frames"][:-1]), "bad_episode_log", "frames"),
-    "rewards: one more": (_log_set("rewards", lambda c, f: np.append(f["rewards"], np.float32(0))),
+    "frames: one fewer": (_set("frames", lambda c, f: f["frames"][:-1]), "bad_episode_log", "frames"),
+    "rewards: one more": (_set("rewards", lambda c, f: np.append(f["rewards"], np.float32(0))),
                           "bad_episode_log", "rewards"),
-    "step_times: one fewer": (_log_set("step_times", lambda c, f: f["step_times"][:-1]), "bad_episode_log", "step_times"),
-    "q: a row short": (_log_set("q", lambda c, f: np.zeros((max(len(f["actions"]) - 1, 0) if len(f["actions"]) else 1,
+    "step_times: one fewer": (_set("step_times", lambda c, f: f["step_times"][:-1]), "bad_episode_log", "step_times"),
+    "q: a row short": (_set("q", lambda c, f: np.zeros((max(len(f["actions"]) - 1, 0) if len(f["actions"]) else 1,
                                                             c.n_actions), np.float32)), "bad_episode_log", "q"),
-    "frame_scale: 3": (_log_set("frame_scale", lambda c, f: 3), "wrong_shape", "frame_scale"),
-    "frames: the wrong size": (_log_set("frames", lambda c, f: np.zeros((len(f["frames"]), 5, 5), np.uint8)),
+    "frame_scale: 3": (_set("frame_scale", lambda c, f: 3), "wrong_shape", "frame_scale"),
+    "frames: the wrong size": (_set("frames", lambda c, f: np.zeros((len(f["frames"]), 5, 5), np.uint8)),
                                "wrong_shape", "frames"),
-    "goal: the wrong size": (_log_set("goal", lambda c, f: np.zeros((5, 5), np.uint8)), "wrong_shape", "goal"),
-    "source: not a name": (_log_set("source", lambda c, f: "actor 0/../x"), "bad_name", "actor 0"),
+    "goal: the wrong size": (_set("goal", lambda c, f: np.zeros((5, 5), np.uint8)), "wrong_shape", "goal"),
+    "source: not a name": (_set("source", lambda c, f: "actor 0/../x"), "bad_name", "actor 0"),
 }
 EPISODE_LOG_STEP_CORRUPTIONS = {  # need at least one step
-    "q: a Q-value too many per step": (_log_set("q", lambda c, f: np.zeros((len(f["actions"]), c.n_actions + 1),
+    "q: a Q-value too many per step": (_set("q", lambda c, f: np.zeros((len(f["actions"]), c.n_actions + 1),
                                                                           np.float32)), "bad_episode_log", "Q-values"),
-    "actions: out of range": (_log_set("actions", lambda c, f: np.full(len(f["actions"]), c.n_actions, np.uint8)),
+    "actions: out of range": (_set("actions", lambda c, f: np.full(len(f["actions"]), c.n_actions, np.uint8)),
                               "bad_action", "action"),
-    "rewards: NaN": (_log_set("rewards", lambda c, f: np.full(len(f["rewards"]), np.nan, np.float32)),
+    "rewards: NaN": (_set("rewards", lambda c, f: np.full(len(f["rewards"]), np.nan, np.float32)),
                      "not_finite", "rewards"),
 }
 
