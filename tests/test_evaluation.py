@@ -363,14 +363,14 @@ def test_an_epoch_that_tested_untrained_weights_is_never_the_best():
 def test_the_launchers_monitor_keeps_every_epoch_number_but_only_the_best_and_newest_summaries():
     """(A joined launcher's end-of-run lines come from what it heard; a long run tests
     thousands of epochs, and their summaries were its slowest growth.)"""
-    import collections
+    import types
 
     from common.results import best_evaluation
     from launcher.monitor import Monitor
 
-    monitor = Monitor.__new__(Monitor)  # its bus-free part
-    monitor.curves, monitor.epochs_heard, monitor.best_evaluation = None, [], None
-    monitor.newest_evaluations = collections.deque(maxlen=3)
+    no_bus = types.SimpleNamespace(keys=types.SimpleNamespace(stats="s", evaluation="e", episodes="ep"),
+                                   subscribe=lambda *args, **kwargs: None)  # fed by hand below
+    monitor = Monitor(no_bus, total_steps=100)
     heard = [{"epoch": 1, "SR": 1.0, "OR": 1.0, "learner_updates": 0, "env_steps": 10}]  # untrained: never the best
     heard += [{"epoch": e, "SR": sr, "OR": 0.5, "learner_updates": 9, "env_steps": 10 * e}
               for e, sr in ((2, 0.3), (3, 0.7), (4, 0.7), (5, 0.2), (6, 0.4), (7, 0.1))]
