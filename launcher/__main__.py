@@ -317,6 +317,7 @@ class Launcher:
         self.stops_run = self.roles != ("actor",) or not self.joined
         self.control = None  # without the evaluator: where the run's stop is heard (start)
         self.stop_heard = False
+        self.stop_heard_at: float | None = None
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
@@ -515,9 +516,27 @@ class Launcher:
         the run's end, or a launcher's as it stops the run). The evaluator's launcher does not
         listen: it ends the run itself, and a stray stop only makes its services exit early, to
         be restarted (docs/RELIABILITY.md)."""
-        if self.control is not None:
-            self.stop_heard |= any(m["command"] == "stop" for _, m in self.control.poll())
+        if self.control is not None and any(m["command"] == "stop" for _, m in self.control.poll()):
+            if not self.stop_heard:
+                self.stop_heard, self.stop_heard_at = True, time.monotonic()
         return self.stop_heard
+
+    def end_heard_at(self, monitor: Monitor) -> float | None:
+        """When word that the run is over last reached this launcher over the bus: its stop, a
+        launcher's heartbeat saying the run is complete (the home sends both as it ends), or the
+        final test epoch from the evaluator. After an outage began, it means the link was back:
+        the run can end here on any of them, whichever comes first (``RunReach.close``)."""
+        final = self.config.final_epoch
+        times = [monitor.seen_at[key] for key, fields in other_launchers(monitor, self.stats_id).items()
+                 if fields.get("run_complete")]
+        last = monitor.stats.get(roles.EVALUATOR, {}).get("last") or {}
+        if isinstance(last.get("epoch"), int) and last["epoch"] >= final:
+            times.append(monitor.seen_at[roles.EVALUATOR])
+        if monitor.newest_epoch >= final and monitor.evaluation_heard_at is not None:
+            times.append(monitor.evaluation_heard_at)
+        if self.stop_heard_at is not None:
+            times.append(self.stop_heard_at)
+        return max(times, default=None)
 
     def start_web(self) -> str:
         """The live view (launcher/web.py) as a supervised child: restarted if it dies, stopped
@@ -740,7 +759,7 @@ def main(argv=None) -> int:
             bar.refresh()
     finally:
         if reach is not None:
-            reach.close(stop_heard=launcher.stop_heard)
+            reach.close(end_heard_at=launcher.end_heard_at(monitor) if monitor is not None else None)
         if bar is not None:
             bar.close()
         def last_beat():

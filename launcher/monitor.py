@@ -39,7 +39,9 @@ class RunReach:
     they are overdue by ``after`` seconds, and keeps each outage once it ends, as seconds from
     the last message before it to the first one after (``outages``: ``from_s`` counts from when
     this launcher began to watch the run); ``close`` keeps one still open at the end, with
-    ``ongoing`` unless the run's stop came through it (``stop_heard``: the link was back)."""
+    ``ongoing`` unless word of the run's end came through it after it began (``end_heard_at``:
+    the link was back), ``ended_by: "stop"``. That word is the home's stop or its launcher's
+    last heartbeat (``run_complete``), sent together: whichever comes first ends the run here."""
 
     def __init__(self, say, home: str = roles.REPLAY, after: float = RUN_UNREACHABLE_S):
         self.say, self.home, self.after = say, home, after
@@ -73,9 +75,13 @@ class RunReach:
         now = time.monotonic() if now is None else now
         return 0.0 if self._since is None else now - self._since
 
-    def close(self, stop_heard: bool = False, now: float | None = None) -> None:
-        if self._since is not None:
-            self._end(time.monotonic() if now is None else now, **({"ended_by": "stop"} if stop_heard else {"ongoing": True}))
+    def close(self, end_heard_at: float | None = None, now: float | None = None) -> None:
+        if self._since is None:
+            return
+        if end_heard_at is not None and end_heard_at > self._since:
+            self._end(end_heard_at, ended_by="stop")
+        else:
+            self._end(time.monotonic() if now is None else now, ongoing=True)
 
 
 class Monitor:
@@ -98,6 +104,7 @@ class Monitor:
         # Test epochs: every one's number, but only the summaries the launcher uses (the newest
         # three and the best trained one): a long run tests thousands of epochs.
         self.epochs_heard: list[int] = []
+        self.evaluation_heard_at: float | None = None  # when the newest test epoch's summary came
         self.newest_evaluations: collections.deque = collections.deque(maxlen=3)
         self.best_evaluation: dict | None = None
         self.recent = collections.deque(maxlen=100)  # recent training episodes
@@ -161,6 +168,7 @@ class Monitor:
 
     def _evaluation(self, fields: dict) -> None:
         self.epochs_heard.append(int(fields["epoch"]))
+        self.evaluation_heard_at = time.monotonic()
         self.newest_evaluations.append(fields)
         if trained(fields) and (self.best_evaluation is None or rank(fields) > rank(self.best_evaluation)):
             self.best_evaluation = fields

@@ -501,15 +501,46 @@ def test_a_joined_host_notes_each_stretch_the_runs_home_went_unheard():
     assert reach.outages[-1] == {"from_s": 31.0, "seconds": 14.0, "ongoing": True}
 
 
-def test_an_outage_open_when_the_runs_stop_comes_through_is_over():
-    """The stop reached this host, so its link was back: the outage ends there, not ongoing."""
+def test_an_outage_open_when_word_of_the_runs_end_comes_through_is_over():
+    """Word of the run's end reached this host after the outage began, so its link was back:
+    the outage ends there, not ongoing; word heard before it began says nothing of the link."""
     from launcher.monitor import RunReach
 
     reach = RunReach(lambda line: None, after=5.0)
     t0 = reach.started
     assert reach.update({"replay/0": t0 + 1}, now=t0 + 10)
-    reach.close(stop_heard=True, now=t0 + 20)
-    assert reach.outages == [{"from_s": 1.0, "seconds": 19.0, "ended_by": "stop"}]
+    reach.close(end_heard_at=t0 + 18, now=t0 + 20)
+    assert reach.outages == [{"from_s": 1.0, "seconds": 17.0, "ended_by": "stop"}]
+    reach = RunReach(lambda line: None, after=5.0)
+    assert reach.update({"replay/0": t0 + 1}, now=t0 + 10)
+    reach.close(end_heard_at=t0 + 0.5, now=t0 + 20)
+    assert reach.outages == [{"from_s": 1.0, "seconds": 19.0, "ongoing": True}]
+
+
+def test_a_joined_host_hears_the_runs_end_from_the_homes_last_beat_or_its_stop():
+    """The home sends its last beat (``run_complete``) and then its stop: a host whose link came
+    back may end on the beat before the stop arrives (seen in CI's mesh test, where C's outage
+    was then reported as ongoing). Either one, or the final epoch's summary, is word of the end."""
+    import types
+
+    from launcher.__main__ import Launcher
+
+    now = time.monotonic()
+    monitor = types.SimpleNamespace(stats={"launcher/0": {"run_complete": False}, "launcher/c": {"run_complete": True},
+                                           "evaluator/0": {"last": {"epoch": 4}}},
+                                    seen_at={"launcher/0": now - 1, "launcher/c": now - 3, "evaluator/0": now - 9},
+                                    newest_epoch=4, evaluation_heard_at=now - 60)
+    joined = types.SimpleNamespace(stats_id="c", config=types.SimpleNamespace(final_epoch=5), stop_heard_at=None)
+    assert Launcher.end_heard_at(joined, monitor) is None  # its own beat and epoch 4 are not word of the end
+    monitor.stats["launcher/0"]["run_complete"] = True
+    assert Launcher.end_heard_at(joined, monitor) == now - 1
+    joined.stop_heard_at = now
+    assert Launcher.end_heard_at(joined, monitor) == now
+    joined.stop_heard_at, monitor.stats["launcher/0"]["run_complete"] = None, False
+    monitor.stats["evaluator/0"]["last"]["epoch"] = 5
+    assert Launcher.end_heard_at(joined, monitor) == now - 9
+    monitor.newest_epoch, monitor.evaluation_heard_at = 5, now - 2
+    assert Launcher.end_heard_at(joined, monitor) == now - 2
 
 
 @pytest.mark.live
