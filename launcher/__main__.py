@@ -77,7 +77,6 @@ from common import roles
 from common.wire import WireError, check_name
 from launcher.curves import TrainingCurves
 from launcher.endpoint import private_endpoint, remove_endpoint, write_endpoint
-from launcher import placement
 from launcher.monitor import Monitor, RunReach
 from launcher.supervisor import Supervisor
 
@@ -168,10 +167,6 @@ def parse(argv):
     parser.add_argument("--web", type=_port, nargs="?", const=9090, default=None, metavar="PORT",
                         help="a live view in the browser: Rerun's web viewer on http://127.0.0.1:PORT (default 9090; "
                              "its gRPC proxy on PORT+1) with the curves and the newest test episode while the run trains")
-    parser.add_argument("--cpu-placement", choices=placement.MODES, default="auto",
-                        help="pin this launcher's processes to CPUs: the services on one, the learner on another, "
-                             "the actors where the load is least (auto: only with fewer CPUs than learner and actors "
-                             "plus one, where it measured faster; on: with any two CPUs or more; off: never)")
     parser.add_argument("--stop-timeout", type=float, default=30.0, help="seconds a service gets to stop before it is killed")
     parser.add_argument("--connect-timeout", type=float, default=60.0,
                         help="seconds to wait for the router (--connect) before giving up")
@@ -330,7 +325,6 @@ class Launcher:
         self.interrupts = 0  # how many: one more cuts the wait for joined hosts short
         self._relinked_at = 0.0  # the outage's length at this host's last fresh router link
         self.failed: str | None = None
-        self.placement: dict[str, int] = {}  # process name -> CPU (place)
         self.unconfirmed_hosts: list[str] = []  # launchers that never said they heard the run's stop
         self.connect = ""
         self.socket_dir: str | None = None  # the private endpoint's directory, removed at the end
@@ -363,7 +357,6 @@ class Launcher:
         proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=log, stderr=subprocess.STDOUT,
                                 env=env, start_new_session=True, cwd=os.getcwd())
         log.close()
-        self._pin(name, proc.pid)  # at once: the threads it starts later inherit the CPU
         return proc
 
     def remove_endpoint(self) -> None:
@@ -383,40 +376,6 @@ class Launcher:
         if self.args.no_episode_logs and role in ("actor", "evaluator"):
             argv.append("--no-episode-logs")
         return argv
-
-    def single_roles(self) -> list[roles.Role]:
-        """The one-of-a-kind services this launcher runs (no recorder without episode logs)."""
-        return [role for role in roles.ROSTER if role.single and role.name in self.roles
-                and not (role.name == "recorder" and self.args.no_episode_logs)]
-
-    def place(self) -> None:
-        """The CPU plan for this launcher's processes (launcher/placement.py), made once the
-        run's configuration says how many actors there are. Those already running (the hub,
-        the web view) and this launcher itself move onto their CPUs now; the others start
-        there (``_spawn``), restarted ones too."""
-        processes = {"launcher": "launcher", **{child.name: child.role for child in self.supervisor.children},
-                     **{role.name: role.name for role in self.single_roles()}}
-        if "actor" in self.roles:
-            processes.update(dict.fromkeys(self.actor_ids(), "actor"))
-        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-        self.placement = placement.plan(processes, cpus, self.args.cpu_placement)
-        if not self.placement:
-            return
-        self.say(f"CPU placement: {placement.describe(self.placement)} (--cpu-placement off: the kernel's)")
-        self._pin("launcher", os.getpid())
-        for child in self.supervisor.children:
-            if child.proc is not None and child.proc.poll() is None:
-                self._pin(child.name, child.proc.pid)
-
-    def _pin(self, name: str, pid: int) -> None:
-        cpu = self.placement.get(name)
-        if cpu is None:
-            return
-        try:
-            placement.pin(pid, cpu)
-        except OSError as error:
-            self.say(f"could not pin {name} to CPU {cpu} ({error}): the kernel places this run's processes")
-            self.placement = {}
 
     def actor_ids(self) -> list[str]:
         """This launcher's actors: --actors of them (on a host that joins, the run's count unless
@@ -492,12 +451,12 @@ class Launcher:
                 return None
             if self.secrets and "actor" in self.roles:  # now that the run's actor count is known
                 self.check_actor_identities()
-        self.place()
         needed = {role.only for role in roles.ROSTER if role.before_actors}  # here or on other hosts
-        for role in self.single_roles():
-            extra = ["--rrd-every", str(self.args.rrd_every)] if role.name == "recorder" else []
-            self.supervisor.add(role.name, role.name, self.service_argv(role.name, extra), role.only)
-            needed.add(role.only)
+        for role in roles.ROSTER:
+            if role.single and role.name in self.roles and not (role.name == "recorder" and self.args.no_episode_logs):
+                extra = ["--rrd-every", str(self.args.rrd_every)] if role.name == "recorder" else []
+                self.supervisor.add(role.name, role.name, self.service_argv(role.name, extra), role.only)
+                needed.add(role.only)
         if "actor" not in self.roles:
             return bus
         # Actors start once the others are up (here or on other hosts), so that no early epoch
@@ -843,7 +802,6 @@ def main(argv=None) -> int:
     summary = {
         "run": launcher.run, "run_dir": launcher.run_dir, "interrupted": launcher.interrupted,
         "roles": list(launcher.roles), "hub": not args.connect, "router_link": args.router_link,
-        "cpu_placement": launcher.placement,  # {} where the kernel placed the processes
         "run_unreachable": reach.outages if reach else [],
         "actors": launcher.actor_ids() if c is not None and "actor" in launcher.roles else [],  # this launcher's own
         "failed": launcher.failed, "run_stopped_before_its_end": ended_early, "env_steps": monitor.env_steps if monitor else 0,

@@ -28,9 +28,6 @@ def test_short_run_ends_cleanly_and_leaves_a_complete_run_dir(tmp_path, port, ta
     assert epochs[-1] == 3 and epochs == sorted(set(epochs)) and len(epochs) >= 2
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["env_steps"] >= 3000 and not summary["interrupted"] and summary["failed"] is None
-    placed = summary["cpu_placement"]  # {} on a machine with room for every busy process
-    assert not placed or (set(placed) == {"launcher", "hub", "replay", "learner", "evaluator", "actor-0", "actor-1"}
-                          and placed["learner"] != placed["hub"] and "CPU placement: cpu" in log), placed
     assert summary["restarts"] == []
     assert summary["token_losses"] == []  # a healthy run: every service's token held throughout
     # The curves also went to TensorBoard, against environment steps: each test epoch's SR.
