@@ -33,14 +33,15 @@ from the environment's ``achieved_goal`` (a placement is a step after which the 
 structure has grown), so it knows nothing of how the environment draws its images.
 
 Frames and goals go on the wire pooled by ``pool`` (``common.networks.pool_frames``: replay
-stores them at the network's input resolution); the adder itself keeps full-size frames, so
+stores them at the network's input resolution; ``cell_aligned``: by a strided copy, the same
+array for frames whose every pool x pool square is one value); the adder itself keeps full-size frames, so
 relabelled rewards are computed exactly as the environment computes them.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from common.networks import pool_frames
+from common.networks import frame_pooling
 
 
 def nstep_return(rewards, gamma: float) -> float:
@@ -50,7 +51,7 @@ def nstep_return(rewards, gamma: float) -> float:
 
 class NStepAdder:
     def __init__(self, n: int, gamma: float, relabel=None, pool: int = 1, her_goals: int = 4,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, cell_aligned: bool = False):
         if n < 1:
             raise ValueError(f"n-step length must be >= 1, got {n}")
         if pool < 1:
@@ -58,6 +59,7 @@ class NStepAdder:
         if her_goals < 1:
             raise ValueError(f"her_goals must be >= 1, got {her_goals}")
         self.n, self.gamma, self.relabel, self.pool, self.her_goals = n, gamma, relabel, pool, her_goals
+        self.pool_frames = frame_pooling(cell_aligned)  # cell_aligned: TrainConfig.frames_cell_aligned
         self.rng = rng or np.random.default_rng(0)
         self.episode = -1
 
@@ -66,7 +68,7 @@ class NStepAdder:
         self.goal = goal
         self.achieved = [achieved_goal]  # what the structure was after each step (HER)
         self.infos: list[dict] = []
-        self.wire_goal = pool_frames(goal, self.pool)  # once per episode, not per chunk
+        self.wire_goal = self.pool_frames(goal, self.pool)  # once per episode, not per chunk
         self.frames = [first_obs]
         self.actions: list[int] = []
         self.rewards: list[float] = []
@@ -152,7 +154,7 @@ class NStepAdder:
         ready, self.ready = self.ready, []
         hindsight, self.hindsight_goals = self.hindsight_goals, []
         new_frames = self.frames[self.frames_sent :]
-        wire_images = lambda images: pool_frames(np.stack(images), self.pool)  # noqa: E731
+        wire_images = lambda images: self.pool_frames(np.stack(images), self.pool)  # noqa: E731
         empty = np.zeros((0,) + self.wire_goal.shape, np.uint8)
         fields = {
             "source": source,

@@ -66,7 +66,8 @@ class ActorService:
         # Hindsight relabelling takes its rewards from the environment's own compute_reward.
         self.adder = NStepAdder(config.n_step, config.gamma, self.env.compute_reward if config.her else None,
                                 pool=frame_pool(config), her_goals=config.her_goals,
-                                rng=np.random.default_rng(config.actor_seed(index) + 1))
+                                rng=np.random.default_rng(config.actor_seed(index) + 1),
+                                cell_aligned=config.frames_cell_aligned)
         contract = DataContract.from_config(config).tag
         key = bus.keys.transitions_of(self.source)  # the key names the sender: replay takes the source from it
         chunks = ChunkPublisher(self.adder, lambda chunk: bus.send(key, "transitions", contract=contract,

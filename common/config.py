@@ -257,6 +257,15 @@ class TrainConfig:
         return spec.is_grid_task(self.task)
 
     @property
+    def frames_cell_aligned(self) -> bool:
+        """Every pool x pool square of a frame is one value: a stacking run with the MLP whose
+        image is a whole number of pool-wide squares per grid cell (what the configuration
+        check requires). Pooling is then a strided copy (``common.networks.pool_cell_frames``)."""
+        pool = self.pool or 1
+        return (not self.is_grid and self.network == "mlp" and spec.GRID_WIDTH == spec.GRID_HEIGHT
+                and self.image_size % (spec.GRID_WIDTH * pool) == 0)
+
+    @property
     def target_set(self) -> str:
         return spec.task_target_set(self.task)
 

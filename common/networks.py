@@ -180,6 +180,25 @@ def pool_frames(images: np.ndarray, pool: int) -> np.ndarray:
     return np.rint(sums / (pool * pool)).astype(np.uint8)
 
 
+def pool_cell_frames(images: np.ndarray, pool: int) -> np.ndarray:
+    """``pool_frames`` of frames whose every pool x pool square is one value, as a stacking
+    run's frames are (the configuration checks that each square lies in one grid cell:
+    common/config.py): the square's value is its first pixel's, so a strided copy gives the
+    same array ~15x faster (the actors pool every frame twice: to act, and for the wire)."""
+    if pool == 1:
+        return images
+    *_, height, width = images.shape
+    if height % pool or width % pool:
+        raise ValueError(f"image {height}x{width} is not a multiple of pool {pool}")
+    return np.ascontiguousarray(images[..., ::pool, ::pool])
+
+
+def frame_pooling(cell_aligned: bool):
+    """The pooling for a run's frames: ``pool_cell_frames`` where every pool x pool square
+    is known to be one value (``cell_aligned``), else ``pool_frames``."""
+    return pool_cell_frames if cell_aligned else pool_frames
+
+
 @functools.lru_cache(maxsize=8)
 def _summing_matrix(size: int, pool: int) -> np.ndarray:
     """(size, size // pool): column j sums the pixels pool * j .. pool * j + pool - 1."""
@@ -187,8 +206,10 @@ def _summing_matrix(size: int, pool: int) -> np.ndarray:
 
 
 def build_network(config, image_shape, n_actions: int) -> QNetwork:
-    return QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool,
-                    config.egocentric, config.remaining_goal)
+    net = QNetwork(image_shape, n_actions, config.goal_conditioned, config.network, config.hidden, config.pool,
+                   config.egocentric, config.remaining_goal)
+    net.cell_aligned = config.frames_cell_aligned  # how q_function may pool (not part of the architecture)
+    return net
 
 
 def export_weights(net: nn.Module) -> dict[str, np.ndarray]:
@@ -235,6 +256,7 @@ def q_function(net: QNetwork):
     # With the egocentric view the goal's part depends on the block's column too: one term per
     # column, kept for the current goal. The remaining goal changes with every placement: its
     # part is multiplied each step.
+    pool = frame_pooling(getattr(net, "cell_aligned", False))
     (first_weight, first_bias), rest = layers[0], layers[1:]
     obs_inputs = int(np.prod(net.input_shape)) * (2 if net.egocentric else 1)
     obs_weight, goal_weight = first_weight[:obs_inputs], first_weight[obs_inputs:2 * obs_inputs]
@@ -254,7 +276,7 @@ def q_function(net: QNetwork):
         if not net.goal_conditioned:
             return first_bias
         if goal_cache[0] is None or not np.array_equal(goal_cache[0], goal):
-            goal_cache[:] = [np.array(goal), {}, pool_frames(goal, net.pool).astype(np.float32)]
+            goal_cache[:] = [np.array(goal), {}, pool(goal, net.pool).astype(np.float32)]
         terms = goal_cache[1]
         if shift not in terms:
             pooled = goal_cache[2]
@@ -264,7 +286,7 @@ def q_function(net: QNetwork):
         return terms[shift]
 
     def mlp_q(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        pooled = pool_frames(obs, net.pool)
+        pooled = pool(obs, net.pool)
         x = pooled.reshape(-1).astype(np.float32) / 255.0
         if net.egocentric:
             shift = moving_block_column(pooled)

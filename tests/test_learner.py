@@ -230,8 +230,37 @@ def test_replay_frames_pooled_by_the_actor_give_the_network_the_same_input():
         pool_frames(noisy, 3)
 
 
-def test_adder_publishes_pooled_frames_and_goals():
-    adder = NStepAdder(1, 0.9, pool=4)
+def test_a_stacking_runs_frames_pool_by_a_strided_copy_to_what_averaging_gives():
+    """TrainConfig.frames_cell_aligned: true exactly where the configuration check makes every
+    pool x pool square one grid cell; the real environment's frames then pool the same both ways."""
+    from common.config import TrainConfig
+    from common.networks import pool_cell_frames
+
+    config = TrainConfig(preset="fast", task="stacking-3").resolve()
+    assert config.frames_cell_aligned
+    assert not TrainConfig(preset="fast", task="grid-5").resolve().frames_cell_aligned
+    assert not TrainConfig(preset="fast", task="stacking-2", network="cnn").resolve().frames_cell_aligned
+    assert not dataclasses.replace(config, image_size=48).frames_cell_aligned  # 48 is not 16 cells of 4-wide squares
+    env, rng = config.make_env(), np.random.default_rng(0)
+    try:
+        obs, _ = env.reset(seed=0)
+        frames = [obs["observation"], obs["desired_goal"]]
+        for _ in range(300):
+            obs, _, terminated, truncated, _ = env.step(int(rng.integers(3)))
+            frames.append(obs["observation"])
+            if terminated or truncated:
+                obs, _ = env.reset()
+                frames.append(obs["desired_goal"])
+        frames = np.stack(frames)
+        np.testing.assert_array_equal(pool_cell_frames(frames, config.pool), pool_frames(frames, config.pool))
+        np.testing.assert_array_equal(pool_cell_frames(frames[0], config.pool), pool_frames(frames[0], config.pool))
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("cell_aligned", [False, True])
+def test_adder_publishes_pooled_frames_and_goals(cell_aligned):
+    adder = NStepAdder(1, 0.9, pool=4, cell_aligned=cell_aligned)
     frame = np.kron(np.eye(4, dtype=np.uint8) * 255, np.ones((4, 4), np.uint8))  # 16x16
     adder.reset(frame, frame.T.copy())
     adder.add(1, 0.5, frame, True, False)
@@ -264,6 +293,12 @@ def test_acting_q_function_matches_the_torch_network(kind, goal_conditioned, siz
     aligned = np.kron(rng.integers(0, 2, (size // pool, size // pool), dtype=np.uint8) * 255, np.ones((pool, pool), np.uint8))
     for o, g in [(aligned, aligned.T.copy()), (aligned.T.copy(), aligned.T.copy()), (aligned, aligned)]:
         np.testing.assert_allclose(q(o, g), torch_q(o, g), rtol=1e-5, atol=1e-6)
+    if kind == "mlp":  # a run whose frames are cell-aligned pools them by a strided copy: the same Q-values
+        net.cell_aligned = True
+        q_aligned = q_function(net)
+        for o, g in [(aligned, aligned.T.copy()), (aligned.T.copy(), aligned)]:
+            np.testing.assert_allclose(q_aligned(o, g), torch_q(o, g), rtol=1e-5, atol=1e-6)
+        net.cell_aligned = False
     goal_in_place = aligned.copy()
     q(aligned, goal_in_place)
     goal_in_place[:] = 255 - goal_in_place  # the same array, changed: must not be served from the cache
