@@ -15,7 +15,10 @@ one torch thread. Variants, each adding one change to the one before:
 - numpy gradients: the forward and backward pass written out in numpy, torch's fused Adam
   (learner/mlp_gradients.py: the current update of the MLP on a CPU).
 
-Then the same two ways (autograd, numpy gradients) at each preset's own stacking settings:
+Then autograd and the numpy gradients at each preset's own stacking settings (the numpy
+gradients twice: with the batch's few distinct goals, each one's part of the first layer
+computed once, as the learner does since it was written so; and with a goal per transition,
+each row's computed for it, as before and as a batch of hindsight goals can still need):
 ``paper`` (batch 32, 2 x 64, 1-step, no double DQN, one update per 4 environment steps) and
 ``fast`` (batch 128, 2 x 128, double DQN, one update per 16 steps), with the cost per
 environment step that gives.
@@ -113,12 +116,15 @@ def presets(args, pooled: dict) -> None:
         learner = QLearner(QNetwork((64, 64), 3, True, hidden=config.hidden, pool=4), config, torch.device("cpu"))
         steps_per_update = config.batch_size / config.samples_per_insert
         rows[preset] = (learner, learner.gradients, batch, steps_per_update, config)
-    results = {(p, way): [] for p in rows for way in ("autograd", "numpy gradients")}
+    ways = ("autograd", "numpy gradients, a goal per transition", "numpy gradients")
+    results = {(p, way): [] for p in rows for way in ways}
     for _ in range(args.rounds):
         for preset, (learner, gradients, batch, _, _) in rows.items():
-            for way in ("autograd", "numpy gradients"):
-                learner.gradients = gradients if way == "numpy gradients" else None
-                results[preset, way].append(calls_per_second(lambda _: learner.update(batch), args.updates, warmup=20))
+            per_transition = dict(batch, goals=batch["goals"][batch["goal_index"]], goal_index=np.arange(len(batch["obs"])))
+            for way in ways:
+                learner.gradients = gradients if way != "autograd" else None
+                given = per_transition if way == ways[1] else batch
+                results[preset, way].append(calls_per_second(lambda _: learner.update(given), args.updates, warmup=20))
     print("\n| preset (batch, MLP) | update | updates/s | ms of a core per 1,000 environment steps | vs autograd |\n|---|---|---|---|---|")
     for (preset, way), values in results.items():
         _, _, _, steps_per_update, config = rows[preset]

@@ -39,8 +39,11 @@ from learner import mlp_gradients
 
 
 def batch_arrays(batch: dict) -> dict[str, np.ndarray]:
-    """A decoded ``batch`` message as the update's named arrays; goals expanded from their index."""
+    """A decoded ``batch`` message as the update's named arrays: each transition's goal
+    expanded from its index (``goal``), and also the distinct goals with that index (``goals``,
+    ``goal_index``: the hand-written update computes a goal's part of the first layer once)."""
     return {"obs": batch["obs"], "next_obs": batch["next_obs"], "goal": batch["goals"][batch["goal_index"]],
+            "goals": batch["goals"], "goal_index": batch["goal_index"],
             "action": batch["actions"].astype(np.int64), "reward": batch["rewards"],
             "discount": batch["discounts"], "weight": batch["weights"]}
 
@@ -61,8 +64,12 @@ def mirror_transitions(b: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, 
     flip = lambda images: np.where(mask.reshape(-1, *[1] * (images.ndim - 1)), images[..., ::-1], images)  # noqa: E731
     action = b["action"]
     swapped = np.where(action == LEFT, RIGHT, np.where(action == RIGHT, LEFT, action))
-    return {**b, "obs": flip(b["obs"]), "next_obs": flip(b["next_obs"]), "goal": flip(b["goal"]),
-            "action": np.where(mask, swapped, action)}
+    mirrored = {**b, "obs": flip(b["obs"]), "next_obs": flip(b["next_obs"]), "goal": flip(b["goal"]),
+                "action": np.where(mask, swapped, action)}
+    if "goals" in b:  # the distinct goals and their mirror images; a mirrored row points at its goal's
+        mirrored["goals"] = np.concatenate([b["goals"], b["goals"][..., ::-1]])
+        mirrored["goal_index"] = b["goal_index"] + mask * len(b["goals"])
+    return mirrored
 
 
 class QLearner:

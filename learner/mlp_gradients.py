@@ -28,6 +28,14 @@ from torch import nn
 from common.networks import QNetwork
 
 
+def _rows_summed(values: np.ndarray, index: np.ndarray, groups: int) -> np.ndarray:
+    """(groups, k): the rows of ``values`` (n, k) summed by ``index`` (n,), through a 0/1
+    matrix: one small product, where ``np.add.at`` loops in Python's stead."""
+    membership = np.zeros((groups, len(index)), values.dtype)
+    membership[index, np.arange(len(index))] = 1.0
+    return membership @ values
+
+
 def supports(net: QNetwork, device: torch.device) -> bool:
     """Whether ``net`` can train on this path: the plain MLP on the CPU (no egocentric view,
     no remaining goal: their input preparation lives in torch only)."""
@@ -61,14 +69,20 @@ class MLPGradients:
                 p.grad = torch.zeros_like(p)
                 self.grads[i] = p.grad.numpy()
 
-    def inputs(self, frames: np.ndarray, goals: np.ndarray | None) -> np.ndarray:
-        """The network's input, as ``QNetwork.prepare`` makes it: frames (n, H, W) and the
-        goals' part (``goal_part``, pooled once for s and s'), side by side, in [0, 1]."""
-        x = self._pooled(frames) * np.float32(1 / 255)
-        return x if goals is None else np.concatenate([x, goals], axis=1)
+    def _scaled(self, images: np.ndarray) -> np.ndarray:
+        """Images (n, H, W) as the network's flat input part, pooled and in [0, 1]."""
+        return self._pooled(images) * np.float32(1 / 255)
 
-    def goal_part(self, goals: np.ndarray) -> np.ndarray | None:
-        return self._pooled(goals) * np.float32(1 / 255) if self.goal_conditioned else None
+    def goals_of(self, batch: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(goals, index): the goal part of the input, and for each transition the row of
+        ``goals`` that is its goal (None: one row per transition). A batch has few distinct
+        goals (the task's targets, unless hindsight adds more): each one's part of the first
+        layer is then computed once, not once per transition. (None, None) without goals (DQN)."""
+        if not self.goal_conditioned:
+            return None, None
+        if "goals" in batch and 4 * len(batch["goals"]) <= len(batch["obs"]):
+            return self._scaled(batch["goals"]), batch["goal_index"]
+        return self._scaled(batch["goal"]), None
 
     def _pooled(self, images: np.ndarray) -> np.ndarray:
         n, shape = len(images), tuple(images.shape[1:])
@@ -80,13 +94,25 @@ class MLPGradients:
         raise ValueError(f"images of {shape}: this network takes {self.image_shape} or, pooled, {self.input_shape}")
 
     @staticmethod
-    def forward(layers, x: np.ndarray, keep: list | None = None) -> np.ndarray:
-        """Q-values of inputs ``x``; ``keep`` collects each layer's input (for the backward pass)."""
+    def goal_term(layers, frame_inputs: int, goals: np.ndarray | None, index: np.ndarray | None) -> np.ndarray:
+        """The first layer's goal part plus its bias, per transition (or the bias alone: DQN)."""
+        weight, bias = layers[0]
+        if goals is None:
+            return bias
+        term = goals @ weight[:, frame_inputs:].T + bias
+        return term if index is None else term[index]
+
+    @staticmethod
+    def forward(layers, frames: np.ndarray, goal_term: np.ndarray, keep: list | None = None) -> np.ndarray:
+        """Q-values of inputs [frames, goals] (the goals' part of the first layer given as
+        ``goal_term``); ``keep`` collects each layer's input (the first's: ``frames``) for the
+        backward pass."""
         last = len(layers) - 1
+        x = frames
         for i, (weight, bias) in enumerate(layers):
             if keep is not None:
                 keep.append(x)
-            x = x @ weight.T + bias
+            x = x @ weight[:, :frames.shape[1]].T + goal_term if i == 0 else x @ weight.T + bias
             if i < last:
                 np.maximum(x, 0.0, out=x)
         return x
@@ -95,16 +121,18 @@ class MLPGradients:
         """Gradients of the batch's loss into ``.grad``; returns the loss, Q(s, g, a), |δ| and
         the gradient norm before clipping (numpy and floats)."""
         self._rebind_grads()
-        goals = self.goal_part(batch["goal"])
-        x, x_next = self.inputs(batch["obs"], goals), self.inputs(batch["next_obs"], goals)
-        n, rows = len(x), np.arange(len(x))
+        frames, frames_next = self._scaled(batch["obs"]), self._scaled(batch["next_obs"])
+        goals, index = self.goals_of(batch)
+        inputs = frames.shape[1]
+        online_goal = self.goal_term(self.online, inputs, goals, index)  # the same for s and s'
+        n, rows = len(frames), np.arange(len(frames))
         action = batch["action"]
         layer_inputs: list = []
-        q_all = self.forward(self.online, x, layer_inputs)
+        q_all = self.forward(self.online, frames, online_goal, layer_inputs)
         q = q_all[rows, action]
-        next_target = self.forward(self.target, x_next)
+        next_target = self.forward(self.target, frames_next, self.goal_term(self.target, inputs, goals, index))
         if self.double_dqn:
-            next_value = next_target[rows, self.forward(self.online, x_next).argmax(1)]
+            next_value = next_target[rows, self.forward(self.online, frames_next, online_goal).argmax(1)]
         else:
             next_value = next_target.max(1)
         y = batch["reward"] + batch["discount"] * next_value
@@ -117,7 +145,15 @@ class MLPGradients:
         grad[rows, action] = np.clip(delta, -1.0, 1.0) * weight / np.float32(n)
         for i in range(len(self.online) - 1, -1, -1):
             below = layer_inputs[i]
-            np.matmul(grad.T, below, out=self.grads[2 * i])
+            if i == 0 and goals is not None:
+                # The first layer's weights: the frames' columns from each transition, the
+                # goals' columns from each distinct goal with its transitions' gradients summed.
+                weight_grad = self.grads[0]
+                weight_grad[:, :inputs] = grad.T @ below
+                per_goal = grad if index is None else _rows_summed(grad, index, len(goals))
+                weight_grad[:, inputs:] = per_goal.T @ goals
+            else:
+                np.matmul(grad.T, below, out=self.grads[2 * i])
             np.sum(grad, axis=0, out=self.grads[2 * i + 1])
             if i:
                 grad = grad @ self.online[i][0]

@@ -58,11 +58,14 @@ def test_mirror_flips_the_images_and_swaps_left_and_right_where_asked():
     assert 0.35 < seen[0].mean() < 0.65
 
 
-@pytest.mark.parametrize("goal_conditioned, double_dqn", [(True, False), (True, True), (False, True)])
-def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
+@pytest.mark.parametrize("goal_conditioned, double_dqn, distinct_goals", [
+    (True, False, 3), (True, True, 3), (True, True, 32), (False, True, 3)])
+def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn, distinct_goals):
     """The CPU's hand-written MLP update (learner/mlp_gradients.py) is the torch loss's
     update: the same loss, TD errors and clipped gradients on one batch, and the same weights
-    after many Adam steps with importance weights, mirroring and target syncs."""
+    after many Adam steps with importance weights, mirroring and target syncs. With a few
+    distinct goals it computes each one's part of the first layer once; with one per
+    transition (as hindsight relabelling can make them), per transition."""
     learners = []
     for hand_gradients in (True, False):  # (the config's switch: --hand-gradients false trains through autograd)
         config = TrainConfig(double_dqn=double_dqn, mirror=True, target_update_every=7, lr=3e-3, grad_clip=0.5,
@@ -72,7 +75,15 @@ def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
                                  torch.device("cpu")))
     assert learners[0].gradients is not None and learners[1].gradients is None
     rng = np.random.default_rng(1)
-    batch = fixed_batch(rng, n=32)
+
+    def fixed_batch_of_goals(rng, n):
+        batch = fixed_batch(rng, n=n)
+        batch["goals"] = rng.integers(0, 2, (distinct_goals, 16, 16), dtype=np.uint8) * 255
+        batch["goal_index"] = rng.permutation(n) % distinct_goals
+        return batch
+
+    batch = fixed_batch_of_goals(rng, 32)
+    assert (learners[0].gradients.goals_of(batch_arrays(batch))[1] is None) == (distinct_goals == 32 or not goal_conditioned)
     batch["weights"] = rng.uniform(0.2, 1.0, 32).astype(np.float32)
     torch_loss, _, torch_td = learners[1].loss(batch_to_tensors(batch, torch.device("cpu")))
     torch_loss.backward()
@@ -83,7 +94,7 @@ def test_numpy_gradients_match_autograd(goal_conditioned, double_dqn):
     for mine, theirs in zip(learners[0].online.parameters(), learners[1].online.parameters()):
         np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), rtol=1e-4, atol=1e-7)
     for _ in range(40):
-        batch = fixed_batch(rng, n=32)
+        batch = fixed_batch_of_goals(rng, 32)
         batch["weights"] = rng.uniform(0.2, 1.0, 32).astype(np.float32)
         metrics = [learner.update(batch) for learner in learners]
         assert metrics[0]["loss"] == pytest.approx(metrics[1]["loss"], rel=1e-3, abs=1e-6)
