@@ -15,7 +15,13 @@ alone for DQN):
     y    = R + γ_n · Q(x', θ⁻)[a*],  a* = argmax Q(x', θ) (double DQN) or argmax Q(x', θ⁻)
     δ    = Q(x)[a] - y,  loss = Σ_i w_i huber(δ_i) / n,  ∂loss/∂Q(x)[a] = w_i clip(δ_i, -1, 1) / n
 
-and back-propagates ∂loss/∂Q through the layers into the torch parameters' ``.grad`` (numpy
+The first layer's product W_1 x splits into the frame's columns and the goal's,
+W_s s + W_g g. A batch holds few distinct goals (the task's targets; hindsight relabelling
+can add one per transition), so W_g g + b_1 is computed once per distinct goal and gathered
+per transition, and W_g's gradient is the distinct goals weighted by their transitions'
+summed gradients: at the fast preset (batch 128, 2 x 128) that was 38% of the update's multiplications.
+
+It back-propagates ∂loss/∂Q through the layers into the torch parameters' ``.grad`` (numpy
 views of their storage, so torch's optimizer steps on them as after ``loss.backward()``), then
 clips the gradient's global norm as ``torch.nn.utils.clip_grad_norm_`` does.
 """
