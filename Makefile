@@ -80,6 +80,7 @@ bench: $(STAMP)
 	$(PY) -m bench.replay_ingest
 	$(PY) -m bench.actor_publish
 	$(PY) -m bench.learner_update
+	$(PY) -m bench.pooling_cost
 	$(PY) -m bench.ceiling
 	$(PY) -m bench.learner_speed
 	$(PY) -m bench.episode_logs
