@@ -12,14 +12,6 @@ the median per tree; the ratio of medians is the figure to quote. Round k runs s
 trees (unless ``--seed`` is given), so the test SR by epoch beside each rate compares learning
 per step across seeds, pair by pair, and so does the final agent's strict SR on its final
 test (the mean over the rounds' seeds is printed per tree).
-
-With ``--together SECONDS`` each round starts both runs at once instead, with a budget
-neither reaches, and Ctrl-C's both after SECONDS: each run's rate is its environment steps
-(summary.json) over those seconds. The two share the machine's cores through the same
-seconds, so a slow or fast stretch of this shared machine falls on both alike (run after
-run, the same commit's rate here moves by 30-60%, more than most changes measured), and the
-tree that costs less CPU a step gets further. That is a measure of CPU per step under load,
-not of a run alone: the figure to quote is the median of the rounds' ratios. No final test.
 """
 from __future__ import annotations
 
@@ -28,7 +20,6 @@ import contextlib
 import json
 import os
 import shutil
-import signal
 import statistics
 import subprocess
 import sys
@@ -67,39 +58,6 @@ def one_run(tree: str, flags: list[str]) -> tuple[float, int, float, str, float 
     return steps / wall, steps, wall, sr, final
 
 
-def runs_together(variants, seconds: float) -> list[tuple[float, int, str]]:
-    """Both variants' runs at once for ``seconds``, then Ctrl-C; (rate, steps, test SR by epoch) each."""
-    runs = []
-    try:
-        for _, tree, variant_flags in variants:
-            run_dir = tempfile.mkdtemp(prefix="tgs-speed-")
-            proc = subprocess.Popen([sys.executable, "-m", "launcher", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                                     "--run-dir", os.path.join(run_dir, "run"), *variant_flags],
-                                    cwd=tree, env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=run_dir),
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            runs.append((proc, run_dir))
-        time.sleep(seconds)
-    finally:
-        for proc, _ in runs:
-            proc.send_signal(signal.SIGINT)
-        for proc, _ in runs:
-            try:
-                proc.wait(120)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-    results = []
-    for proc, run_dir in runs:
-        try:
-            steps = json.load(open(os.path.join(run_dir, "run", "summary.json")))["env_steps"]
-        except (OSError, ValueError, KeyError):
-            raise SystemExit(f"error: a run wrote no summary (code {proc.returncode}):\n{proc.stderr.read()[-2000:]}")
-        path = os.path.join(run_dir, "run", "evaluations.jsonl")
-        evaluations = [json.loads(line) for line in open(path)] if os.path.exists(path) else []
-        results.append((steps / seconds, steps, ", ".join(f"{e['SR']:.2f}" for e in evaluations)))
-        shutil.rmtree(run_dir, ignore_errors=True)
-    return results
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--baseline", default=None, help="commit to compare against")
@@ -107,15 +65,10 @@ def main(argv=None) -> None:
                         help="instead of a commit: this tree with these extra launcher flags against it without them")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--total-steps", type=int, default=80_000)
-    parser.add_argument("--together", type=float, default=None, metavar="SECONDS",
-                        help="each round, both runs at once for SECONDS, then Ctrl-C'd (see above)")
     args, flags = parser.parse_known_args(argv)
     if (args.baseline is None) == (args.with_flags is None):
         parser.error("give one of --baseline COMMIT or --with-flags FLAGS")
-    if args.together is not None and args.together <= 10:
-        parser.error(f"--together must be > 10 seconds (a run takes seconds to start), got {args.together:g}")
-    budget = 100_000_000 if args.together else args.total_steps  # together: a budget neither reaches
-    flags = ["--total-steps", str(budget), *flags]
+    flags = ["--total-steps", str(args.total_steps), *flags]
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     with contextlib.ExitStack() as stack:
         if args.baseline:
@@ -127,17 +80,8 @@ def main(argv=None) -> None:
               + " (+ uncommitted changes, if any)")
         rates: dict[str, list[float]] = {name: [] for name, _, _ in variants}
         finals: dict[str, list[float]] = {name: [] for name, _, _ in variants}
-        ratios: list[float] = []
         for k in range(args.rounds):
             seeded = [] if "--seed" in flags else ["--seed", str(k)]
-            if args.together:
-                together = runs_together([(n, t, f + seeded) for n, t, f in variants], args.together)
-                for (name, _, _), (rate, steps, sr) in zip(variants, together):
-                    rates[name].append(rate)
-                    print(f"  round {k + 1}{f' (seed {k})' if seeded else ''}, {name}: {steps:,} steps in the same "
-                          f"{args.together:.0f} s = {rate:,.0f} steps/s; test SR by epoch {sr}", flush=True)
-                ratios.append(together[1][0] / together[0][0])
-                continue
             for name, tree, variant_flags in variants:
                 rate, steps, wall, sr, final = one_run(tree, variant_flags + seeded)
                 rates[name].append(rate)
@@ -147,12 +91,8 @@ def main(argv=None) -> None:
                       f"test SR by epoch {sr}; final agent's strict SR {'-' if final is None else f'{final:.3f}'}", flush=True)
     (first, _, _), (second, _, _) = variants
     base, this = statistics.median(rates[first]), statistics.median(rates[second])
-    print(f"| {first} (baseline) | {base:,.0f} steps/s |\n| {second} | {this:,.0f} steps/s |")
-    if ratios:
-        print(f"| ratio (each round's runs at once; median of {', '.join(f'{r:.2f}' for r in ratios)}) | "
-              f"{statistics.median(ratios):.2f} |")
-    else:
-        print(f"| ratio (median of {args.rounds} interleaved rounds) | {this / base:.2f} |")
+    print(f"| {first} (baseline) | {base:,.0f} steps/s |\n| {second} | {this:,.0f} steps/s |\n"
+          f"| ratio (median of {args.rounds} interleaved rounds) | {this / base:.2f} |")
     for name, values in finals.items():
         if values:
             print(f"final agent's strict SR, {name}: mean {statistics.mean(values):.3f} over {len(values)} seeds "
