@@ -316,8 +316,7 @@ class Launcher:
         self.joined = bool(args.connect or args.router_link)  # the run's main router is elsewhere
         self.stops_run = self.roles != ("actor",) or not self.joined
         self.control = None  # without the evaluator: where the run's stop is heard (start)
-        self.stop_heard = False
-        self.stop_heard_at: float | None = None
+        self.stop_heard_at: float | None = None  # when the run's stop first came (heard_stop)
         self.supervisor = Supervisor(self._spawn, hang_timeout=args.hang_timeout, max_failures=args.max_failures,
                                      failure_window=args.failure_window, report=self.say)
         self.bus: Bus | None = None
@@ -488,12 +487,7 @@ class Launcher:
         evaluator writes it before it publishes it, so a lost message does not matter), or
         said by another launcher's heartbeat (``run_complete``: the home's, for a host that
         was cut off when the epoch went by)."""
-        if monitor.newest_epoch >= self.config.final_epoch:
-            return True
-        if any(fields.get("run_complete") for fields in other_launchers(monitor, self.stats_id).values()):
-            return True
-        last = monitor.stats.get(roles.EVALUATOR, {}).get("last") or {}  # for a launcher that joined after it went by
-        if isinstance(last.get("epoch"), int) and last["epoch"] >= self.config.final_epoch:
+        if self.final_epoch_heard_at(monitor) is not None:
             return True
         evaluator = next((c for c in self.supervisor.children if c.role == "evaluator"), None)
         if evaluator is not None and evaluator.proc.poll() is not None:
@@ -516,16 +510,20 @@ class Launcher:
         the run's end, or a launcher's as it stops the run). The evaluator's launcher does not
         listen: it ends the run itself, and a stray stop only makes its services exit early, to
         be restarted (docs/RELIABILITY.md)."""
-        if self.control is not None and any(m["command"] == "stop" for _, m in self.control.poll()):
-            if not self.stop_heard:
-                self.stop_heard, self.stop_heard_at = True, time.monotonic()
+        if self.control is not None and self.stop_heard_at is None:
+            if any(m["command"] == "stop" for _, m in self.control.poll()):
+                self.stop_heard_at = time.monotonic()
         return self.stop_heard
 
-    def end_heard_at(self, monitor: Monitor) -> float | None:
-        """When word that the run is over last reached this launcher over the bus: its stop, a
-        launcher's heartbeat saying the run is complete (the home sends both as it ends), or the
-        final test epoch from the evaluator. After an outage began, it means the link was back:
-        the run can end here on any of them, whichever comes first (``RunReach.close``)."""
+    @property
+    def stop_heard(self) -> bool:
+        return self.stop_heard_at is not None
+
+    def final_epoch_heard_at(self, monitor: Monitor) -> float | None:
+        """When the newest message saying the final test epoch is in came over the bus: the
+        epoch's summary, the evaluator's stats (for a launcher that joined after it went by), or
+        another launcher's heartbeat (``run_complete``: the home's, for a host that was cut off
+        when the epoch went by); None before any did."""
         final = self.config.final_epoch
         times = [monitor.seen_at[key] for key, fields in other_launchers(monitor, self.stats_id).items()
                  if fields.get("run_complete")]
@@ -534,9 +532,14 @@ class Launcher:
             times.append(monitor.seen_at[roles.EVALUATOR])
         if monitor.newest_epoch >= final and monitor.evaluation_heard_at is not None:
             times.append(monitor.evaluation_heard_at)
-        if self.stop_heard_at is not None:
-            times.append(self.stop_heard_at)
         return max(times, default=None)
+
+    def end_heard_at(self, monitor: Monitor) -> float | None:
+        """When word that the run is over last reached this launcher over the bus: its stop or
+        that the final epoch is in (the home sends its stop and its last heartbeat together).
+        After an outage began, it means the link was back: the run can end here on either,
+        whichever comes first (``RunReach.close``)."""
+        return max((t for t in (self.final_epoch_heard_at(monitor), self.stop_heard_at) if t is not None), default=None)
 
     def start_web(self) -> str:
         """The live view (launcher/web.py) as a supervised child: restarted if it dies, stopped

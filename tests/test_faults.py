@@ -531,6 +531,7 @@ def test_a_joined_host_hears_the_runs_end_from_the_homes_last_beat_or_its_stop()
                                     seen_at={"launcher/0": now - 1, "launcher/c": now - 3, "evaluator/0": now - 9},
                                     newest_epoch=4, evaluation_heard_at=now - 60)
     joined = types.SimpleNamespace(stats_id="c", config=types.SimpleNamespace(final_epoch=5), stop_heard_at=None)
+    joined.final_epoch_heard_at = lambda monitor: Launcher.final_epoch_heard_at(joined, monitor)
     assert Launcher.end_heard_at(joined, monitor) is None  # its own beat and epoch 4 are not word of the end
     monitor.stats["launcher/0"]["run_complete"] = True
     assert Launcher.end_heard_at(joined, monitor) == now - 1
